@@ -33,6 +33,9 @@ class ImageRecord:
       point_keypoint_index: (m,) int64 index into `keypoints` of each tied point.
       topk: (k,) int64 ranked database image ids (queries only), else None.
       descriptors: optional (n, D) float32 keypoint descriptors (baseline only).
+      observed_point_ids: (o,) int64 ids of the scene points this image observes in
+        the SfM model, before they are tied to detections (what the released
+        format stores as `pts3d`); None when unknown.
     """
 
     image_id: int
@@ -48,6 +51,7 @@ class ImageRecord:
     point_keypoint_index: Optional[np.ndarray] = None
     topk: Optional[np.ndarray] = None
     descriptors: Optional[np.ndarray] = None
+    observed_point_ids: Optional[np.ndarray] = None
 
 
 @dataclasses.dataclass
