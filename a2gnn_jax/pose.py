@@ -1,0 +1,183 @@
+"""Camera pose from 2D-3D matches, on the host, as the reference evaluates it.
+
+The reference (GoMatch's `estimate_pose`, used unchanged by A2-GNN) solves PnP on
+bearing vectors, i.e. normalised image coordinates `(x/z, y/z)`, with an identity
+camera matrix: OpenCV `solvePnPRansac` with the AP3P minimal solver, a reprojection
+threshold of 0.001 in normalised units, 1000 iterations and confidence 0.99, then
+`solvePnPRefineLM` on the RANSAC inliers. Fewer than 4 matches, a RANSAC failure or a
+NaN translation count as a failed query.
+
+OpenCV drops the GIL inside its solvers and seeds its RANSAC generator afresh on
+every call, so `PoseSolverPool` can run many estimates on threads while the device
+works on the next batch, with results identical to serial calls.
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+from typing import Optional
+
+import cv2
+import numpy as np
+
+MIN_MATCHES = 4
+METHODS = ("ap3p", "poselib")
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseEstimate:
+    """Result of one pose estimate.
+
+    Attributes:
+      success: whether a pose was found.
+      R: (3, 3) float64 world-to-camera rotation, None on failure.
+      t: (3,) float64 world-to-camera translation (`x_cam = R @ X + t`), None on failure.
+      inliers: (n,) bool, the RANSAC inliers among the n input matches (all False on failure).
+      reason: why the estimate failed; empty on success.
+    """
+
+    success: bool
+    R: Optional[np.ndarray]
+    t: Optional[np.ndarray]
+    inliers: np.ndarray
+    reason: str = ""
+
+
+def _failure(num_matches: int, reason: str) -> PoseEstimate:
+    return PoseEstimate(False, None, None, np.zeros(num_matches, dtype=bool), reason)
+
+
+def _check_inputs(pts2d_bvs: np.ndarray, pts3d_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    pts2d_bvs = np.asarray(pts2d_bvs)
+    pts3d_world = np.asarray(pts3d_world)
+    if pts2d_bvs.ndim != 2 or pts2d_bvs.shape[1] != 2:
+        raise ValueError(f"estimate_pose: pts2d_bvs must have shape (n, 2), got {pts2d_bvs.shape}")
+    if pts3d_world.ndim != 2 or pts3d_world.shape[1] != 3:
+        raise ValueError(f"estimate_pose: pts3d_world must have shape (n, 3), got {pts3d_world.shape}")
+    if len(pts2d_bvs) != len(pts3d_world):
+        raise ValueError(
+            f"estimate_pose: pts2d_bvs has {len(pts2d_bvs)} rows but pts3d_world has "
+            f"{len(pts3d_world)}; they must be matched row by row"
+        )
+    # OpenCV wants contiguous float64; the reference casts the same way.
+    return (np.ascontiguousarray(pts2d_bvs, dtype=np.float64),
+            np.ascontiguousarray(pts3d_world, dtype=np.float64))
+
+
+def _estimate_opencv(bvs: np.ndarray, xyz: np.ndarray, threshold: float, iterations: int,
+                     confidence: float) -> PoseEstimate:
+    n = len(bvs)
+    identity = np.eye(3)
+    try:
+        found, rvec, tvec, inlier_ids = cv2.solvePnPRansac(
+            xyz, bvs, cameraMatrix=identity, distCoeffs=None, iterationsCount=iterations,
+            reprojectionError=threshold, confidence=confidence, flags=cv2.SOLVEPNP_AP3P)
+    except cv2.error as error:
+        return _failure(n, f"solvePnPRansac raised: {error.err}")
+    if not found or inlier_ids is None:
+        return _failure(n, "solvePnPRansac found no pose")
+    # OpenCV can report success with a NaN translation (degenerate minimal samples).
+    if np.any(np.isnan(tvec)):
+        return _failure(n, "solvePnPRansac returned a NaN translation")
+    inlier_ids = inlier_ids.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(xyz[inlier_ids], bvs[inlier_ids], cameraMatrix=identity,
+                                      distCoeffs=None, rvec=rvec, tvec=tvec)
+    inliers = np.zeros(n, dtype=bool)
+    inliers[inlier_ids] = True
+    return PoseEstimate(True, cv2.Rodrigues(rvec)[0], tvec.ravel().astype(np.float64), inliers)
+
+
+def _estimate_poselib(bvs: np.ndarray, xyz: np.ndarray, threshold: float, iterations: int,
+                      confidence: float) -> PoseEstimate:
+    try:
+        import poselib
+    except ImportError as error:
+        raise ImportError(
+            "estimate_pose(method='poselib') needs the optional `poselib` package, which is not "
+            "installed; use method='ap3p' (the reference's OpenCV solver) or install poselib"
+        ) from error
+    # A unit pinhole camera makes poselib's pixel threshold a threshold in normalised units.
+    camera = {"model": "PINHOLE", "width": 1, "height": 1, "params": [1.0, 1.0, 0.0, 0.0]}
+    ransac_options = {"max_reproj_error": threshold, "max_iterations": iterations,
+                      "success_prob": confidence}
+    pose, info = poselib.estimate_absolute_pose(list(bvs), list(xyz), camera, ransac_options, {})
+    inliers = np.asarray(info["inliers"], dtype=bool)
+    if inliers.sum() < MIN_MATCHES:
+        return _failure(len(bvs), f"poselib found {int(inliers.sum())} inliers, fewer than {MIN_MATCHES}")
+    return PoseEstimate(True, np.asarray(pose.R, dtype=np.float64),
+                        np.asarray(pose.t, dtype=np.float64), inliers)
+
+
+def estimate_pose(pts2d_bvs: np.ndarray, pts3d_world: np.ndarray, threshold: float = 0.001,
+                  iterations: int = 1000, confidence: float = 0.99,
+                  method: str = "ap3p") -> PoseEstimate:
+    """World-to-camera pose from n matched bearing vectors and 3D points.
+
+    Args:
+      pts2d_bvs: (n, 2) query keypoints as normalised image coordinates `(K^-1 [u, v, 1])[:2]`.
+      pts3d_world: (n, 3) world coordinates of the matched 3D points, row i matched to row i.
+        The reference orders the matches by 3D index (row-major over the assignment
+        matrix); RANSAC's sampling depends on the order.
+      threshold: RANSAC inlier threshold in normalised image units.
+      iterations: RANSAC iterations.
+      confidence: RANSAC confidence.
+      method: "ap3p" (OpenCV, the reference's solver) or "poselib" (optional package).
+
+    Returns:
+      PoseEstimate; `success` is False (with `reason`) for fewer than 4 matches or when
+      the solver finds no pose.
+    """
+    if method not in METHODS:
+        raise ValueError(f"estimate_pose: method must be one of {METHODS}, got {method!r}")
+    bvs, xyz = _check_inputs(pts2d_bvs, pts3d_world)
+    if len(bvs) < MIN_MATCHES:
+        return _failure(len(bvs), f"fewer than {MIN_MATCHES} matches ({len(bvs)})")
+    if method == "poselib":
+        return _estimate_poselib(bvs, xyz, threshold, iterations, confidence)
+    return _estimate_opencv(bvs, xyz, threshold, iterations, confidence)
+
+
+class PoseSolverPool:
+    """Runs `estimate_pose` calls on a pool of threads.
+
+    Use it to overlap host PnP with device work:
+
+        with PoseSolverPool(num_threads=4) as pool:
+            futures = [pool.submit(bvs, xyz) for bvs, xyz in matches_of_batch]
+            ...  # launch the next batch on the device
+            poses = [f.result() for f in futures]
+
+    Keyword arguments given to the constructor (threshold, iterations, confidence,
+    method) are the defaults of every `submit`, which may override them.
+    """
+
+    def __init__(self, num_threads: int, **estimate_options):
+        if num_threads < 1:
+            raise ValueError(f"PoseSolverPool: num_threads must be >= 1, got {num_threads}")
+        unknown = set(estimate_options) - {"threshold", "iterations", "confidence", "method"}
+        if unknown:
+            raise TypeError(f"PoseSolverPool: unknown estimate_pose options {sorted(unknown)}")
+        self.num_threads = num_threads
+        self._options = estimate_options
+        self._executor = concurrent.futures.ThreadPoolExecutor(
+            max_workers=num_threads, thread_name_prefix="pose-solver")
+
+    def submit(self, pts2d_bvs: np.ndarray, pts3d_world: np.ndarray,
+               **estimate_options) -> concurrent.futures.Future:
+        """Schedules `estimate_pose(pts2d_bvs, pts3d_world, ...)`; the Future yields a PoseEstimate.
+
+        The arrays are copied, so the caller may reuse its buffers at once.
+        """
+        options = {**self._options, **estimate_options}
+        return self._executor.submit(estimate_pose, np.array(pts2d_bvs), np.array(pts3d_world),
+                                     **options)
+
+    def close(self, wait: bool = True) -> None:
+        """Stops the threads; with `wait`, after the submitted estimates finish."""
+        self._executor.shutdown(wait=wait)
+
+    def __enter__(self) -> "PoseSolverPool":
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()

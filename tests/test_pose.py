@@ -1,0 +1,162 @@
+"""estimate_pose and PoseSolverPool on synthetic scenes with a known pose."""
+from __future__ import annotations
+
+import sys
+
+import chex
+import numpy as np
+import pytest
+
+from a2gnn_jax.pose import PoseEstimate, PoseSolverPool, estimate_pose
+
+
+def _rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """Rodrigues' formula, written out for the test."""
+    axis = axis / np.linalg.norm(axis)
+    cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle_rad) * cross + (1 - np.cos(angle_rad)) * cross @ cross
+
+
+def _scene(n: int, seed: int, outlier_fraction: float = 0.0):
+    """n world points in front of a random camera, their exact bearing vectors, and an outlier mask."""
+    rng = np.random.default_rng(seed)
+    R = _rotation(rng.normal(size=3), rng.uniform(0.1, 2.5))
+    t = rng.normal(size=3)
+    xyz_cam = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(3, 8, n)])
+    xyz_world = (xyz_cam - t) @ R  # inverse of x_cam = R X + t
+    bvs = xyz_cam[:, :2] / xyz_cam[:, 2:]
+    outliers = np.zeros(n, dtype=bool)
+    outliers[: int(round(outlier_fraction * n))] = True
+    rng.shuffle(outliers)
+    # Outliers: bearings moved by 0.05..0.3 normalised units, far beyond the 0.001 threshold.
+    shift = rng.uniform(0.05, 0.3, (n, 1)) * rng.choice([-1.0, 1.0], (n, 2))
+    bvs = np.where(outliers[:, None], bvs + shift, bvs)
+    return bvs, xyz_world, R, t, outliers
+
+
+@pytest.mark.parametrize("n", [5, 12, 200])
+def test_exact_correspondences_recover_the_pose(n):
+    bvs, xyz, R, t, _ = _scene(n, seed=n)
+    estimate = estimate_pose(bvs, xyz)
+    assert estimate.success, estimate.reason
+    chex.assert_shape(estimate.R, (3, 3))
+    chex.assert_shape(estimate.t, (3,))
+    chex.assert_shape(estimate.inliers, (n,))
+    np.testing.assert_allclose(estimate.R, R, atol=1e-6)
+    np.testing.assert_allclose(estimate.t, t, atol=1e-6)
+    assert estimate.inliers.all()
+    assert estimate.reason == ""
+
+
+@pytest.mark.parametrize("n,outlier_fraction", [(60, 0.3), (300, 0.6)])
+def test_outliers_are_rejected(n, outlier_fraction):
+    bvs, xyz, R, t, outliers = _scene(n, seed=7, outlier_fraction=outlier_fraction)
+    estimate = estimate_pose(bvs, xyz)
+    assert estimate.success, estimate.reason
+    np.testing.assert_array_equal(estimate.inliers, ~outliers)
+    np.testing.assert_allclose(estimate.R, R, atol=1e-6)
+    np.testing.assert_allclose(estimate.t, t, atol=1e-6)
+
+
+def test_float32_inputs_match_float64_inputs():
+    bvs, xyz, _, _, _ = _scene(80, seed=3, outlier_fraction=0.2)
+    bvs32, xyz32 = bvs.astype(np.float32), xyz.astype(np.float32)
+    from_float32 = estimate_pose(bvs32, xyz32)
+    from_float64 = estimate_pose(bvs32.astype(np.float64), xyz32.astype(np.float64))
+    np.testing.assert_array_equal(from_float32.R, from_float64.R)
+    np.testing.assert_array_equal(from_float32.inliers, from_float64.inliers)
+
+
+@pytest.mark.parametrize("n", [0, 1, 3])
+def test_fewer_than_four_matches_fail(n):
+    bvs, xyz, _, _, _ = _scene(max(n, 1), seed=1)
+    estimate = estimate_pose(bvs[:n], xyz[:n])
+    assert not estimate.success
+    assert estimate.R is None and estimate.t is None
+    chex.assert_shape(estimate.inliers, (n,))
+    assert not estimate.inliers.any()
+    assert "fewer than 4" in estimate.reason
+
+
+def test_pure_noise_fails_or_keeps_few_inliers():
+    rng = np.random.default_rng(0)
+    bvs = rng.uniform(-1, 1, (40, 2))
+    xyz = rng.uniform(-5, 5, (40, 3)) + np.array([0, 0, 10])
+    estimate = estimate_pose(bvs, xyz)
+    # With a 0.001 threshold random data cannot support a pose beyond a minimal sample.
+    assert (not estimate.success and estimate.reason) or estimate.inliers.sum() <= 5
+
+
+@pytest.mark.parametrize("bvs_shape,xyz_shape,message", [
+    ((10, 3), (10, 3), "pts2d_bvs must have shape"),
+    ((10, 2), (10, 2), "pts3d_world must have shape"),
+    ((10, 2), (9, 3), "matched row by row"),
+])
+def test_bad_shapes_raise(bvs_shape, xyz_shape, message):
+    with pytest.raises(ValueError, match=message):
+        estimate_pose(np.zeros(bvs_shape), np.zeros(xyz_shape))
+
+
+def test_unknown_method_raises():
+    bvs, xyz, _, _, _ = _scene(10, seed=0)
+    with pytest.raises(ValueError, match="method must be one of"):
+        estimate_pose(bvs, xyz, method="epnp")
+
+
+def test_poselib_missing_gives_a_clear_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "poselib", None)  # makes `import poselib` fail
+    bvs, xyz, _, _, _ = _scene(10, seed=0)
+    with pytest.raises(ImportError, match="optional `poselib` package"):
+        estimate_pose(bvs, xyz, method="poselib")
+
+
+def test_poselib_recovers_the_pose():
+    pytest.importorskip("poselib")
+    bvs, xyz, R, t, outliers = _scene(100, seed=5, outlier_fraction=0.3)
+    estimate = estimate_pose(bvs, xyz, method="poselib")
+    assert estimate.success, estimate.reason
+    np.testing.assert_array_equal(estimate.inliers, ~outliers)
+    np.testing.assert_allclose(estimate.R, R, atol=1e-6)
+    np.testing.assert_allclose(estimate.t, t, atol=1e-6)
+
+
+@pytest.mark.parametrize("num_threads", [1, 3])
+def test_pool_matches_serial_estimates(num_threads):
+    scenes = [_scene(n, seed=n, outlier_fraction=0.4) for n in (3, 30, 80, 150, 40, 60)]
+    serial = [estimate_pose(bvs, xyz) for bvs, xyz, *_ in scenes]
+    with PoseSolverPool(num_threads) as pool:
+        futures = [pool.submit(bvs, xyz) for bvs, xyz, *_ in scenes]
+        pooled = [future.result() for future in futures]
+    for expected, got in zip(serial, pooled):
+        assert isinstance(got, PoseEstimate)
+        assert got.success == expected.success and got.reason == expected.reason
+        np.testing.assert_array_equal(got.inliers, expected.inliers)
+        if expected.success:
+            np.testing.assert_array_equal(got.R, expected.R)
+            np.testing.assert_array_equal(got.t, expected.t)
+
+
+def test_pool_options_and_overrides():
+    bvs, xyz, _, _, outliers = _scene(50, seed=11, outlier_fraction=0.3)
+    with PoseSolverPool(2, threshold=1.0) as pool:
+        loose = pool.submit(bvs, xyz).result()
+        strict = pool.submit(bvs, xyz, threshold=0.001).result()
+    # A threshold of 1 normalised unit accepts every outlier (shifted by at most 0.43).
+    assert loose.inliers.all()
+    np.testing.assert_array_equal(strict.inliers, ~outliers)
+
+
+def test_pool_copies_inputs_at_submit():
+    bvs, xyz, R, _, _ = _scene(40, seed=2)
+    with PoseSolverPool(1) as pool:
+        future = pool.submit(bvs, xyz)
+        bvs[:] = 0.0
+        xyz[:] = 0.0
+        np.testing.assert_allclose(future.result().R, R, atol=1e-6)
+
+
+def test_pool_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="num_threads"):
+        PoseSolverPool(0)
+    with pytest.raises(TypeError, match="unknown estimate_pose options"):
+        PoseSolverPool(1, iterationsCount=10)
