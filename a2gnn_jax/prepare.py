@@ -1,0 +1,174 @@
+"""Dataset preparation commands.
+
+    python -m a2gnn_jax.prepare colmap --model DIR --images DIR --out OUT [options]
+
+`colmap` turns a COLMAP reconstruction and its images into a dataset in the released
+GoMatch layout (datasets.yml + data_processed/...), which `data.gomatch_format` reads.
+"""
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+from typing import Optional, Sequence
+
+import numpy as np
+import tqdm
+
+from a2gnn_jax.data import colmap
+
+PIXEL_CONVENTION_HELP = (
+    "pixel convention of the stored keypoints. 'colmap' (default, correct geometry): the "
+    "centre of the top-left pixel is (0.5, 0.5), as in COLMAP's K (cx, cy); OpenCV SIFT "
+    "keypoints are moved by +0.25 px (+0.5 for the convention, -0.25 for OpenCV SIFT's "
+    "upsampling offset, measured). 'opencv': OpenCV's raw keypoints (centre of the top-left "
+    "pixel at (0, 0)) used with COLMAP's K unchanged, as the released GoMatch files do; "
+    "COLMAP SIFT keypoints are moved by -0.5 px.")
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m a2gnn_jax.prepare",
+                                     description=__doc__.split("\n\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    cm = commands.add_parser(
+        "colmap", help="dataset from a COLMAP model and its images",
+        description="Prepare a dataset (released GoMatch layout) from a COLMAP model. Every "
+                    "registered image is a database image; queries are every N-th image by "
+                    "name (or --queries, or the queries of --pairs) and retrieve database "
+                    "images by co-visibility in the model (or from --pairs). Images not "
+                    "registered in the model are ignored; registered images whose file is "
+                    "missing or unreadable are skipped and listed.")
+    cm.add_argument("--model", required=True, type=pathlib.Path,
+                    help="COLMAP model directory (cameras, images, points3D .bin or .txt)")
+    cm.add_argument("--images", required=True, type=pathlib.Path,
+                    help="directory the model's image names are relative to")
+    cm.add_argument("--out", required=True, type=pathlib.Path, help="output dataset directory")
+    cm.add_argument("--scene", default=None,
+                    help="scene id (default: the name of the directory holding --images, or "
+                         "of --images itself when that is not named 'images')")
+    cm.add_argument("--split", default="test", help="split the scene is listed under (default: %(default)s)")
+    cm.add_argument("--query-every", type=_positive_int, default=8,
+                    help="every N-th registered image sorted by name is a query (default: %(default)s)")
+    cm.add_argument("--queries", type=pathlib.Path, default=None,
+                    help="file of query image names, one per line (overrides --query-every)")
+    cm.add_argument("--topk", type=_positive_int, default=10,
+                    help="database images per query (default: %(default)s)")
+    cm.add_argument("--features", choices=colmap.FEATURES, default="sift",
+                    help="'sift' (default): OpenCV SIFT, as the released files; 'colmap-sift': "
+                         "COLMAP's SIFT through pycolmap")
+    cm.add_argument("--max-keypoints", type=_positive_int, default=1024,
+                    help="keypoints per image at most (default: %(default)s)")
+    cm.add_argument("--pairs", type=pathlib.Path, default=None,
+                    help="hloc pairs file, 'query_name db_name' per line, best first; replaces "
+                         "the co-visibility ranking (and gives the queries unless --queries)")
+    cm.add_argument("--pixel-convention", choices=colmap.PIXEL_CONVENTIONS, default="colmap",
+                    help=PIXEL_CONVENTION_HELP)
+    cm.add_argument("--ignore-distortion", action="store_true",
+                    help="keep distorted keypoints with the pinhole K (f, cx, cy), as the "
+                         "released files; by default keypoints are undistorted to that K "
+                         "through the COLMAP camera model")
+    cm.add_argument("--overwrite", action="store_true",
+                    help="write into an existing, non-empty --out")
+    return parser
+
+
+def default_scene_name(image_dir: pathlib.Path) -> str:
+    image_dir = image_dir.resolve()
+    return image_dir.parent.name if image_dir.name == "images" else image_dir.name
+
+
+def options_from_args(args: argparse.Namespace) -> colmap.PrepareOptions:
+    return colmap.PrepareOptions(
+        query_every=args.query_every,
+        query_names=tuple(colmap.read_name_list(args.queries)) if args.queries else None,
+        topk=args.topk,
+        features=args.features,
+        max_keypoints=args.max_keypoints,
+        pairs=colmap.read_pairs(args.pairs) if args.pairs else None,
+        pixel_convention=args.pixel_convention,
+        undistort=not args.ignore_distortion,
+    )
+
+
+def _names(names: Sequence[str], shown: int = 10) -> str:
+    listed = ", ".join(names[:shown])
+    return listed + (f", ... ({len(names) - shown} more)" if len(names) > shown else "")
+
+
+def summary_lines(scene, report: colmap.PrepareReport) -> list[str]:
+    """The human-readable summary of one prepared scene."""
+    keypoints = list(report.keypoints_per_image.values())
+    lines = [
+        f"scene {scene.name}: {len(scene.query_ids)} queries, {len(scene.images)} database "
+        f"images, {len(scene.point_ids)} 3D points",
+        f"keypoints per image: median {np.median(keypoints):.0f} "
+        f"(min {min(keypoints)}, max {max(keypoints)})" if keypoints else "no keypoints",
+    ]
+    observed = [len(record.observed_point_ids) for record in scene.images.values()]
+    if observed:
+        lines.append(f"observed 3D points per image: median {np.median(observed):.0f}")
+    if report.unregistered_images:
+        lines.append(f"ignored {len(report.unregistered_images)} image(s) not registered in the "
+                     f"model: {_names(report.unregistered_images)}")
+    if report.missing_images:
+        lines.append(f"skipped {len(report.missing_images)} registered image(s) whose file is "
+                     f"missing or unreadable: {_names(report.missing_images)}")
+    for name, reason in report.dropped_queries.items():
+        lines.append(f"query {name} dropped: {reason}")
+    if report.unknown_pair_names:
+        lines.append(f"pairs file: {len(report.unknown_pair_names)} database name(s) not usable "
+                     f"(unregistered or missing): {_names(report.unknown_pair_names)}")
+    return lines
+
+
+def run_colmap(args: argparse.Namespace) -> int:
+    out_dir: pathlib.Path = args.out
+    if out_dir.exists() and not out_dir.is_dir():
+        print(f"error: --out {out_dir} exists and is not a directory", file=sys.stderr)
+        return 2
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not args.overwrite:
+        print(f"error: --out {out_dir} exists and is not empty; pass --overwrite to write "
+              f"into it", file=sys.stderr)
+        return 2
+    try:
+        from a2gnn_jax.data import gomatch_format
+    except ImportError as error:
+        print(f"error: the released-format writer (a2gnn_jax.data.gomatch_format) is not "
+              f"available ({error})", file=sys.stderr)
+        return 2
+
+    scene_name = args.scene or default_scene_name(args.images)
+    options = options_from_args(args)
+    colmap.quiet_pycolmap()
+    scene, report = colmap.build_scene(
+        args.model, args.images, scene_name, options,
+        progress=lambda items: tqdm.tqdm(items, desc=f"{scene_name}: detecting", unit="image"))
+    if not scene.query_ids:
+        print(f"error: scene {scene_name}: no usable query", file=sys.stderr)
+        for line in summary_lines(scene, report):
+            print(line, file=sys.stderr)
+        return 1
+    out_dir.mkdir(parents=True, exist_ok=True)
+    gomatch_format.write_released_format(out_dir, scene_name, [scene], args.split)
+    for line in summary_lines(scene, report):
+        print(line)
+    print(f"written to {out_dir}")
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "colmap":
+        return run_colmap(args)
+    raise AssertionError(f"unhandled command {args.command}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
