@@ -1,0 +1,226 @@
+"""Entropic optimal transport with dustbins, in the log domain, over padded batches.
+
+The reference (gomatch/models/ot.py, used unchanged by A2-GNN) runs one sample at a
+time. Here every function takes a batch padded to N 3D rows and M 2D columns plus
+explicit masks; the dustbin row and column sit at the LAST index of the padded
+axes (row N, column M), so score matrices have the layout of `matches_bin`.
+
+A cell takes part in the transport iff its row and its column are valid, where the
+valid rows are the valid 3D points plus the dustbin row, the valid columns the
+valid 2D points plus the dustbin column. Padded cells never enter a logsumexp: the
+plan is exactly 0 there and its log is `LOG_ZERO`.
+
+Facts taken from the reference: marginals `mu = [1]*N + [M]` and `nu = [1]*M + [N]`,
+both over `(M + N)` with the valid counts; `1e-8` is added to the marginals inside
+the log; `u` is updated first, then `v` from the new `u`; `u = v = 0` initially;
+the early stop compares the L2 norm of the change of `u` over one iteration with
+the threshold (1e-6) after that iteration, at most 20 iterations.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+# Log of the plan at padded cells: finite so that sums and gradients stay finite,
+# far below any real log-probability (float32 exp of it is exactly 0).
+LOG_ZERO = -1e30
+
+# The reference adds it to the marginals before taking their log.
+MARGINAL_LOG_OFFSET = 1e-8
+
+
+class SinkhornResult(NamedTuple):
+    """Output of `sinkhorn` / `sinkhorn_until_converged`.
+
+    Attributes:
+      log_scores: (B, N+1, M+1) log of the plan, `(-C + u_i + v_j) / eps` at valid
+        cells, `LOG_ZERO` at padded cells.
+      scores: (B, N+1, M+1) the plan `exp(log_scores)`, exactly 0 at padded cells.
+      u: (B, N+1) row potentials, 0 at padded rows.
+      v: (B, M+1) column potentials, 0 at padded columns.
+    """
+
+    log_scores: jax.Array
+    scores: jax.Array
+    u: jax.Array
+    v: jax.Array
+
+
+def _with_dustbin(mask: jax.Array) -> jax.Array:
+    """(B, K) bool -> (B, K+1) bool with the dustbin entry (last) valid."""
+    return jnp.concatenate([mask, jnp.ones_like(mask[:, :1])], axis=1)
+
+
+def cell_mask(mask3d: jax.Array, mask2d: jax.Array) -> jax.Array:
+    """(B, N) bool, (B, M) bool -> (B, N+1, M+1) bool: cells that take part in OT."""
+    return _with_dustbin(mask3d)[:, :, None] & _with_dustbin(mask2d)[:, None, :]
+
+
+def cost_with_dustbins(desc3d: jax.Array, desc2d: jax.Array, bin_score: jax.Array,
+                       mask3d: jax.Array, mask2d: jax.Array) -> jax.Array:
+    """Euclidean descriptor distances with a dustbin row and column.
+
+    Args:
+      desc3d: (B, N, D) L2-normalised 3D descriptors.
+      desc2d: (B, M, D) L2-normalised 2D descriptors.
+      bin_score: () the learned dustbin cost.
+      mask3d: (B, N) bool valid 3D points.
+      mask2d: (B, M) bool valid 2D points.
+    Returns:
+      (B, N+1, M+1): `[i, j] = sqrt(max(|a_i|^2 + |b_j|^2 - 2 a_i.b_j, 1e-30))` on the
+      valid block, `bin_score` on the last row and column (corner included), 0 at
+      padded cells.
+    """
+    sq3d = jnp.sum(desc3d * desc3d, axis=-1)
+    sq2d = jnp.sum(desc2d * desc2d, axis=-1)
+    dot = jnp.einsum("bnd,bmd->bnm", desc3d, desc2d)
+    sqdist = sq3d[:, :, None] + sq2d[:, None, :] - 2.0 * dot
+    dist = jnp.sqrt(jnp.maximum(sqdist, 1e-30))
+    dist = jnp.where(mask3d[:, :, None] & mask2d[:, None, :], dist, 0.0)
+    batch, n3d, n2d = dist.shape
+    bins = jnp.asarray(bin_score, dist.dtype)
+    cost = jnp.concatenate([dist, jnp.broadcast_to(bins, (batch, n3d, 1))], axis=2)
+    return jnp.concatenate([cost, jnp.broadcast_to(bins, (batch, 1, n2d + 1))], axis=1)
+
+
+def log_marginals(mask3d: jax.Array, mask2d: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Log of the reference's dustbin marginals, `log(mu + 1e-8)`, `log(nu + 1e-8)`.
+
+    With n, m the valid counts of a sample: `mu = [1]*n + [m] / (m + n)` over the
+    valid rows then the dustbin row, `nu = [1]*m + [n] / (m + n)`. An all-padding
+    sample (n = m = 0) gets zero marginals (finite logs) instead of 0/0.
+
+    Args:
+      mask3d: (B, N) bool; mask2d: (B, M) bool.
+    Returns:
+      log_mu (B, N+1), log_nu (B, M+1), float32; `-inf` at padded entries.
+    """
+    n3d = jnp.sum(mask3d, axis=1).astype(jnp.float32)
+    n2d = jnp.sum(mask2d, axis=1).astype(jnp.float32)
+    total = jnp.maximum(n3d + n2d, 1.0)[:, None]
+    mu = jnp.concatenate([jnp.ones(mask3d.shape, jnp.float32), n2d[:, None]], 1) / total
+    nu = jnp.concatenate([jnp.ones(mask2d.shape, jnp.float32), n3d[:, None]], 1) / total
+    log_mu = jnp.where(_with_dustbin(mask3d), jnp.log(mu + MARGINAL_LOG_OFFSET), -jnp.inf)
+    log_nu = jnp.where(_with_dustbin(mask2d), jnp.log(nu + MARGINAL_LOG_OFFSET), -jnp.inf)
+    return log_mu, log_nu
+
+
+def _masked_logsumexp(x: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
+    """logsumexp of `x` over the entries where `mask` holds; 0 where none does.
+
+    Masked entries enter as -inf (weight exactly 0, gradient 0); a slice with no
+    valid entry is replaced by zeros first, so neither its value nor its gradient
+    is NaN (the caller discards it).
+    """
+    any_valid = jnp.any(mask, axis=axis, keepdims=True)
+    safe = jnp.where(mask, x, -jnp.inf)
+    safe = jnp.where(any_valid, safe, 0.0)
+    lse = jax.nn.logsumexp(safe, axis=axis)
+    return jnp.where(jnp.squeeze(any_valid, axis), lse, 0.0)
+
+
+def _log_plan(cost, u, v, eps):
+    """(B, N+1, M+1) `(-C + u_i + v_j) / eps`, the reference's `M(u, v)`."""
+    return (-cost + u[:, :, None] + v[:, None, :]) / eps
+
+
+def _sinkhorn_step(cost, cells, log_mu, log_nu, rows, cols, u, v, eps):
+    """One reference iteration: u from (u, v), then v from (new u, v)."""
+    lse_rows = _masked_logsumexp(_log_plan(cost, u, v, eps), cells, axis=2)
+    u = jnp.where(rows, eps * (log_mu - lse_rows) + u, 0.0)
+    lse_cols = _masked_logsumexp(_log_plan(cost, u, v, eps), cells, axis=1)
+    v = jnp.where(cols, eps * (log_nu - lse_cols) + v, 0.0)
+    return u, v
+
+
+def _result(cost, cells, u, v, eps) -> SinkhornResult:
+    log_scores = jnp.where(cells, _log_plan(cost, u, v, eps), LOG_ZERO)
+    scores = jnp.where(cells, jnp.exp(log_scores), 0.0)
+    return SinkhornResult(log_scores=log_scores, scores=scores, u=u, v=v)
+
+
+def _check_shapes(cost, mask3d, mask2d):
+    batch, rows, cols = cost.shape
+    if mask3d.shape != (batch, rows - 1) or mask2d.shape != (batch, cols - 1):
+        raise ValueError(
+            f"sinkhorn: cost has shape {cost.shape} (B, N+1, M+1) but mask3d is "
+            f"{mask3d.shape} and mask2d {mask2d.shape}; expected "
+            f"{(batch, rows - 1)} and {(batch, cols - 1)}")
+
+
+def sinkhorn(cost: jax.Array, mask3d: jax.Array, mask2d: jax.Array, iters: int,
+             eps: float) -> SinkhornResult:
+    """Log-domain Sinkhorn with a fixed number of iterations (`lax.scan`).
+
+    The training port (DESIGN.md): the reference's early stop is data dependent;
+    a fixed count keeps the graph static and differentiable by `scan`. Run with the
+    iteration count the reference took, it reproduces the reference's potentials.
+
+    Args:
+      cost: (B, N+1, M+1) cost with dustbins (see `cost_with_dustbins`).
+      mask3d: (B, N) bool; mask2d: (B, M) bool.
+      iters: number of iterations (static).
+      eps: entropic regularisation (0.1 in the reference).
+    Returns:
+      SinkhornResult.
+    """
+    _check_shapes(cost, mask3d, mask2d)
+    cells = cell_mask(mask3d, mask2d)
+    rows, cols = _with_dustbin(mask3d), _with_dustbin(mask2d)
+    log_mu, log_nu = log_marginals(mask3d, mask2d)
+    log_mu, log_nu = log_mu.astype(cost.dtype), log_nu.astype(cost.dtype)
+
+    def step(carry, _):
+        u, v = carry
+        return _sinkhorn_step(cost, cells, log_mu, log_nu, rows, cols, u, v, eps), None
+
+    init = (jnp.zeros(rows.shape, cost.dtype), jnp.zeros(cols.shape, cost.dtype))
+    (u, v), _ = jax.lax.scan(step, init, None, length=iters)
+    return _result(cost, cells, u, v, eps)
+
+
+def sinkhorn_until_converged(cost: jax.Array, mask3d: jax.Array, mask2d: jax.Array,
+                             max_iters: int = 20, eps: float = 0.1,
+                             tol: float = 1e-6) -> tuple[SinkhornResult, jax.Array]:
+    """The reference's Sinkhorn with early stop, per sample (`lax.while_loop`).
+
+    After each iteration a sample stops when the L2 norm of the change of its `u`
+    is below `tol`; a stopped sample keeps its potentials while the others go on,
+    so every sample of a batch gets exactly what the reference computes for it
+    alone. For inference only (no reverse-mode gradient through a while loop).
+
+    Args:
+      cost: (B, N+1, M+1); mask3d: (B, N) bool; mask2d: (B, M) bool.
+      max_iters: at most this many iterations (20 in the reference).
+      eps: entropic regularisation; tol: stop threshold on |u_new - u|_2.
+    Returns:
+      (SinkhornResult, iterations (B,) int32 run per sample).
+    """
+    _check_shapes(cost, mask3d, mask2d)
+    cells = cell_mask(mask3d, mask2d)
+    rows, cols = _with_dustbin(mask3d), _with_dustbin(mask2d)
+    log_mu, log_nu = log_marginals(mask3d, mask2d)
+    log_mu, log_nu = log_mu.astype(cost.dtype), log_nu.astype(cost.dtype)
+    batch = cost.shape[0]
+
+    def keep_going(state):
+        count, _, _, _, active = state
+        return (count < max_iters) & jnp.any(active)
+
+    def body(state):
+        count, iterations, u, v, active = state
+        new_u, new_v = _sinkhorn_step(cost, cells, log_mu, log_nu, rows, cols, u, v, eps)
+        change = jnp.sqrt(jnp.sum(jnp.square(new_u - u), axis=1))
+        u = jnp.where(active[:, None], new_u, u)
+        v = jnp.where(active[:, None], new_v, v)
+        iterations = iterations + active.astype(jnp.int32)
+        active = active & ~(change < tol)
+        return count + 1, iterations, u, v, active
+
+    init = (jnp.int32(0), jnp.zeros((batch,), jnp.int32),
+            jnp.zeros(rows.shape, cost.dtype), jnp.zeros(cols.shape, cost.dtype),
+            jnp.ones((batch,), bool))
+    _, iterations, u, v, _ = jax.lax.while_loop(keep_going, body, init)
+    return _result(cost, cells, u, v, eps), iterations
