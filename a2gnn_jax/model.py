@@ -1,0 +1,213 @@
+"""The A2-GNN / GoMatch matcher as one flax.linen module over padded batches.
+
+`A2GNN(config)(batch)` runs: bearing-vector (+ colour) encoders -> self / cross
+attention stack -> L2 normalisation -> Sinkhorn OT with dustbins -> mutual
+assignment -> outlier classifier on the selected pairs. The batch layout and the
+output keys are the shared interface (see `A2GNN.__call__`); `check_batch` validates a
+batch on the host before it is traced.
+
+Deliberate difference to the reference: with batch > 1 the reference tiles every
+sample cyclically to the longest one before its encoders, which changes their
+instance-norm statistics; here the statistics are taken over each sample's valid
+points, which equals the reference at batch 1 for every sample.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from a2gnn_jax import graph as graph_lib
+from a2gnn_jax import layers
+from a2gnn_jax import matching
+from a2gnn_jax import sinkhorn
+from a2gnn_jax.config import ModelConfig
+
+# The reference builds k = min(k, n - 1) graphs and is only defined from here on.
+MIN_POINTS_PER_SIDE = 10
+
+
+class A2GNN(nn.Module):
+    """The matcher. All shape and count choices come from `config` (static)."""
+    config: ModelConfig
+
+    @nn.compact
+    def __call__(self, batch: Mapping[str, Any], iters: int | None = None,
+                 return_intermediates: bool = False) -> dict[str, jax.Array]:
+        """Matches every sample of a padded batch.
+
+        Args:
+          batch: `pts2d` (B, M, 2), `mask2d` (B, M), `pts3d` (B, N, 2), `mask3d` (B, N),
+            and with the colour encoder `color2d` (B, M, 3), `color3d` (B, N, 3).
+          iters: Sinkhorn iterations (static); default `config.sinkhorn_iters`.
+          return_intermediates: also return every stage (see below).
+        Returns:
+          `scores`, `log_scores`, `mutual_mask`, `match_probs` (B, N+1, M+1);
+          `desc2d` (B, M, D), `desc3d` (B, N, D) final normalised descriptors;
+          `pair_i3d`, `pair_i2d` (B, S) int32, `pair_valid` (B, S) bool,
+          `pair_logits`, `pair_probs` (B, S) with S = N + M. With intermediates also
+          `desc{2d,3d}_{kp,color,enc,att<l>}`, `self<l>_x1_{2d,3d}`, `self<l>_x2_{2d,3d}`
+          (max-pool branch), `knn_idx2d` (B, M, k), `knn_idx3d` (B, N, k) (-1 at
+          invalid slots), `ot_cost`, `u`, `v`, `pair_inputs`.
+        """
+        cfg = self.config
+        iters = cfg.sinkhorn_iters if iters is None else iters
+        pts2d = jnp.asarray(batch["pts2d"], jnp.float32)
+        pts3d = jnp.asarray(batch["pts3d"], jnp.float32)
+        mask2d = jnp.asarray(batch["mask2d"], bool)
+        mask3d = jnp.asarray(batch["mask3d"], bool)
+        stages: dict[str, jax.Array] = {}
+
+        # Encoders; the bearing-vector encoder is shared by both sides, as is the colour one.
+        kp_encoder = layers.PointResNet(cfg.feature_dim, cfg.encoder_blocks, name="kp_encoder")
+        desc2d, desc3d = kp_encoder(pts2d, mask2d), kp_encoder(pts3d, mask3d)
+        stages["desc2d_kp"], stages["desc3d_kp"] = desc2d, desc3d
+        if cfg.use_color_encoder:
+            color_encoder = layers.PointResNet(cfg.feature_dim, cfg.encoder_blocks,
+                                               name="color_encoder")
+            color2d = color_encoder(jnp.asarray(batch["color2d"], jnp.float32), mask2d)
+            color3d = color_encoder(jnp.asarray(batch["color3d"], jnp.float32), mask3d)
+            stages["desc2d_color"], stages["desc3d_color"] = color2d, color3d
+            desc2d, desc3d = desc2d + color2d, desc3d + color3d
+        stages["desc2d_enc"], stages["desc3d_enc"] = desc2d, desc3d
+
+        # Attention stack. The graphs depend only on the coordinates: built once per side.
+        graph2d = graph_lib.knn_graph(pts2d, mask2d, cfg.num_neighbors)
+        graph3d = graph_lib.knn_graph(pts3d, mask3d, cfg.num_neighbors)
+        stages["knn_idx2d"] = graph_lib.knn_indices_for_output(graph2d)
+        stages["knn_idx3d"] = graph_lib.knn_indices_for_output(graph3d)
+        for index, kind in enumerate(cfg.layers):
+            if kind == "self":
+                layer = layers.SelfLayer(cfg, name=f"layer_{index}")
+                desc2d, aux2d = layer(desc2d, pts2d, mask2d, graph2d)
+                desc3d, aux3d = layer(desc3d, pts3d, mask3d, graph3d)
+                for key in aux2d:
+                    stages[f"self{index}_{key}_2d"] = aux2d[key]
+                    stages[f"self{index}_{key}_3d"] = aux3d[key]
+            else:
+                layer = layers.CrossLayer(cfg.num_heads, name=f"layer_{index}")
+                # 2D first; the 3D side then attends to the updated 2D descriptors.
+                desc2d = desc2d + layer(desc2d, mask2d, desc3d, mask3d)
+                desc3d = desc3d + layer(desc3d, mask3d, desc2d, mask2d)
+            stages[f"desc2d_att{index}"], stages[f"desc3d_att{index}"] = desc2d, desc3d
+        desc2d = layers.l2_normalize(desc2d, mask2d)
+        desc3d = layers.l2_normalize(desc3d, mask3d)
+
+        # Optimal transport with dustbins.
+        bin_score = self.param("bin_score", nn.initializers.constant(cfg.bin_score_init), ())
+        cost = sinkhorn.cost_with_dustbins(desc3d, desc2d, bin_score, mask3d, mask2d)
+        plan = sinkhorn.sinkhorn(cost, mask3d, mask2d, iters, cfg.sinkhorn_eps)
+        stages["ot_cost"], stages["u"], stages["v"] = cost, plan.u, plan.v
+
+        # Mutual assignment (no gradient through argmax) and the outlier classifier.
+        assignment = matching.mutual_assignment(jax.lax.stop_gradient(plan.scores), mask3d,
+                                                mask2d, cfg.mutual_fallback_max)
+        if cfg.classifier_input == "bearing_vectors":
+            pair_inputs = jnp.concatenate([_take_points(pts2d, assignment.pair_i2d),
+                                           _take_points(pts3d, assignment.pair_i3d)], axis=-1)
+        else:
+            pair_inputs = jnp.concatenate([_take_points(desc2d, assignment.pair_i2d),
+                                           _take_points(desc3d, assignment.pair_i3d)], axis=-1)
+        pair_inputs = jnp.where(assignment.pair_valid[..., None], pair_inputs, 0.0)
+        stages["pair_inputs"] = pair_inputs
+        pair_logits = layers.OutlierClassifier(cfg, name="classifier")(pair_inputs,
+                                                                      assignment.pair_valid)
+        pair_probs = jnp.where(assignment.pair_valid, jax.nn.sigmoid(pair_logits), 0.0)
+        match_probs = matching.scatter_pair_values(pair_probs, assignment, pts3d.shape[1],
+                                                   pts2d.shape[1])
+        outputs = {
+            "scores": plan.scores,
+            "log_scores": plan.log_scores,
+            "desc2d": desc2d,
+            "desc3d": desc3d,
+            "pair_i3d": assignment.pair_i3d,
+            "pair_i2d": assignment.pair_i2d,
+            "pair_valid": assignment.pair_valid,
+            "pair_logits": pair_logits,
+            "pair_probs": pair_probs,
+            "match_probs": match_probs,
+            "mutual_mask": assignment.mutual_mask,
+        }
+        if return_intermediates:
+            outputs.update(stages)
+        return outputs
+
+
+def _take_points(x: jax.Array, idx: jax.Array) -> jax.Array:
+    """x: (B, N, C), idx: (B, S) -> (B, S, C)."""
+    return jnp.take_along_axis(x, idx[..., None], axis=1)
+
+
+def required_keys(config: ModelConfig) -> tuple[str, ...]:
+    keys = ("pts2d", "mask2d", "pts3d", "mask3d")
+    return keys + (("color2d", "color3d") if config.use_color_encoder else ())
+
+
+def check_batch(batch: Mapping[str, Any], config: ModelConfig) -> None:
+    """Validates a padded batch on the host; raises ValueError naming what is wrong.
+
+    Checks keys, shapes, that masks hold their valid entries first, and that every
+    sample (except `sample_valid == False` fillers) has at least 10 valid points on
+    each side (the reference is undefined below that).
+    """
+    missing = [key for key in required_keys(config) if key not in batch]
+    if missing:
+        raise ValueError(f"batch: missing key(s) {missing}; got {sorted(batch)}")
+    arrays = {key: np.asarray(batch[key]) for key in required_keys(config)}
+    for side in ("2d", "3d"):
+        pts, mask = arrays[f"pts{side}"], arrays[f"mask{side}"]
+        if pts.ndim != 3 or pts.shape[-1] != 2:
+            raise ValueError(f"batch: pts{side} must be (B, n, 2), got {pts.shape}")
+        if mask.shape != pts.shape[:2]:
+            raise ValueError(f"batch: mask{side} must be {pts.shape[:2]} like pts{side}, "
+                             f"got {mask.shape}")
+        if config.use_color_encoder and arrays[f"color{side}"].shape != pts.shape[:2] + (3,):
+            raise ValueError(f"batch: color{side} must be {pts.shape[:2] + (3,)}, "
+                             f"got {arrays[f'color{side}'].shape}")
+        if pts.shape[1] < config.num_neighbors:
+            raise ValueError(f"batch: pts{side} has {pts.shape[1]} slots, fewer than "
+                             f"num_neighbors={config.num_neighbors}")
+    batch_size = arrays["pts2d"].shape[0]
+    if arrays["pts3d"].shape[0] != batch_size:
+        raise ValueError(f"batch: pts2d has {batch_size} samples but pts3d "
+                         f"{arrays['pts3d'].shape[0]}")
+    sample_valid = np.asarray(batch.get("sample_valid", np.ones(batch_size, bool)), bool)
+    min_points = MIN_POINTS_PER_SIDE
+    if config.use_annular_branch:
+        min_points = max(min_points, config.num_neighbors + 1)   # rings need every slot
+    for side in ("2d", "3d"):
+        mask = arrays[f"mask{side}"].astype(bool)
+        counts = mask.sum(axis=1)
+        valid_first = np.arange(mask.shape[1])[None, :] < counts[:, None]
+        for b in range(batch_size):
+            if not np.array_equal(mask[b], valid_first[b]):
+                raise ValueError(f"batch: sample {b}: mask{side} must hold its valid "
+                                 "entries first, then padding")
+            if sample_valid[b] and counts[b] < min_points:
+                raise ValueError(f"batch: sample {b}: {side} side has {counts[b]} valid "
+                                 f"points; the network needs at least {min_points}")
+
+
+def dummy_batch(config: ModelConfig, num_points: int | None = None) -> dict[str, np.ndarray]:
+    """A one-sample batch of distinct random points, enough to trace the model."""
+    n = num_points or max(16, config.num_neighbors + 1)
+    rng = np.random.default_rng(0)
+    batch = {
+        "pts2d": rng.uniform(-1, 1, (1, n, 2)).astype(np.float32),
+        "pts3d": rng.uniform(-1, 1, (1, n, 2)).astype(np.float32),
+        "mask2d": np.ones((1, n), bool),
+        "mask3d": np.ones((1, n), bool),
+    }
+    if config.use_color_encoder:
+        batch["color2d"] = rng.uniform(-1, 1, (1, n, 3)).astype(np.float32)
+        batch["color3d"] = rng.uniform(-1, 1, (1, n, 3)).astype(np.float32)
+    return batch
+
+
+def init_params(config: ModelConfig, rng: jax.Array) -> dict:
+    """Freshly initialised parameters (the inner tree: `model.apply({"params": p}, batch)`)."""
+    model = A2GNN(config)
+    return jax.jit(lambda key, b: model.init(key, b)["params"])(rng, dummy_batch(config))
