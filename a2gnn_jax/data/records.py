@@ -21,7 +21,8 @@ class ImageRecord:
     """One registered image of a scene (database image, query, or both).
 
     Attributes:
-      image_id: id of the image in its scene.
+      image_id: id of the image in its scene: an int (COLMAP, MegaDepth) or a str
+        (7-Scenes / Cambridge frame names in the released format).
       name: image path relative to the scene's image directory.
       K: (3, 3) float64 pinhole intrinsics.
       R: (3, 3) float64, t: (3,) float64 world-to-camera pose.
@@ -31,14 +32,15 @@ class ImageRecord:
       point_ids: (m,) int64 ids of the scene points tied to a keypoint of this
         image (the database 3D points), or None when unknown (query only).
       point_keypoint_index: (m,) int64 index into `keypoints` of each tied point.
-      topk: (k,) int64 ranked database image ids (queries only), else None.
+      topk: (k,) ranked database image ids (queries only), else None; int64, or an
+        object / str array where image ids are strings.
       descriptors: optional (n, D) float32 keypoint descriptors (baseline only).
       observed_point_ids: (o,) int64 ids of the scene points this image observes in
         the SfM model, before they are tied to detections (what the released
         format stores as `pts3d`); None when unknown.
     """
 
-    image_id: int
+    image_id: int | str
     name: str
     K: np.ndarray
     R: np.ndarray
@@ -61,7 +63,8 @@ class Scene:
     Attributes:
       name: scene id (e.g. MegaDepth "0015", "fox").
       point_ids: (P,) int64; point_xyz: (P, 3) float64 world coordinates;
-      point_rgb: (P, 3) uint8 colours. Row i of xyz/rgb belongs to point_ids[i].
+      point_rgb: (P, 3) uint8 colours (float64 0..255 only where a source stores
+        fractional colours). Row i of xyz/rgb belongs to point_ids[i].
       images: image_id -> ImageRecord.
       query_ids: ids of the query images, in query order.
     """
