@@ -1,0 +1,106 @@
+"""Experiment configuration: model + data + training, one frozen dataclass per section.
+
+An experiment YAML (`configs/a2gnn_megadepth.yaml`, `configs/synthetic_quick.yaml`, ...)
+has the sections `model`, `data`, `train`. `model` is either the name of a model config
+in `configs/` (`a2gnn`, `gomatch`) or a mapping of `ModelConfig` fields; a mapping with
+a `base` key starts from that named config and overrides the rest.
+"""
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+from typing import Sequence
+
+from a2gnn_jax import config as config_lib
+from a2gnn_jax.config import ConfigError, ModelConfig
+
+CONFIG_DIR = pathlib.Path(__file__).resolve().parents[1] / "configs"
+
+
+@dataclasses.dataclass(frozen=True)
+class SourceConfig:
+    """One data source. kind: "synthetic" or "released" (GoMatch layout, ours too)."""
+
+    kind: str = "synthetic"
+    weight: float = 1.0             # sampling weight when several sources are mixed
+    num_samples: int = 1024         # synthetic: samples per epoch
+    seed: int = 0                   # synthetic: scene seed (train and val must differ)
+    root: str = ""                  # released: data root holding datasets.yml
+    dataset: str = ""               # released: entry name in datasets.yml
+    datasets_yml: str = ""          # released: defaults to <root>/datasets.yml
+    split: str = "train"            # released: split of that entry
+    keypoints: str = "SIFT1024"     # released: keypoint cache (SIFT1024, SuperPoint_r4)
+    query_names: tuple[str, ...] = ()   # released: keep only these queries (empty = all)
+    exclude_names: tuple[str, ...] = ()  # released: drop these queries
+
+    def __post_init__(self):
+        if self.kind not in ("synthetic", "released"):
+            raise ConfigError(f"data source kind={self.kind!r}: expected synthetic or released")
+        if self.kind == "released" and not (self.root and self.dataset):
+            raise ConfigError("data source kind=released needs root and dataset")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    train: tuple[SourceConfig, ...] = (SourceConfig(),)
+    val: tuple[SourceConfig, ...] = (SourceConfig(num_samples=64, seed=1),)
+    topk: int = 1
+    npts: tuple[int, int] = (100, 1024)             # training point bounds per side
+    outlier_rate: tuple[float, float] = (0.5, 0.5)  # training outlier-rate range
+    val_npts: tuple[int, int] = (10, 1024)
+    val_outlier_rate: tuple[float, float] = (0.0, 1.0)
+    inls2d_thres: float = 0.001
+    buckets: tuple[int, ...] = (256, 512, 1024)
+    prefetch: int = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 1000               # total steps; re-running with a larger value continues
+    batch_size: int = 16
+    lr: float = 1e-3
+    seed: int = 93                  # the reference's default seed
+    rpthres: float = 0.01           # classifier label threshold (normalised reprojection)
+    log_every: int = 10
+    eval_every: int = 200
+    checkpoint_every: int = 200
+    keep_checkpoints: int = 2
+    best_metric: str = "val_loss"   # lower is better
+    init_from: str = ""             # fine-tune from our orbax dir or a reference .ckpt
+    distributed: bool = False       # call jax.distributed.initialize() (multi-host)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    model: ModelConfig = ModelConfig()
+    data: DataConfig = DataConfig()
+    train: TrainConfig = TrainConfig()
+
+
+def resolve_model_section(section, where: str) -> ModelConfig:
+    """`model:` as a name (`a2gnn`), a mapping, or a mapping with `base: <name>`."""
+    if isinstance(section, str):
+        section = {"base": section}
+    section = dict(section or {})
+    base = section.pop("base", None)
+    fields = {}
+    if base is not None:
+        path = CONFIG_DIR / f"{base}.yaml"
+        if not path.exists():
+            raise ConfigError(f"{where}: model base {base!r}: no such config {path.name}")
+        fields = config_lib.load_yaml(path)
+    fields.update(section)
+    return config_lib.from_dict(ModelConfig, fields, where=f"{where}:model")
+
+
+def load_experiment(path: str | pathlib.Path, overrides: Sequence[str] = ()) -> ExperimentConfig:
+    """Reads an experiment YAML and applies `--set` style dotted overrides."""
+    data = config_lib.load_yaml(path, overrides)
+    unknown = sorted(set(data) - {"model", "data", "train"})
+    if unknown:
+        raise ConfigError(f"{path}: unknown section(s) {unknown}; expected model, data, train")
+    return ExperimentConfig(
+        model=resolve_model_section(data.get("model", "a2gnn"), str(path)),
+        data=config_lib.from_dict(DataConfig, data.get("data"), where=f"{path}:data"),
+        train=config_lib.from_dict(TrainConfig, data.get("train"), where=f"{path}:train"),
+    )
