@@ -8,6 +8,7 @@ GoMatch layout (datasets.yml + data_processed/...), which `data.gomatch_format` 
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import sys
 from typing import Optional, Sequence
@@ -53,9 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
     cm.add_argument("--scene", default=None,
                     help="scene id (default: the name of the directory holding --images, or "
                          "of --images itself when that is not named 'images')")
-    cm.add_argument("--split", default="test", help="split the scene is listed under (default: %(default)s)")
+    cm.add_argument("--split", default="test",
+                    help="split the scene is listed under (default: %(default)s)")
     cm.add_argument("--query-every", type=_positive_int, default=8,
-                    help="every N-th registered image sorted by name is a query (default: %(default)s)")
+                    help="every N-th registered image sorted by name is a query "
+                         "(default: %(default)s)")
     cm.add_argument("--queries", type=pathlib.Path, default=None,
                     help="file of query image names, one per line (overrides --query-every)")
     cm.add_argument("--topk", type=_positive_int, default=10,
@@ -107,7 +110,7 @@ def summary_lines(scene, report: colmap.PrepareReport) -> list[str]:
     keypoints = list(report.keypoints_per_image.values())
     lines = [
         f"scene {scene.name}: {len(scene.query_ids)} queries, {len(scene.images)} database "
-        f"images, {len(scene.point_ids)} 3D points",
+        f"images (every image, queries included), {len(scene.point_ids)} 3D points",
         f"keypoints per image: median {np.median(keypoints):.0f} "
         f"(min {min(keypoints)}, max {max(keypoints)})" if keypoints else "no keypoints",
     ]
@@ -156,11 +159,36 @@ def run_colmap(args: argparse.Namespace) -> int:
             print(line, file=sys.stderr)
         return 1
     out_dir.mkdir(parents=True, exist_ok=True)
-    gomatch_format.write_released_format(out_dir, scene_name, [scene], args.split)
+    # Image names are relative to --images; the yml's data_dir is relative to the data root.
+    data_dir = os.path.relpath(args.images.resolve(), out_dir.resolve())
+    yml_path = gomatch_format.write_released_format(out_dir, scene_name, [scene], args.split,
+                                                    data_dir=data_dir)
     for line in summary_lines(scene, report):
         print(line)
-    print(f"written to {out_dir}")
+    # Reading the dataset back ties database points to detections as training will see them.
+    skipped = gomatch_format.SkipCounter()
+    loaded = gomatch_format.load_scenes(
+        out_dir, gomatch_format.read_dataset_config(yml_path, scene_name), args.split,
+        on_bad="skip", skipped=skipped)
+    for line in tied_points_lines(loaded, skipped):
+        print(line)
+    print(f"written to {out_dir} (dataset {scene_name!r} in {yml_path})")
     return 0
+
+
+def tied_points_lines(loaded_scenes, skipped) -> list[str]:
+    """Summary of the dataset as read back: 3D points tied to detections per image."""
+    lines = []
+    for scene in loaded_scenes:
+        tied = [len(record.point_ids) for record in scene.images.values()
+                if record.point_ids is not None]
+        if tied:
+            lines.append(f"read back: 3D points tied to detections per image: median "
+                         f"{np.median(tied):.0f} (min {min(tied)}, max {max(tied)}); "
+                         f"{len(scene.query_ids)} usable queries")
+    if skipped.total:
+        lines.append(f"read back: {skipped.total} item(s) skipped by the reader: {skipped}")
+    return lines
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -342,3 +342,58 @@ def test_image_size_mismatch_is_an_error(fox_dir, tmp_path):
     with pytest.raises(ValueError, match=r"0001.jpg: image is 20x10"):
         colmap.build_scene(fox_dir / "sparse/0", images, "fox",
                            colmap.PrepareOptions(query_names=("0001.jpg",)))
+
+
+# End to end: prepare -> the released-format reader -> samples.
+
+def test_prepare_then_load_gives_sound_ground_truth(fox_dir, tmp_path, capsys):
+    from a2gnn_jax.data import gomatch_format, samples
+
+    images = link_images(fox_dir, tmp_path / "images", SUBSET)
+    queries_file = tmp_path / "queries.txt"
+    queries_file.write_text("0001.jpg\n0044.jpg\n")
+    out = tmp_path / "dataset"
+    code = prepare.main(["colmap", "--model", str(fox_dir / "sparse/0"), "--images", str(images),
+                         "--out", str(out), "--queries", str(queries_file), "--topk", "3",
+                         "--scene", "fox"])
+    printed = capsys.readouterr().out
+    assert code == 0
+    assert "2 queries, 8 database images" in printed and "tied to detections" in printed
+    config = gomatch_format.read_dataset_config(out / "datasets.yml", "fox")
+    (scene,) = gomatch_format.load_scenes(out, config, "test")
+    assert [scene.images[i].name for i in scene.query_ids] == ["0001.jpg", "0044.jpg"]
+    assert all((out / config.data_dir / record.name).is_file()
+               for record in scene.images.values())
+    for query_id in scene.query_ids:
+        sample = samples.build_sample(scene, query_id, topk=1)
+        gt_3d, gt_2d = np.nonzero(sample.matches_bin[:-1, :-1])
+        camera_xyz = sample.pts3d_world[gt_3d] @ sample.R.T + sample.t
+        reprojected = camera_xyz[:, :2] / camera_xyz[:, 2:]
+        error = np.linalg.norm(reprojected - sample.pts2d[gt_2d], axis=1)
+        assert np.all(error < 0.001 + 1e-6)
+        # An independent count: brute-force mutual nearest neighbours within 0.001.
+        camera_all = sample.pts3d_world @ sample.R.T + sample.t
+        projected = camera_all[:, :2] / camera_all[:, 2:]
+        distance = np.linalg.norm(sample.pts2d[:, None] - projected[None], axis=-1)
+        distance[:, camera_all[:, 2] <= 0] = np.inf
+        nearest_3d, nearest_2d = distance.argmin(axis=1), distance.argmin(axis=0)
+        index = np.arange(len(sample.pts2d))
+        mutual = (nearest_2d[nearest_3d] == index) & (distance[index, nearest_3d] < 0.001)
+        assert sample.num_gt_matches == int(mutual.sum())
+        assert sample.num_gt_matches > 100, (scene.images[query_id].name, sample.num_gt_matches)
+
+
+def test_fixture_recipe_through_reader_gives_official_samples(fixture_recipe_scene, tmp_path):
+    from a2gnn_jax.data import gomatch_format, samples
+
+    official = np.load(require_shared("released_format/fox/official_samples.npz"))
+    scene, _ = fixture_recipe_scene
+    yml = gomatch_format.write_released_format(tmp_path, "fox", [scene], "test")
+    (loaded,) = gomatch_format.load_scenes(
+        tmp_path, gomatch_format.read_dataset_config(yml, "fox"), "test")
+    assert len(loaded.query_ids) == len(official["query_names"])
+    for query_id, name in zip(loaded.query_ids, official["query_names"]):
+        sample = samples.build_sample(loaded, query_id, topk=1)
+        assert loaded.images[query_id].name == str(name)
+        np.testing.assert_array_equal(sample.pts2d_pix, official[f"{name}/pts2d_pix"])
+        np.testing.assert_array_equal(sample.matches_bin, official[f"{name}/matches_bin"])

@@ -81,7 +81,8 @@ class PrepareOptions:
         if self.max_keypoints < 1:
             raise ValueError(f"PrepareOptions.max_keypoints must be >= 1, got {self.max_keypoints}")
         if self.features not in FEATURES:
-            raise ValueError(f"PrepareOptions.features must be one of {FEATURES}, got {self.features!r}")
+            raise ValueError(f"PrepareOptions.features must be one of {FEATURES}, "
+                             f"got {self.features!r}")
         if self.pixel_convention not in PIXEL_CONVENTIONS:
             raise ValueError(f"PrepareOptions.pixel_convention must be one of {PIXEL_CONVENTIONS}, "
                              f"got {self.pixel_convention!r}")
