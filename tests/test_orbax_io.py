@@ -99,6 +99,15 @@ def test_restore_of_incomplete_directory(tmp_path, removed):
         orbax_io.restore_params(target)
 
 
+def test_restore_of_damaged_parameters(tmp_path):
+    target = tmp_path / "ckpt"
+    orbax_io.save_params(target, small_params(0, False), CONFIG)
+    (target / orbax_io.PARAMS_DIR / "_METADATA").unlink()
+
+    with pytest.raises(ValueError, match="params: cannot restore the parameters"):
+        orbax_io.restore_params(target)
+
+
 def test_restore_of_absent_directory(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such checkpoint directory"):
         orbax_io.restore_params(tmp_path / "nothing")

@@ -95,8 +95,8 @@ def fake_torch(monkeypatch):
         fn.__module__, fn.__qualname__ = "torch._utils", fn.__name__
         setattr(utils, fn.__name__, fn)
 
-    parsing = module("pytorch_lightning")
-    parsing = module("pytorch_lightning.utilities")
+    module("pytorch_lightning")
+    module("pytorch_lightning.utilities")
     parsing = module("pytorch_lightning.utilities.parsing")
     parsing.AttributeDict = type("AttributeDict", (dict,),
                                  {"__module__": "pytorch_lightning.utilities.parsing"})
@@ -320,10 +320,10 @@ def test_view_outside_its_storage_is_refused(tmp_path, fake_torch):
     flat = sample_values(np.float32, 10)
     storage = FakeStorage("0", flat)
     tensor = FakeTensor(storage, flat[:4])
-    tensor.stride = (3,)               # reaches element 9 ... fine
+    tensor.stride = (3,)               # elements 0, 3, 6, 9: the last one fits
     ok = write_torch_zip(tmp_path / "ok.pth", {"w": tensor}, [storage])
     assert_same(read_state_dict(ok)["w"], flat[::3])
-    tensor.offset = 1                  # now reaches element 10 of 10
+    tensor.offset = 1                  # elements 1 ... 10: one past the end
     bad = write_torch_zip(tmp_path / "bad.pth", {"w": tensor}, [storage])
 
     with pytest.raises(CheckpointError, match="reaches element 10 of storage data/0"):

@@ -119,7 +119,11 @@ def _move_into_place(staging: pathlib.Path, directory: pathlib.Path) -> None:
         return
     retired = directory.with_name(f".{directory.name}.old-{uuid.uuid4().hex[:8]}")
     os.rename(directory, retired)
-    os.rename(staging, directory)
+    try:
+        os.rename(staging, directory)
+    except OSError:
+        os.rename(retired, directory)       # put the previous checkpoint back
+        raise
     shutil.rmtree(retired, ignore_errors=True)
 
 
