@@ -1,0 +1,122 @@
+"""Localisation benchmark of A2-GNN / GoMatch checkpoints (the reference's benchmark protocol).
+
+    python evaluate.py --checkpoint CKPT [--checkpoint CKPT2 ...] --data DATASET
+        [--topk 1 10] [--merge after|before] [--outlier-rates 0 0.25 0.5 0.75 1]
+        [--or-threshold 0.5] [--oracle] [--sift] [--out DIR] [--overwrite]
+
+CKPT: our orbax parameter directory or a reference `.ckpt`. DATASET: a folder in the
+released GoMatch format holding its `datasets.yml` (all scenes of `--split`), or
+`synthetic`. `--or-threshold 0` keeps every mutual-assignment pair (no outlier rejection).
+With checkpoints, an oracle row (ground-truth matches) and, when the dataset has
+descriptors, a SIFT mutual-nearest-neighbour row are added (`--no-baselines` drops them);
+`--oracle` / `--sift` ask for them alone. Writes results.json, results.md and PNG plots
+under --out (refusing existing results unless --overwrite) and prints the table.
+
+With no arguments: the shipped weights (weights/a2gnn/, and weights/gomatch/ if present)
+on the built-in synthetic benchmark.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import sys
+
+SHIPPED_WEIGHTS = (pathlib.Path("weights/a2gnn"), pathlib.Path("weights/gomatch"))
+SHIPPED_SYNTHETIC_QUERIES = 6
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", action="append", default=[],
+                        help="orbax directory or reference .ckpt (repeatable)")
+    parser.add_argument("--data", help="released-format folder with datasets.yml, or 'synthetic'")
+    parser.add_argument("--dataset-entry", help="datasets.yml entry (when it has several)")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--topk", type=int, nargs="+", default=[1])
+    parser.add_argument("--merge", choices=("after", "before"), default="after")
+    parser.add_argument("--outlier-rates", type=float, nargs="*", default=[])
+    parser.add_argument("--or-threshold", type=float, default=None,
+                        help="outlier-classifier threshold (default: the model config's, 0.5)")
+    parser.add_argument("--oracle", action="store_true", help="evaluate ground-truth matches")
+    parser.add_argument("--sift", action="store_true", help="evaluate SIFT mutual nearest neighbours")
+    parser.add_argument("--no-baselines", action="store_true",
+                        help="with checkpoints, do not add the oracle / SIFT rows")
+    parser.add_argument("--synthetic-queries", type=int, default=SHIPPED_SYNTHETIC_QUERIES)
+    parser.add_argument("--seed", type=int, default=None,
+                        help="sampling seed (default 933 as the reference evaluator)")
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--threads", type=int, default=2, help="PnP-RANSAC threads")
+    parser.add_argument("--out", type=pathlib.Path, default=None)
+    parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--no-progress", action="store_true")
+    return parser.parse_args(argv)
+
+
+def shipped_args() -> list[str]:
+    """The no-argument run: shipped weights on the synthetic benchmark."""
+    if not SHIPPED_WEIGHTS[0].is_dir():
+        print(f"error: no shipped weights yet at {SHIPPED_WEIGHTS[0]} (train with "
+              "`python train.py --config ...` and save the parameters there)", file=sys.stderr)
+        raise SystemExit(2)
+    argv = []
+    for weights in SHIPPED_WEIGHTS:
+        if weights.is_dir():
+            argv += ["--checkpoint", str(weights)]
+    return argv + ["--data", "synthetic", "--topk", "1", "--no-baselines", "--oracle"]
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parse_args(argv if argv else shipped_args())
+    if not args.data:
+        print("error: --data is required (a released-format folder or 'synthetic')", file=sys.stderr)
+        return 2
+    if not (args.checkpoint or args.oracle or args.sift):
+        print("error: give --checkpoint, --oracle or --sift", file=sys.stderr)
+        return 2
+
+    from a2gnn_jax import evaluation
+
+    out_dir = args.out or evaluation.default_out_dir()
+    try:
+        evaluation.check_output_dir(out_dir, args.overwrite)
+    except FileExistsError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if args.data == "synthetic":
+        dataset = evaluation.synthetic_dataset(args.synthetic_queries, seed=0)
+    else:
+        dataset = evaluation.load_released_dataset(args.data, args.split, args.dataset_entry)
+
+    matchers = []
+    for checkpoint in args.checkpoint:
+        params, config = evaluation.load_checkpoint(checkpoint)
+        matchers.append(evaluation.NetworkMatcher(params, config, label=str(checkpoint),
+                                                  threshold=args.or_threshold))
+    baselines = bool(args.checkpoint) and not args.no_baselines
+    if args.oracle or baselines:
+        matchers.append(evaluation.OracleMatcher())
+    if args.sift or baselines:
+        if dataset.has_descriptors:
+            matchers.append(evaluation.DescriptorMatcher())
+        elif args.sift:
+            print(f"error: --sift: dataset {dataset.name} has no descriptors", file=sys.stderr)
+            return 2
+
+    settings = evaluation.RunSettings(batch_size=args.batch_size, num_threads=args.threads)
+    if args.seed is not None:
+        settings = dataclasses.replace(settings, seed=args.seed)
+    results = evaluation.run_benchmark(matchers, dataset, topks=args.topk, merge=args.merge,
+                                       outlier_rates=args.outlier_rates, settings=settings,
+                                       progress=not args.no_progress)
+    paths = evaluation.write_results(results, out_dir, overwrite=args.overwrite)
+    print(f"dataset {dataset.name}: {dataset.num_queries} queries")
+    print(evaluation.results_table(results))
+    print(f"\n{evaluation.TIMING_METHOD}")
+    print("wrote " + ", ".join(str(path) for path in paths))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
