@@ -172,6 +172,10 @@ def sinkhorn(cost: jax.Array, mask3d: jax.Array, mask2d: jax.Array, iters: int,
     log_mu, log_nu = log_marginals(mask3d, mask2d)
     log_mu, log_nu = log_mu.astype(cost.dtype), log_nu.astype(cost.dtype)
 
+    # Rematerialised: the backward pass recomputes each iteration's (B, N+1, M+1)
+    # intermediates instead of storing them for all iterations (at B = 16,
+    # N = M = 1024 the gradient's scratch memory drops from about 2.9 GB).
+    @jax.checkpoint
     def step(carry, _):
         u, v = carry
         return _sinkhorn_step(cost, cells, log_mu, log_nu, rows, cols, u, v, eps), None

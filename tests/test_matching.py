@@ -3,6 +3,7 @@ brute force of the reference rule written here (fallback, ties, padding)."""
 from __future__ import annotations
 
 import chex
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -89,7 +90,8 @@ def test_matches_brute_force_with_ties_and_padding(n3d, n2d, fallback_max):
     batch = np.stack([pad_dustbin_matrix(scores, n3d_max, n2d_max, 9.0),
                       pad_dustbin_matrix(other, n3d_max, n2d_max, 9.0)])
     mask3d, mask2d = masks([n3d, 3], [n2d, 2], n3d_max, n2d_max)
-    assignment = matching.mutual_assignment(jnp.asarray(batch), mask3d, mask2d, fallback_max)
+    assignment = jax.jit(matching.mutual_assignment, static_argnums=3)(
+        jnp.asarray(batch), mask3d, mask2d, fallback_max)
 
     for b, (single, m3, m2) in enumerate([(scores, n3d, n2d), (other, 3, 2)]):
         expected = pad_dustbin_matrix(brute_force_assignment(single, fallback_max),

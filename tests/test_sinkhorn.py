@@ -118,8 +118,10 @@ def test_until_converged_runs_each_sample_as_alone():
     n3d_max, n2d_max = 45, 37
     costs = np.stack([pad_dustbin_matrix(d["ot_cost"], n3d_max, n2d_max, 7.0) for d in cases])
     mask3d, mask2d = masks([12, 45], [10, 37], n3d_max, n2d_max)
-    result, iterations = sk.sinkhorn_until_converged(jnp.asarray(costs), mask3d, mask2d,
-                                                     max_iters=20, eps=0.1, tol=1e-6)
+    converge = jax.jit(sk.sinkhorn_until_converged,
+                       static_argnames=("max_iters", "eps", "tol"))
+    result, iterations = converge(jnp.asarray(costs), mask3d, mask2d,
+                                  max_iters=20, eps=0.1, tol=1e-6)
     np.testing.assert_array_equal(iterations, [d["sinkhorn_iters"] for d in cases])
     for b, data in enumerate(cases):
         n3d, n2d = data["ot_cost"].shape[0] - 1, data["ot_cost"].shape[1] - 1
@@ -169,7 +171,8 @@ def test_padded_batch_equals_unpadded_samples(sizes3d, sizes2d):
     cells = np.asarray(sk.cell_mask(mask3d, mask2d))
     padded = np.where(cells, padded, rng.uniform(-50, 50, padded.shape)).astype(np.float32)
 
-    batched = sk.sinkhorn(jnp.asarray(padded), mask3d, mask2d, iters=20, eps=0.1)
+    batched = jax.jit(sk.sinkhorn, static_argnames=("iters", "eps"))(
+        jnp.asarray(padded), mask3d, mask2d, iters=20, eps=0.1)
     chex.assert_shape(batched.scores, (2, n3d_max + 1, n2d_max + 1))
     assert np.all(np.asarray(batched.scores)[~cells] == 0.0)
     assert np.all(np.asarray(batched.log_scores)[~cells] <= -1e29)
