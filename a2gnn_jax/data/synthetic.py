@@ -68,8 +68,8 @@ class SyntheticConfig:
     object_density: float = 10.0
     tree_density: float = 5.0
     skyline_density: float = 0.15
-    window_edge_fraction: float = 0.5             # façade points drawn on window frames
-    sfm_fraction: float = 0.6                     # mean chance a texture point is triangulable
+    window_edge_fraction: float = 0.35            # façade points drawn on window frames
+    sfm_fraction: float = 0.8                     # triangulation chance at strength 1.5
     min_track_length: int = 2                     # SfM keeps points observed this often
     min_registered_points: int = 50               # SfM registers images observing this many
     # Cameras.
@@ -270,8 +270,9 @@ def _facade_points(rng, origin, edge_u, edge_v, normal, density, config, windows
     rgb = base[None] * shade[:, None] * np.where(band, 0.82, 1.0)[:, None]
     glass = np.array([60.0, 70.0, 80.0]) * (1 + 0.3 * _smooth_noise(rng, u, v))[:, None]
     rgb = np.where(pane[:, None] & ~frame[:, None], glass, rgb)
-    rgb = np.where(frame[:, None], np.array([235.0, 230.0, 220.0]) * shade[:, None], rgb)
-    strength = rng.lognormal(0, 0.6, len(u)) * np.where(frame, 2.5, 1.0) * np.where(band, 1.4, 1.0)
+    frame_rgb = base * rng.uniform(0.5, 1.3) if rng.random() < 0.6 else rng.uniform(180, 235, 3)
+    rgb = np.where(frame[:, None], frame_rgb[None] * shade[:, None], rgb)
+    strength = rng.lognormal(0, 0.6, len(u)) * np.where(frame, 1.6, 1.0) * np.where(band, 1.3, 1.0)
     recess = np.where(pane & ~frame, 0.25, 0.0)
     xyz = (origin[None] + (u / width)[:, None] * edge_u[None] + (v / height)[:, None] * edge_v[None]
            - recess[:, None] * normal[None])
@@ -482,7 +483,7 @@ def _make_camera(config: SyntheticConfig, surfaces: _Surfaces,
     gain = rng.uniform(*config.exposure) * (1 + rng.normal(0, config.white_balance, 3))
     return _Camera(K=K, R=R, t=-R @ centre, centre=centre, width=width, height=height,
                    gain=np.clip(gain, 0.05, None), sun=sun / np.linalg.norm(sun),
-                   ambient=1.0 if overcast else rng.uniform(0.35, 0.7))
+                   ambient=1.0 if overcast else rng.uniform(0.5, 0.8))
 
 
 def _occluded(centre: np.ndarray, xyz: np.ndarray, surfaces: _Surfaces, margin: float,
@@ -584,7 +585,7 @@ def _observe(config: SyntheticConfig, surfaces: _Surfaces, camera: _Camera,
                 / (1 + (depth[index] / 50.0) ** 2)
                 * rng.lognormal(0, config.view_jitter, len(index)))
     lit = np.clip(surfaces.normal[index] @ camera.sun, 0, None)
-    shading = (camera.ambient + (1 - camera.ambient) * lit) / (0.5 + 0.5 * camera.ambient)
+    shading = 1.1 * (camera.ambient + (1 - camera.ambient) * lit)
     return _View(visible=index, pixels=pixels, response=response, shading=shading)
 
 
