@@ -791,9 +791,9 @@ _MODES = {"train": 0, "eval": 1}
 class SyntheticSource:
     """An indexable set of samples drawn from cached synthetic scenes.
 
-    Sample `index` is query `index % queries_per_scene` (modulo the scene's number of
-    queries) of scene `index // queries_per_scene`; scenes of the two modes never
-    coincide. Defaults per mode follow the reference protocol: "train" = outlier rate
+    Sample `index` is query `index % queries_per_scene` of scene `index //
+    queries_per_scene` (default 16: default scenes have 17-30 queries; a scene with fewer
+    repeats its queries); scenes of the two modes never coincide. Defaults per mode follow the reference protocol: "train" = outlier rate
     0.5 exactly, 100..1024 points, shuffled; "eval" = all keypoints, 10..1024 points.
     """
 
@@ -820,7 +820,7 @@ class SyntheticSource:
         self.outlier_rate = (tuple(outlier_rate) if outlier_rate is not None
                              else ((0.5, 0.5) if training else (0.0, 1.0)))
         self.inls2d_thres = inls2d_thres
-        self.queries_per_scene = int(queries_per_scene or config.max_queries)
+        self.queries_per_scene = int(queries_per_scene or min(16, config.max_queries))
         if self.queries_per_scene < 1:
             raise ConfigError(f"SyntheticSource: queries_per_scene={queries_per_scene!r}: "
                               "expected >= 1")
