@@ -143,24 +143,38 @@ def parameter_spec(config: ModelConfig) -> list[ParamSpec]:
     return specs
 
 
+def torch_weight_to_kernel(weight: np.ndarray) -> np.ndarray:
+    """Conv1d (out, in, 1) -> (in, out); Conv2d (out, in, 1, kw) -> (kw * in, out), (position, channel)."""
+    weight = np.asarray(weight, np.float32)
+    if weight.ndim == 3:
+        return np.ascontiguousarray(weight[:, :, 0].T)
+    if weight.ndim == 4 and weight.shape[2] == 1:
+        out, inp, _, width = weight.shape
+        return np.ascontiguousarray(weight[:, :, 0, :].transpose(2, 1, 0).reshape(width * inp, out))
+    raise CheckpointMappingError(f"not a 1-D or (1, kw) conv weight: shape {weight.shape}")
+
+
+def kernel_to_torch_weight(kernel: np.ndarray, kernel_width: int) -> np.ndarray:
+    """Inverse of `torch_weight_to_kernel`; kernel_width 0 gives a Conv1d weight."""
+    kernel = np.asarray(kernel, np.float32)
+    if kernel_width == 0:
+        return np.ascontiguousarray(kernel.T[:, :, None])
+    fan_in, out = kernel.shape
+    inp = fan_in // kernel_width
+    return np.ascontiguousarray(
+        kernel.reshape(kernel_width, inp, out).transpose(2, 1, 0)[:, :, None, :])
+
+
 def _to_flax(value: np.ndarray, spec: ParamSpec) -> np.ndarray:
-    value = np.asarray(value, np.float32)
     if spec.kernel_width is None:
-        return value.reshape(spec.flax_shape)
-    if spec.kernel_width == 0:
-        return np.ascontiguousarray(value[:, :, 0].T)
-    # (out, in, 1, kw) -> (kw, in, out) -> (kw * in, out)
-    return np.ascontiguousarray(value[:, :, 0, :].transpose(2, 1, 0).reshape(spec.flax_shape))
+        return np.asarray(value, np.float32).reshape(spec.flax_shape)
+    return torch_weight_to_kernel(value)
 
 
 def _to_torch(value: np.ndarray, spec: ParamSpec) -> np.ndarray:
-    value = np.asarray(value, np.float32)
     if spec.kernel_width is None:
-        return value.reshape(spec.torch_shape)
-    if spec.kernel_width == 0:
-        return np.ascontiguousarray(value.T[:, :, None])
-    out, inp, _, width = spec.torch_shape
-    return np.ascontiguousarray(value.reshape(width, inp, out).transpose(2, 1, 0)[:, :, None, :])
+        return np.asarray(value, np.float32).reshape(spec.torch_shape)
+    return kernel_to_torch_weight(value, spec.kernel_width)
 
 
 def _prefix_of(keys: Iterable[str]) -> str:

@@ -1,0 +1,187 @@
+"""The whole network: padding invariance, input checks, finite gradients with padding.
+
+Small widths keep compilation short; the full-size configurations are checked against
+the reference in test_parity.py.
+"""
+import dataclasses
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from a2gnn_jax import losses
+from a2gnn_jax import model as model_lib
+from a2gnn_jax.config import ModelConfig
+
+SMALL = dict(feature_dim=16, encoder_blocks=1, classifier_blocks=1, num_heads=4)
+A2GNN_SMALL = ModelConfig(**SMALL)
+GOMATCH_SMALL = ModelConfig(**SMALL, num_neighbors=10, num_groups=1, use_annular_branch=False,
+                            use_angle_embedding=False, use_color_encoder=False,
+                            classifier_input="features", mutual_fallback_max=4, loss_log_eps=0.0)
+CONFIGS = {"a2gnn": A2GNN_SMALL, "gomatch": GOMATCH_SMALL}
+SIZES = [(12, 15), (10, 11)]      # (n2d, n3d) per sample
+M_MAX, N_MAX = 16, 18
+
+
+def make_sample(rng, n2d, n3d):
+    return {
+        "pts2d": rng.uniform(-0.6, 0.6, (n2d, 2)).astype(np.float32),
+        "pts3d": rng.uniform(-0.6, 0.6, (n3d, 2)).astype(np.float32),
+        "color2d": rng.uniform(-1, 1, (n2d, 3)).astype(np.float32),
+        "color3d": rng.uniform(-1, 1, (n3d, 3)).astype(np.float32),
+    }
+
+
+def pad_batch(samples, m_max, n_max, filler=False):
+    """Stacks samples, garbage (not zeros) in the padding; optional all-padding filler."""
+    rng = np.random.default_rng(99)
+    count = len(samples) + int(filler)
+    batch = {
+        "pts2d": rng.normal(size=(count, m_max, 2)).astype(np.float32) * 5,
+        "pts3d": rng.normal(size=(count, n_max, 2)).astype(np.float32) * 5,
+        "color2d": rng.normal(size=(count, m_max, 3)).astype(np.float32),
+        "color3d": rng.normal(size=(count, n_max, 3)).astype(np.float32),
+        "mask2d": np.zeros((count, m_max), bool), "mask3d": np.zeros((count, n_max), bool),
+        "sample_valid": np.arange(count) < len(samples),
+    }
+    for b, sample in enumerate(samples):
+        n2d, n3d = len(sample["pts2d"]), len(sample["pts3d"])
+        for side, n in (("2d", n2d), ("3d", n3d)):
+            batch[f"pts{side}"][b, :n] = sample[f"pts{side}"]
+            batch[f"color{side}"][b, :n] = sample[f"color{side}"]
+            batch[f"mask{side}"][b, :n] = True
+    return batch
+
+
+def single_batch(sample):
+    n2d, n3d = len(sample["pts2d"]), len(sample["pts3d"])
+    return {**{k: v[None] for k, v in sample.items()},
+            "mask2d": np.ones((1, n2d), bool), "mask3d": np.ones((1, n3d), bool)}
+
+
+@pytest.fixture(scope="module", params=sorted(CONFIGS))
+def setup(request):
+    config = CONFIGS[request.param]
+    return config, model_lib.init_params(config, jax.random.PRNGKey(3))
+
+
+def dustbin_block(matrix, n3d, n2d):
+    """The (n3d + 1, n2d + 1) block of a padded (N+1, M+1) matrix (dustbins last)."""
+    rows = list(range(n3d)) + [matrix.shape[0] - 1]
+    cols = list(range(n2d)) + [matrix.shape[1] - 1]
+    return matrix[np.ix_(rows, cols)]
+
+
+def test_padding_invariance(setup):
+    config, params = setup
+    rng = np.random.default_rng(0)
+    samples = [make_sample(rng, *size) for size in SIZES]
+    batch = pad_batch(samples, M_MAX, N_MAX, filler=True)
+    model_lib.check_batch(batch, config)
+    net = model_lib.A2GNN(config)
+    apply = jax.jit(lambda b: net.apply({"params": params}, b, return_intermediates=True))
+    padded = jax.device_get(apply(batch))
+    chex.assert_shape(padded["scores"], (len(SIZES) + 1, N_MAX + 1, M_MAX + 1))
+    chex.assert_shape([padded["pair_i3d"], padded["pair_valid"], padded["pair_probs"]],
+                      (len(SIZES) + 1, N_MAX + M_MAX))
+    for key in ("scores", "log_scores", "match_probs", "desc2d", "desc3d", "pair_logits"):
+        assert np.all(np.isfinite(padded[key])), key       # the filler sample included
+
+    for b, sample in enumerate(samples):
+        n2d, n3d = SIZES[b]
+        alone = jax.device_get(jax.jit(lambda s: net.apply({"params": params}, s,
+                                                           return_intermediates=True))(
+            single_batch(sample)))
+        for key, n in (("desc2d", n2d), ("desc3d", n3d), ("desc2d_enc", n2d), ("desc3d_att1", n3d)):
+            np.testing.assert_allclose(padded[key][b, :n], alone[key][0], atol=1e-5, err_msg=key)
+        for side, n in (("2d", n2d), ("3d", n3d)):
+            np.testing.assert_array_equal(padded[f"knn_idx{side}"][b, :n], alone[f"knn_idx{side}"][0])
+            np.testing.assert_array_equal(padded[f"knn_idx{side}"][b, n:], -1)
+        scores = padded["scores"][b]
+        np.testing.assert_allclose(dustbin_block(scores, n3d, n2d), alone["scores"][0], atol=1e-5)
+        np.testing.assert_allclose(dustbin_block(padded["log_scores"][b], n3d, n2d),
+                                   alone["log_scores"][0], atol=1e-4)
+        outside = np.ones(scores.shape, bool)
+        outside[np.ix_(list(range(n3d)) + [N_MAX], list(range(n2d)) + [M_MAX])] = False
+        np.testing.assert_array_equal(scores[outside], 0.0)       # padded cells exactly 0
+        np.testing.assert_array_equal(dustbin_block(padded["mutual_mask"][b], n3d, n2d),
+                                      alone["mutual_mask"][0])
+        np.testing.assert_allclose(dustbin_block(padded["match_probs"][b], n3d, n2d),
+                                   alone["match_probs"][0], atol=1e-5)
+        # Every cell outside the valid block is -1 in match_probs.
+        assert np.sum(padded["match_probs"][b] != -1) == np.sum(alone["match_probs"][0] != -1)
+
+
+def gt_batch_extras(batch, sizes, rng):
+    """Ground truth for the loss: the first half of each side matched i <-> i."""
+    count, m_max = batch["pts2d"].shape[:2]
+    n_max = batch["pts3d"].shape[1]
+    matches = np.zeros((count, n_max + 1, m_max + 1), bool)
+    for b, (n2d, n3d) in enumerate(sizes):
+        pairs = min(n2d, n3d) // 2
+        matches[b, np.arange(pairs), np.arange(pairs)] = True
+        matches[b, np.arange(pairs, n3d), m_max] = True
+        matches[b, n_max, np.arange(pairs, n2d)] = True
+    world = np.concatenate([batch["pts3d"], np.full((count, n_max, 1), 1.0, np.float32)], -1)
+    world[:, :, :2] += rng.normal(size=(count, n_max, 2)).astype(np.float32) * 0.003
+    return {**batch, "matches_bin": matches, "pts3d_world": world,
+            "R": np.tile(np.eye(3, dtype=np.float32), (count, 1, 1)),
+            "t": np.zeros((count, 3), np.float32)}
+
+
+def test_gradients_finite_with_padding(setup):
+    config, params = setup
+    rng = np.random.default_rng(1)
+    samples = [make_sample(rng, *size) for size in SIZES]
+    batch = gt_batch_extras(pad_batch(samples, M_MAX, N_MAX, filler=True), SIZES, rng)
+    net = model_lib.A2GNN(config)
+
+    def loss_fn(p):
+        loss, pieces = losses.total_loss(net.apply({"params": p}, batch), batch, 0.01,
+                                         config.loss_log_eps)
+        return loss, pieces
+    (loss, pieces), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(params)
+    assert np.isfinite(loss) and loss > 0
+    np.testing.assert_array_equal(np.asarray(pieces["finite"]), [True, True, False])
+    leaves = jax.tree_util.tree_leaves_with_path(grads)
+    bad = [jax.tree_util.keystr(path) for path, g in leaves if not np.all(np.isfinite(g))]
+    assert not bad, bad
+    assert any(np.any(g != 0) for _, g in leaves)
+
+
+@pytest.mark.parametrize("config_name", sorted(CONFIGS))
+def test_check_batch_names_sample_and_side(config_name):
+    config = CONFIGS[config_name]
+    rng = np.random.default_rng(2)
+    batch = pad_batch([make_sample(rng, 12, 15), make_sample(rng, 14, 9)], 16, 16)
+    with pytest.raises(ValueError, match=r"sample 1: 3d side has 9 valid points"):
+        model_lib.check_batch(batch, config)
+    batch["sample_valid"][1] = False     # a filler sample may be short
+    model_lib.check_batch(batch, config)
+
+
+def test_check_batch_rejects_bad_masks_and_keys():
+    rng = np.random.default_rng(3)
+    batch = pad_batch([make_sample(rng, 12, 12)], 14, 14)
+    batch["mask2d"][0, [0, 13]] = batch["mask2d"][0, [13, 0]]
+    with pytest.raises(ValueError, match="sample 0: mask2d must hold its valid entries first"):
+        model_lib.check_batch(batch, A2GNN_SMALL)
+    batch = pad_batch([make_sample(rng, 12, 12)], 14, 14)
+    del batch["color3d"]
+    with pytest.raises(ValueError, match=r"missing key\(s\) \['color3d'\]"):
+        model_lib.check_batch(batch, A2GNN_SMALL)
+    model_lib.check_batch(batch, GOMATCH_SMALL)          # GoMatch uses no colour
+
+
+def test_ablation_switches_change_parameters():
+    no_angle = dataclasses.replace(A2GNN_SMALL, use_angle_embedding=False)
+    shapes = jax.eval_shape(lambda: model_lib.A2GNN(no_angle).init(
+        jax.random.PRNGKey(0), model_lib.dummy_batch(no_angle))["params"])
+    assert "angle_encoder" not in shapes["layer_0"] and "annular1" in shapes["layer_0"]
+    gomatch = jax.eval_shape(lambda: model_lib.A2GNN(GOMATCH_SMALL).init(
+        jax.random.PRNGKey(0), model_lib.dummy_batch(GOMATCH_SMALL))["params"])
+    assert "color_encoder" not in gomatch
+    assert set(gomatch["layer_0"]) == {"edge_conv1", "edge_conv2", "maxpool_merge"}
+    assert gomatch["classifier"]["encoder"]["conv_in"]["kernel"].shape == (32, 16)
