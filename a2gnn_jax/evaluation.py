@@ -46,6 +46,8 @@ from typing import Callable, Iterator, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+import yaml
+from tqdm import tqdm
 
 from a2gnn_jax import graph as graph_lib
 from a2gnn_jax import layers
@@ -67,7 +69,8 @@ CONFIG_DIR = pathlib.Path(__file__).resolve().parents[1] / "configs"
 OUTPUT_FILES = ("results.json", "results.md", "recall_curves.png", "auc_vs_outlier_rate.png")
 TIMING_METHOD = (
     "ms_per_query: matcher wall time per query in the main loop (jitted, compiled ahead of "
-    "time, block_until_ready; PnP excluded). stages_ms: encoder / attention / ot / "
+    "time, block_until_ready; PnP excluded, but PnP threads of earlier batches may share the "
+    "CPU). stages_ms: encoder / attention / ot / "
     "outlier_rejection from the four network stages jitted separately and timed on the first "
     f"{TIMING_BATCHES} batches (per query), network_isolated = the whole network timed the same "
     "way; pnp_ransac = mean host PnP-RANSAC + refinement time per query (thread pool).")
@@ -156,7 +159,6 @@ def load_released_dataset(folder, split: str = "test", entry: Optional[str] = No
         raise BadSampleError(f"{folder}: no datasets.yml (expected a folder in the released "
                              "GoMatch format, or 'synthetic')")
     if entry is None:
-        import yaml
         entries = yaml.safe_load(yml.read_text()) or {}
         if not isinstance(entries, dict) or len(entries) != 1:
             raise BadSampleError(f"{yml}: holds entries {sorted(entries) if isinstance(entries, dict) else entries!r}; "
@@ -603,7 +605,6 @@ def _pad_group(group: list[QueryItem], settings: RunSettings, with_descriptors: 
     samples = [sample for item in group for sample in item.samples]
     batch = pad_batch(samples, settings.buckets, batch_size=settings.capacity)
     if with_descriptors:
-        size = batch["mask2d"].shape[0]
         dim = group[0].desc2d[0].shape[1]
         desc2d = np.zeros(batch["mask2d"].shape + (dim,), np.float32)
         desc3d = np.zeros(batch["mask3d"].shape + (dim,), np.float32)
@@ -612,7 +613,6 @@ def _pad_group(group: list[QueryItem], settings: RunSettings, with_descriptors: 
             for d2, d3 in zip(item.desc2d, item.desc3d):
                 desc2d[slot, :len(d2)], desc3d[slot, :len(d3)] = d2, d3
                 slot += 1
-        assert slot <= size
         batch["desc2d"], batch["desc3d"] = desc2d, desc3d
     return batch
 
@@ -633,8 +633,6 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
     """
     if matcher.needs_descriptors and not dataset.has_descriptors:
         raise ValueError(f"{matcher.label} needs descriptors; dataset {dataset.name} has none")
-    from tqdm import tqdm
-
     records, failures, stage_times = [], [], []
     match_ms_total, matched_queries = 0.0, 0
     items = iter_queries(dataset, settings, with_descriptors=matcher.needs_descriptors)

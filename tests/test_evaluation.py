@@ -1,0 +1,302 @@
+"""The evaluation pipeline against the reference's oracle run of `fox`, brute force, and the model."""
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from a2gnn_jax import evaluation
+from a2gnn_jax import model as model_lib
+from a2gnn_jax.config import ModelConfig
+from a2gnn_jax.data.records import Sample
+from conftest import REPO_ROOT, require_shared
+
+# evaluate.py is a top-level script, not part of the package.
+_spec = importlib.util.spec_from_file_location("evaluate", REPO_ROOT / "evaluate.py")
+evaluate = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(evaluate)
+
+# A small network: the same wiring as the released one, cheap to compile on a 2-core CPU.
+TINY = ModelConfig(feature_dim=16, encoder_blocks=1, classifier_blocks=1)
+SMALL_BUCKETS = (128, 256)
+
+
+# ---------------------------------------------------------------- fox, the reference oracle
+
+@pytest.fixture(scope="module")
+def fox():
+    folder = require_shared("released_format/fox")
+    official = json.loads((folder / "official_oracle.json").read_text())
+    return evaluation.load_released_dataset(folder), official
+
+
+@pytest.mark.parametrize("merge, topk", [("after", 1), ("after", 10), ("before", 1), ("before", 10)])
+def test_fox_oracle_reproduces_the_reference(fox, merge, topk):
+    dataset, official = fox
+    reference = official["topk" if merge == "after" else "topk_merge_before_match"][str(topk)]
+    run = evaluation.evaluate_run(evaluation.OracleMatcher(), dataset,
+                                  evaluation.RunSettings(topk=topk, merge=merge), progress=False)
+    assert run["n_queries"] == reference["n_queries"] and run["failed"] == reference["failed"]
+    queries = run["per_query"]
+    if reference["names"]:   # the reference's merge-before path records no names
+        assert [q["name"].rsplit("/", 1)[-1] for q in queries] == reference["names"]
+    # Sample construction (merging, subsampling with the reference's generator) is exact.
+    for key in ("n2d", "n3d", "n_gt", "n_matches"):
+        assert [q[key] for q in queries] == reference[key], key
+    assert run["mean_n2d"] == pytest.approx(reference["mean_n2d"])
+    assert run["mean_n3d"] == pytest.approx(reference["mean_n3d"])
+    assert run["mean_gt_matches"] == pytest.approx(np.mean(reference["n_gt"]))
+    assert run["mean_matches"] == pytest.approx(reference["mean_n_matches"])
+    # Same OpenCV, same match order: RANSAC agrees; allow one float32 step of R_err.
+    np.testing.assert_allclose([q["R_err"] for q in queries], reference["R_err"], atol=0.025)
+    np.testing.assert_allclose([q["t_err"] for q in queries], reference["t_err"], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose([q["reproj_err_px"] for q in queries], reference["mean_reproj_err_px"],
+                               rtol=1e-4)
+    np.testing.assert_allclose([run["auc_px"][k] for k in ("1", "5", "10")],
+                               reference["reproj_auc_1_5_10_px"], atol=0.05)
+    np.testing.assert_allclose(run["rot_err_deg_q"], reference["R_err_deg_q25_50_75"], atol=0.025)
+    np.testing.assert_allclose(run["trans_err_q"], reference["t_err_q25_50_75"], rtol=1e-3)
+
+
+def test_cli_oracle_on_fox_writes_the_reference_numbers(fox, tmp_path):
+    _, official = fox
+    folder = require_shared("released_format/fox")
+    out = tmp_path / "fox"
+    assert evaluate.main(["--oracle", "--data", str(folder), "--topk", "1", "10", "--out", str(out),
+                          "--no-progress"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    runs = {run["topk"]: run for run in results["runs"]}
+    assert sorted(runs) == [1, 10]
+    for topk, run in runs.items():
+        reference = official["topk"][str(topk)]
+        assert run["checkpoint"] == "oracle" and run["merge"] == "after"
+        assert run["n_queries"] == reference["n_queries"]
+        assert run["mean_n3d"] == pytest.approx(reference["mean_n3d"])
+        assert run["mean_gt_matches"] == pytest.approx(np.mean(reference["n_gt"]))
+        np.testing.assert_allclose([run["auc_px"][k] for k in ("1", "5", "10")],
+                                   reference["reproj_auc_1_5_10_px"], atol=0.05)
+        assert set(run["recall"]) == {"5cm_5deg", "25cm_2deg", "50cm_5deg", "1m_10deg"}
+        assert list(run["per_scene"]) == ["fox"]
+    assert (out / "results.md").read_text().count("| oracle |") >= 2
+    assert (out / "recall_curves.png").stat().st_size > 0
+    # The same --out again is refused and leaves the results alone.
+    before = (out / "results.json").read_text()
+    assert evaluate.main(["--oracle", "--data", str(folder), "--out", str(out), "--no-progress"]) == 2
+    assert (out / "results.json").read_text() == before
+
+
+def _reference_mutual_assignment(scores, fallback_max=12):
+    """The reference's numpy mutual assignment (rows 3D, columns 2D), written out by loops."""
+    n3d, n2d = scores.shape
+    row_pairs = {(i, int(np.argmax(scores[i]))) for i in range(n3d)}
+    col_pairs = {(int(np.argmax(scores[:, j])), j) for j in range(n2d)}
+    mutual = row_pairs & col_pairs
+    return mutual if len(mutual) > fallback_max else row_pairs | col_pairs
+
+
+def test_fox_sift_baseline_matches_brute_force(fox):
+    dataset, _ = fox
+    settings = evaluation.RunSettings(topk=1, merge="before")
+    run = evaluation.evaluate_run(evaluation.DescriptorMatcher(), dataset, settings, progress=False)
+    scene = dataset.scenes[0]
+    for query_id, query_run in list(zip(scene.query_ids, run["per_query"]))[:4]:
+        sample = next(evaluation.iter_queries(
+            dataclasses.replace(dataset, scenes=[dataclasses.replace(scene, query_ids=[query_id])]),
+            settings)).samples[0]
+        query = scene.images[query_id]
+        database = scene.images[int(query.topk[0])]
+        keypoint_of = {tuple(np.float32(kp)): index for index, kp in enumerate(query.keypoints)}
+        desc2d = np.stack([query.descriptors[keypoint_of[tuple(p)]] for p in sample.pts2d_pix])
+        tied = dict(zip(database.point_ids.tolist(), database.point_keypoint_index.tolist()))
+        desc3d = np.stack([database.descriptors[tied[pid]] for pid in sample.point_ids.tolist()])
+        desc2d = desc2d / np.linalg.norm(desc2d, axis=1, keepdims=True)
+        desc3d = desc3d / np.linalg.norm(desc3d, axis=1, keepdims=True)
+        pairs = _reference_mutual_assignment(desc3d @ desc2d.T)
+        assert query_run["n_matches"] == len(pairs), query.name
+
+
+# ---------------------------------------------------------------- merging after matching
+
+def _sample(point_ids, num_2d, gt_pairs, rng):
+    n3d = len(point_ids)
+    matches = np.zeros((n3d + 1, num_2d + 1), bool)
+    for i3d, i2d in gt_pairs:
+        matches[i3d, i2d] = True
+    pts2d = np.linspace(0, 1, 2 * num_2d, dtype=np.float32).reshape(num_2d, 2)
+    return Sample(name="s/q", pts2d=pts2d, pts2d_pix=pts2d * 100, color2d=np.zeros((num_2d, 3), np.float32),
+                  pts3d=rng.normal(size=(n3d, 2)).astype(np.float32),
+                  pts3d_world=np.asarray(point_ids, np.float32)[:, None].repeat(3, 1),
+                  color3d=np.zeros((n3d, 3), np.float32), matches_bin=matches, K=np.eye(3, dtype=np.float32),
+                  R=np.eye(3, dtype=np.float32), t=np.zeros(3, np.float32),
+                  db_index=np.zeros(n3d, np.int32), point_ids=np.asarray(point_ids, np.int64))
+
+
+def test_merge_after_takes_the_max_score_over_the_union_of_points():
+    rng = np.random.default_rng(0)
+    first = _sample([30, 10, 20], 4, [(0, 1)], rng)          # point 30 <-> keypoint 1
+    second = _sample([20, 40, 30], 4, [(2, 1), (1, 3)], rng)  # point 30 again, point 40 <-> 3
+    item = evaluation.QueryItem("s", "q", [first, second])
+    accepted = [np.zeros((3, 4), bool), np.zeros((3, 4), bool)]
+    scores = [rng.uniform(0.1, 1, (3, 4)), rng.uniform(0.1, 1, (3, 4))]
+    accepted[0][[0, 1], [1, 2]] = True                         # (30, 1), (10, 2)
+    accepted[1][[2, 0], [1, 0]] = True                         # (30, 1) again, (20, 0)
+    merged = evaluation.merge_query_matches(item, accepted, scores, "after")
+    # Rows are the sorted union of the ids; each 3D world row is its point's.
+    np.testing.assert_array_equal(merged.pts3d_world[:, 0], [10, 20, 30, 40])
+    expected_pairs = sorted({(2, 1), (0, 2), (1, 0)})          # row-major over (id row, keypoint)
+    assert list(zip(merged.est_i3d.tolist(), merged.est_i2d.tolist())) == expected_pairs
+    assert list(zip(merged.gt_i3d.tolist(), merged.gt_i2d.tolist())) == [(2, 1), (3, 3)]
+    # Merged "before": the single sample's accepted cells, in its own order.
+    single = evaluation.merge_query_matches(evaluation.QueryItem("s", "q", [first]), accepted[:1],
+                                            scores[:1], "before")
+    assert list(zip(single.est_i3d.tolist(), single.est_i2d.tolist())) == [(0, 1), (1, 2)]
+
+
+def test_run_settings_are_checked():
+    with pytest.raises(ValueError, match="merge="):
+        evaluation.RunSettings(merge="sideways")
+    with pytest.raises(ValueError, match="merge='before'"):
+        evaluation.RunSettings(outlier_rate=0.5, merge="after")
+    with pytest.raises(ValueError, match="outlier_rate=1.5"):
+        evaluation.RunSettings(outlier_rate=1.5, merge="before")
+
+
+# ---------------------------------------------------------------- the network path
+
+@pytest.fixture(scope="module")
+def network_run(tmp_path_factory):
+    """One compiled random-initialised network over 3 synthetic queries, shared by the tests."""
+    dataset = evaluation.synthetic_dataset(3, seed=0, max_keypoints=120)
+    params = model_lib.init_params(TINY, jax.random.PRNGKey(0))
+    matcher = evaluation.NetworkMatcher(params, TINY, label="random_init")
+    settings = evaluation.RunSettings(buckets=SMALL_BUCKETS, batch_size=2)
+    results = evaluation.run_benchmark([matcher, evaluation.OracleMatcher()], dataset, topks=(1, 2),
+                                       outlier_rates=(0.5,), settings=settings, progress=False)
+    out = tmp_path_factory.mktemp("network") / "out"
+    paths = evaluation.write_results(results, out)
+    return dict(dataset=dataset, params=params, matcher=matcher, settings=settings, results=results,
+                out=out, paths=paths)
+
+
+def test_network_run_writes_every_output(network_run):
+    out, results = network_run["out"], network_run["results"]
+    assert sorted(path.name for path in network_run["paths"]) == sorted(evaluation.OUTPUT_FILES)
+    for name in evaluation.OUTPUT_FILES:
+        assert (out / name).stat().st_size > 0, name
+    saved = json.loads((out / "results.json").read_text())          # strict JSON: no NaN / inf
+    assert saved == json.loads(json.dumps(results))
+    assert [(r["checkpoint"], r["topk"]) for r in saved["runs"]] == [
+        ("random_init", 1), ("random_init", 2), ("oracle", 1), ("oracle", 2)]
+    required = {"checkpoint", "dataset", "topk", "merge", "n_queries", "failed", "auc_px", "rot_err_deg_q",
+                "trans_err_q", "recall", "mean_n2d", "mean_n3d", "mean_gt_matches", "mean_matches",
+                "ms_per_query", "stages_ms"}
+    for run in saved["runs"] + saved["outlier_rate_runs"]:
+        assert required <= set(run)
+        assert run["n_queries"] == 3 and set(run["auc_px"]) == {"1", "5", "10"}
+        assert len(run["rot_err_deg_q"]) == 3 and len(run["trans_err_q"]) == 3
+    network = saved["runs"][0]
+    for stage in ("encoder", "attention", "ot", "outlier_rejection", "pnp_ransac"):
+        assert network["stages_ms"][stage] > 0, stage
+    assert network["ms_per_query"] > 0
+    assert [r["outlier_rate"] for r in saved["outlier_rate_runs"]] == [0.5, 0.5]
+    # The oracle's matches are the ground truth; with 2 images the union has more points.
+    oracle_1, oracle_2 = saved["runs"][2], saved["runs"][3]
+    assert oracle_1["mean_matches"] == oracle_1["mean_gt_matches"]
+    assert oracle_2["mean_n3d"] >= oracle_1["mean_n3d"]
+    assert "| random_init | 1 | after |" in (out / "results.md").read_text()
+
+
+@pytest.fixture(scope="module")
+def first_group(network_run):
+    """The run's first top-1 batch (2 queries) and the full model's outputs on it (one compile)."""
+    settings = network_run["settings"]
+    items = list(evaluation.iter_queries(network_run["dataset"], settings))[:settings.capacity]
+    batch = evaluation._pad_group(items, settings, with_descriptors=False)
+    inputs = network_run["matcher"].inputs(batch)
+    model = model_lib.A2GNN(TINY)
+    outputs = jax.jit(lambda p, b: model.apply({"params": p}, b))(network_run["params"], inputs)
+    return items, inputs, jax.tree_util.tree_map(np.asarray, outputs)
+
+
+def test_network_matches_are_the_model_probabilities_above_threshold(network_run, first_group):
+    """Slicing the padded batch and the threshold: per query, the count of classifier
+    probabilities above 0.5 in the full model's output for that query's slot."""
+    items, _, outputs = first_group
+    run = network_run["results"]["runs"][0]
+    for slot, (item, query) in enumerate(zip(items, run["per_query"])):
+        sample = item.samples[0]
+        probs = outputs["match_probs"][slot, :sample.num_3d, :sample.num_2d]
+        assert query["name"] == item.name
+        assert query["n_matches"] == int((probs > 0.5).sum()), item.name
+        assert query["n3d"] == sample.num_3d and query["n_gt"] == sample.num_gt_matches
+    # Outside the valid block nothing is accepted.
+    accepted, _ = evaluation._accepted_cells(outputs["match_probs"], 0.5)
+    for slot, item in enumerate(items):
+        sample = item.samples[0]
+        assert accepted[slot].sum() == accepted[slot, :sample.num_3d, :sample.num_2d].sum()
+
+
+def test_stage_functions_compose_to_the_model(network_run, first_group):
+    _, inputs, outputs = first_group
+    params = network_run["params"]
+    encoder, attention, transport, rejection = network_run["matcher"].stages   # compiled by the run
+    desc2d, desc3d = attention(params, inputs, *encoder(params, inputs))
+    scores = transport(params, inputs, desc2d, desc3d)
+    probs = rejection(params, inputs, desc2d, desc3d, scores)
+    np.testing.assert_allclose(np.asarray(scores), outputs["scores"], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(probs), outputs["match_probs"], rtol=1e-5, atol=1e-6)
+
+
+def test_threshold_zero_keeps_every_assigned_pair(first_group):
+    _, _, outputs = first_group
+    every_pair, scores = evaluation._accepted_cells(outputs["match_probs"], 0.0)
+    np.testing.assert_array_equal(np.asarray(every_pair).sum(axis=(1, 2)), outputs["pair_valid"].sum(axis=1))
+    assert np.all(np.asarray(scores)[np.asarray(every_pair)] > 0)
+    rejected, _ = evaluation._accepted_cells(outputs["match_probs"], 0.5)
+    assert np.all(np.asarray(rejected) <= np.asarray(every_pair))
+
+
+def test_write_results_refuses_to_overwrite(network_run, tmp_path):
+    results = network_run["results"]
+    evaluation.write_results(results, tmp_path)
+    stamp = (tmp_path / "results.json").stat().st_mtime_ns
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        evaluation.write_results(results, tmp_path)
+    assert (tmp_path / "results.json").stat().st_mtime_ns == stamp
+    evaluation.write_results(results, tmp_path, overwrite=True)
+
+
+# ---------------------------------------------------------------- checkpoints, the no-argument run
+
+def test_load_checkpoint_reads_an_orbax_directory(network_run, tmp_path):
+    from a2gnn_jax.checkpoints.orbax_io import save_params
+    save_params(tmp_path / "ckpt", jax.tree_util.tree_map(np.asarray, network_run["params"]), TINY)
+    params, config = evaluation.load_checkpoint(tmp_path / "ckpt")
+    assert config == TINY
+    jax.tree_util.tree_map(np.testing.assert_array_equal, params,
+                           jax.tree_util.tree_map(np.asarray, network_run["params"]))
+
+
+def test_load_checkpoint_reads_a_reference_ckpt():
+    path = require_shared("parity/reference.ckpt")
+    params, config = evaluation.load_checkpoint(path)
+    assert config == ModelConfig()
+    shapes = jax.eval_shape(lambda: model_lib.init_params(config, jax.random.PRNGKey(0)))
+    assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(shapes)
+
+
+def test_no_arguments_without_shipped_weights_exits_2(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.main([])
+    assert exit_info.value.code == 2
+    assert "no shipped weights yet at weights/a2gnn" in capsys.readouterr().err
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no_such.ckpt"):
+        evaluation.load_checkpoint(tmp_path / "no_such.ckpt")
