@@ -55,7 +55,8 @@ from a2gnn_jax import matching
 from a2gnn_jax import metrics
 from a2gnn_jax import model as model_lib
 from a2gnn_jax import sinkhorn
-from a2gnn_jax.config import ModelConfig, load_model_config
+from a2gnn_jax.config import ModelConfig
+from a2gnn_jax.convert import load_any_checkpoint
 from a2gnn_jax.data import gomatch_format
 from a2gnn_jax.data.batching import DEFAULT_BUCKETS, pad_batch
 from a2gnn_jax.data.records import BadSampleError, Sample, Scene
@@ -65,7 +66,6 @@ from a2gnn_jax.pose import estimate_pose
 EVAL_SEED = 933                    # the reference evaluator's seed_everything(933)
 DESCRIPTOR_FALLBACK_MAX = 12       # A2-GNN's mutual_assignment fallback (<= 12 mutual: union)
 TIMING_BATCHES = 3                 # batches whose stages are timed separately
-CONFIG_DIR = pathlib.Path(__file__).resolve().parents[1] / "configs"
 OUTPUT_FILES = ("results.json", "results.md", "recall_curves.png", "auc_vs_outlier_rate.png")
 TIMING_METHOD = (
     "ms_per_query: matcher wall time per query in the main loop (jitted, compiled ahead of "
@@ -480,30 +480,11 @@ def stage_functions(config: ModelConfig) -> tuple[Callable, Callable, Callable, 
 
 
 def load_checkpoint(path) -> tuple[dict, ModelConfig]:
-    """(params, ModelConfig) of our orbax directory or a reference `.ckpt`.
-
-    Uses `a2gnn_jax.convert.load_any_checkpoint` when that module is present; otherwise
-    reads an orbax directory with `checkpoints.orbax_io` and a `.ckpt` with the torch
-    reader and mapping (architecture detected from its keys, config from `configs/`).
-    """
+    """(params, ModelConfig) of our orbax directory or a reference `.ckpt` (`convert`)."""
     path = pathlib.Path(path)
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path}: no such file or directory")
-    try:
-        from a2gnn_jax.convert import load_any_checkpoint
-    except ImportError:
-        load_any_checkpoint = None
-    if load_any_checkpoint is not None:
-        return load_any_checkpoint(path)
-    if path.is_dir():
-        from a2gnn_jax.checkpoints.orbax_io import restore_params
-        params, config, _ = restore_params(path)
-        return params, config
-    from a2gnn_jax.checkpoints import torch_mapping, torch_reader
-    state_dict = torch_reader.read_state_dict(path)
-    architecture = torch_mapping.detect_architecture(state_dict)
-    config = load_model_config(CONFIG_DIR / f"{architecture}.yaml")
-    return torch_mapping.state_dict_to_params(state_dict, config), config
+    return load_any_checkpoint(path)
 
 
 # ----------------------------------------------------------------------------- one query
