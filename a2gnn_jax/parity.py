@@ -19,7 +19,7 @@ pattern of `match_probs` are identical; `match_probs` is within 1e-4 abs; the lo
 pieces are within 1e-4 relative; every gradient tensor with a real gradient is
 within 1e-3 relative (Frobenius) and each round-off one (biases that a later
 instance norm cancels, listed by the fixtures' READMEs) within 1e-5 abs. Rows marked
-`info` are reported but not judged.
+`info` are reported but not judged. Exit status 2: the inputs could not be read.
 
 Known deliberate difference: with batch > 1 the reference tiles samples cyclically
 before its encoders, which changes instance-norm statistics; our masked batch equals
@@ -40,8 +40,9 @@ import numpy as np
 
 from a2gnn_jax import losses
 from a2gnn_jax import model as model_lib
-from a2gnn_jax.checkpoints import torch_mapping
+from a2gnn_jax.checkpoints import torch_mapping, torch_reader
 from a2gnn_jax.config import ModelConfig, load_model_config
+from a2gnn_jax.convert import model_config_path
 
 DESCRIPTOR_REL_TOL = 1e-4
 MATCH_PROBS_ABS_TOL = 1e-4
@@ -54,7 +55,6 @@ LOSS_PIECES = ("loss", "loss_log", "loss_cls")
 # per-channel constant that a later instance norm removes.
 REAL_GRADIENT_BIASES = ("attn.proj.0.bias", "classifier.encoder.conv_in.0.bias",
                         "classifier.conv_out.bias")
-CONFIG_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs"
 
 
 def is_roundoff_gradient(name: str) -> bool:
@@ -201,11 +201,10 @@ def make_functions(config: ModelConfig):
 def run_parity(checkpoint: pathlib.Path, fixtures: pathlib.Path, config: ModelConfig | None = None,
                cases: Sequence[str] | None = None) -> dict:
     """Runs every (or the named) case; returns the JSON-able report."""
-    from a2gnn_jax.checkpoints import torch_reader
     state_dict = torch_reader.read_state_dict(checkpoint)
     architecture = torch_mapping.detect_architecture(state_dict)
     if config is None:
-        config = load_model_config(CONFIG_DIR / f"{architecture}.yaml")
+        config = load_model_config(model_config_path(architecture))
     params = torch_mapping.state_dict_to_params(state_dict, config)
     available = case_names(fixtures)
     if not available:
@@ -281,9 +280,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="model YAML instead of configs/<architecture>.yaml")
     parser.add_argument("--cases", help="comma-separated subset, e.g. 10x12,37x45")
     args = parser.parse_args(argv)
-    config = load_model_config(args.config) if args.config else None
     cases = [c.strip() for c in args.cases.split(",")] if args.cases else None
-    report = run_parity(args.checkpoint, args.fixtures, config, cases)
+    try:
+        config = load_model_config(args.config) if args.config else None
+        report = run_parity(args.checkpoint, args.fixtures, config, cases)
+    except (OSError, ValueError) as err:   # unreadable files, bad checkpoint / config / keys
+        print(f"parity: error: {err}", file=sys.stderr)
+        return 2
     if args.json:
         args.json.write_text(json.dumps(report, indent=1, default=float))
     print(format_report(report))
