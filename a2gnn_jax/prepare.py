@@ -163,13 +163,16 @@ def run_colmap(args: argparse.Namespace) -> int:
     data_dir = os.path.relpath(args.images.resolve(), out_dir.resolve())
     yml_path = gomatch_format.write_released_format(out_dir, scene_name, [scene], args.split,
                                                     data_dir=data_dir)
+    dataset_config = gomatch_format.read_dataset_config(yml_path, scene_name)
+    keypoint_file = (out_dir / dataset_config.data_processed_dir / "desc_cache"
+                     / gomatch_format.KEYPOINT_DIRS["SIFT1024"] / f"{scene_name}.npy")
+    colmap.write_detection_options(keypoint_file, options)
     for line in summary_lines(scene, report):
         print(line)
     # Reading the dataset back ties database points to detections as training will see them.
     skipped = gomatch_format.SkipCounter()
-    loaded = gomatch_format.load_scenes(
-        out_dir, gomatch_format.read_dataset_config(yml_path, scene_name), args.split,
-        on_bad="skip", skipped=skipped)
+    loaded = gomatch_format.load_scenes(out_dir, dataset_config, args.split, on_bad="skip",
+                                        skipped=skipped)
     for line in tied_points_lines(loaded, skipped):
         print(line)
     print(f"written to {out_dir} (dataset {scene_name!r} in {yml_path})")

@@ -364,6 +364,10 @@ def test_prepare_then_load_gives_sound_ground_truth(fox_dir, tmp_path, capsys):
     assert [scene.images[i].name for i in scene.query_ids] == ["0001.jpg", "0044.jpg"]
     assert all((out / config.data_dir / record.name).is_file()
                for record in scene.images.values())
+    # The detection settings are recorded beside the keypoints (localize reads them).
+    keypoint_file = out / config.data_processed_dir / "desc_cache/SIFT1024/fox.npy"
+    assert colmap.read_detection_options(keypoint_file) == dict(
+        features="sift", max_keypoints=1024, pixel_convention="colmap", undistort=True)
     for query_id in scene.query_ids:
         sample = samples.build_sample(scene, query_id, topk=1)
         gt_3d, gt_2d = np.nonzero(sample.matches_bin[:-1, :-1])

@@ -28,6 +28,7 @@ the reference tool's truncation `int(x)`).
 from __future__ import annotations
 
 import dataclasses
+import json
 import pathlib
 from typing import Callable, Iterable, Optional, Sequence
 
@@ -36,12 +37,15 @@ import numpy as np
 import pycolmap
 
 from a2gnn_jax.data.records import ImageRecord, Scene
+from a2gnn_jax.data.samples import align_database_points
 
 PIXEL_CONVENTIONS = ("colmap", "opencv")
 # OpenCV SIFT keypoint -> COLMAP pixel convention: +0.5 for the convention, -0.25 for
 # OpenCV's upsampling offset (module docstring).
 OPENCV_SIFT_TO_COLMAP = 0.25
 FEATURES = ("sift", "colmap-sift")
+# COLMAP's focal-length prior for images without EXIF data, times max(width, height).
+DEFAULT_FOCAL_FACTOR = 1.2
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
 
 
@@ -321,6 +325,43 @@ def covisibility_ranking(observed: dict[int, np.ndarray], names: dict[int, str],
     return ranked, overlaps
 
 
+# The detection settings a prepared scene was made with, beside its keypoint file, so
+# that images localised against it later get their keypoints the same way.
+DETECTION_FIELDS = ("features", "max_keypoints", "pixel_convention", "undistort")
+
+
+def detection_options_path(keypoint_file: str | pathlib.Path) -> pathlib.Path:
+    """`desc_cache/<kind>/<scene>.npy` -> `desc_cache/<kind>/<scene>.detection.json`."""
+    keypoint_file = pathlib.Path(keypoint_file)
+    return keypoint_file.with_name(keypoint_file.stem + ".detection.json")
+
+
+def write_detection_options(keypoint_file: str | pathlib.Path, options: PrepareOptions
+                            ) -> pathlib.Path:
+    """Records `options`' detection fields beside a scene's keypoint file."""
+    path = detection_options_path(keypoint_file)
+    fields = {field: getattr(options, field) for field in DETECTION_FIELDS}
+    path.write_text(json.dumps(fields, indent=2) + "\n")
+    return path
+
+
+def read_detection_options(keypoint_file: str | pathlib.Path) -> Optional[dict]:
+    """The detection fields recorded beside a keypoint file, or None when there are none
+    (released datasets)."""
+    path = detection_options_path(keypoint_file)
+    if not path.is_file():
+        return None
+    try:
+        fields = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: unreadable detection settings ({error})") from error
+    unknown = sorted(set(fields) - set(DETECTION_FIELDS)) if isinstance(fields, dict) else None
+    if unknown is None or unknown:
+        raise ValueError(f"{path}: expected a JSON object with fields {DETECTION_FIELDS}, "
+                         f"got {fields!r}")
+    return fields
+
+
 def read_name_list(path: str | pathlib.Path) -> list[str]:
     """Image names, one per line; blank lines and `#` comments skipped, order kept."""
     names = []
@@ -366,14 +407,43 @@ def list_image_files(image_dir: pathlib.Path) -> list[str]:
                   if path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def _detect(path: pathlib.Path, model_image: ModelImage, options: PrepareOptions
-            ) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Keypoints (pixels in the chosen convention, undistorted if asked), colours and
-    descriptors of one image, unique; None when the file is missing or unreadable."""
+def pinhole_prior_camera(width: int, height: int, focal: Optional[float] = None
+                         ) -> pycolmap.Camera:
+    """A SIMPLE_PINHOLE camera for an image without known intrinsics.
+
+    The focal length defaults to COLMAP's prior for images without EXIF data,
+    1.2 * max(width, height); the principal point is the image centre (w / 2, h / 2) in
+    COLMAP's pixel convention.
+    """
+    if width < 1 or height < 1:
+        raise ValueError(f"pinhole_prior_camera: image size must be positive, got "
+                         f"{width}x{height}")
+    focal = DEFAULT_FOCAL_FACTOR * max(width, height) if focal is None else float(focal)
+    if not focal > 0:
+        raise ValueError(f"pinhole_prior_camera: focal length must be positive, got {focal}")
+    return pycolmap.Camera(model="SIMPLE_PINHOLE", width=int(width), height=int(height),
+                           params=[focal, width / 2, height / 2])
+
+
+def detect_image(path: str | pathlib.Path, camera: pycolmap.Camera, options: PrepareOptions
+                 ) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Keypoints of one image as the scenes of `build_scene` hold them.
+
+    Detection with `options.features` (at most `options.max_keypoints`), coordinates in
+    `options.pixel_convention`, undistorted through `camera` when `options.undistort`
+    (and the camera has distortion), duplicates removed.
+
+    Returns:
+      keypoints (n, 2) float64 pixels sorted by (x, y), colours (n, 3) uint8 (read at the
+      detected location), descriptors (n, 128) float32; None when the file is missing or
+      unreadable.
+    Raises:
+      ValueError: the image size differs from the camera's.
+    """
+    path = pathlib.Path(path)
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
     if bgr is None:
         return None
-    camera = model_image.camera
     height, width = bgr.shape[:2]
     if (width, height) != (camera.width, camera.height):
         raise ValueError(f"{path}: image is {width}x{height} but its camera {camera.camera_id} "
@@ -394,6 +464,25 @@ def _detect(path: pathlib.Path, model_image: ModelImage, options: PrepareOptions
     if options.undistort and not camera.is_undistorted():
         keypoints = undistort_keypoints(camera, keypoints)
     return unique_keypoints(keypoints, colors, descriptors)
+
+
+def tie_database_points(scene: Scene) -> None:
+    """Ties each image's observed points to its keypoints, in place, as the reader does.
+
+    Sets `point_ids` / `point_keypoint_index` of every image with `observed_point_ids`
+    by mutual nearest neighbours in pixels (`samples.align_database_points`), so a scene
+    from `build_scene` is used in memory exactly as it would be after writing it in the
+    released format and reading it back with `data.gomatch_format`.
+    """
+    for record in scene.images.values():
+        if record.observed_point_ids is None:
+            continue
+        observed = np.asarray(record.observed_point_ids, np.int64)
+        xyz = scene.point_xyz[scene.point_rows(observed)]
+        keypoint_index, observed_index = align_database_points(
+            np.asarray(record.keypoints, np.float64), record.K, record.R, record.t, xyz)
+        record.point_ids = observed[observed_index]
+        record.point_keypoint_index = keypoint_index
 
 
 def _choose_queries(model: ColmapModel, available: dict[str, int], options: PrepareOptions,
@@ -449,7 +538,7 @@ def build_scene(model_dir: str | pathlib.Path, image_dir: str | pathlib.Path, sc
     ordered = sorted(model.images.values(), key=lambda image: image.name)
     records: dict[int, ImageRecord] = {}
     for model_image in (progress(ordered) if progress is not None else ordered):
-        detected = _detect(image_dir / model_image.name, model_image, options)
+        detected = detect_image(image_dir / model_image.name, model_image.camera, options)
         if detected is None:
             report.missing_images.append(model_image.name)
             continue

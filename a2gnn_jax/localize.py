@@ -1,0 +1,827 @@
+"""Localise new images against a map with a trained matcher.
+
+    python -m a2gnn_jax.localize --map MAP --queries IMG [IMG ...] --checkpoint CKPT
+                                 --out poses.txt [--pairs FILE] [options]
+
+The map is a COLMAP model directory, prepared in memory as `prepare colmap` would (images
+from --map-images, or an `images` folder found beside the model), or a prepared dataset
+(a folder holding datasets.yml + data_processed: written by `prepare colmap`, or the
+released GoMatch files). Each database image keeps the map's 3D points tied to its own
+keypoints, as the evaluation's samples do.
+
+Per query:
+1. keypoints detected as the map's were (detector, pixel convention, undistortion; a
+   prepared dataset records them beside its keypoints, released ones use the released
+   recipe);
+2. intrinsics from the map when the image is one of its images (its camera only, never its
+   pose; the image is then also left out of its own database), else a pinhole camera with
+   `--focal` or COLMAP's prior 1.2 * max(width, height) and the principal point at the
+   image centre;
+3. database images from an hloc pairs file (`query db` per line, best first), or, without
+   one, every database image matched and the `--topk` with the most accepted matches
+   kept;
+4. each database image matched on its own, accepted matches (classifier probability above
+   the model's `match_threshold`) merged by 3D point id over the kept images (the
+   reference's evaluation, merge after matching), then PnP-RANSAC on the merged matches
+   (`pose.estimate_pose`, the reference's solver and settings).
+
+Outputs: `--out` is in hloc's format, one `name qw qx qy qz tx ty tz` line per localised
+image (world-to-camera, `x_cam = R X + t`, quaternion w first as in COLMAP) and nothing
+else, so hloc's readers parse it. Beside it, `<out stem>_status.tsv` lists every query,
+localised or not, with its number of RANSAC inliers and matches, the database images used,
+where its intrinsics came from, and, for a query that could not be localised, why.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import os
+import pathlib
+import sys
+import tempfile
+from typing import Callable, Iterable, Optional, Sequence
+
+import cv2
+import numpy as np
+import pycolmap
+import tqdm
+import yaml
+
+from a2gnn_jax import evaluation
+from a2gnn_jax import model as model_lib
+from a2gnn_jax import pose as pose_lib
+from a2gnn_jax.config import ModelConfig
+from a2gnn_jax.data import colmap
+from a2gnn_jax.data import gomatch_format
+from a2gnn_jax.data.batching import DEFAULT_BUCKETS, bucket_size
+from a2gnn_jax.data.records import BadSampleError, Scene
+from a2gnn_jax.data.samples import EVAL_NPTS, pixels_to_bearing, project_normalized
+
+MIN_POINTS = model_lib.MIN_POINTS_PER_SIDE
+DEFAULT_TOPK = 10
+DEFAULT_BATCH_SIZE = 8
+# The detection recipe of the released GoMatch / DGC-GNN files (no record beside them).
+RELEASED_DETECTION = dict(features="sift", max_keypoints=1024, pixel_convention="opencv",
+                          undistort=False)
+STATUS_COLUMNS = ("name", "status", "inliers", "matches", "intrinsics", "database", "reason")
+
+
+class QueryFailure(Exception):
+    """A query that cannot be localised; the message is the reason written out."""
+
+
+# ------------------------------------------------------------------------------ the map
+@dataclasses.dataclass
+class DatabaseImage:
+    """One database image's side of a match: its tied 3D points (n of them).
+
+    Attributes:
+      image_id, name: the image in the map.
+      point_ids: (n,) int64 map point ids, in the image's keypoint order.
+      pts3d: (n, 2) float32 bearing vectors in this image's camera.
+      xyz: (n, 3) float32 world coordinates.
+      color3d: (n, 3) float32 colours in [-1, 1].
+    """
+
+    image_id: int | str
+    name: str
+    point_ids: np.ndarray
+    pts3d: np.ndarray
+    xyz: np.ndarray
+    color3d: np.ndarray
+
+
+@dataclasses.dataclass
+class LocalizationMap:
+    """What localisation needs of a map.
+
+    Attributes:
+      name: for messages (the model or dataset path).
+      database: usable database images, sorted by name.
+      cameras: image name -> camera (pinhole K, and the distortion model where the map has
+        one) of every image of the map, for queries that are map images.
+      detection: how the map's keypoints were detected.
+      image_root: the folder the map's image names are relative to, when known.
+      left_out: database image name -> why it is not usable.
+    """
+
+    name: str
+    database: list[DatabaseImage]
+    cameras: dict[str, pycolmap.Camera]
+    detection: colmap.PrepareOptions
+    image_root: Optional[pathlib.Path] = None
+    left_out: dict[str, str] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        self._by_name = {image.name: image for image in self.database}
+
+    def find_name(self, name: str, names: Iterable[str]) -> Optional[str]:
+        """`name` if it is in `names`, else the one entry with the same file name."""
+        names = set(names)
+        if name in names:
+            return name
+        base = pathlib.PurePosixPath(name).name
+        candidates = [candidate for candidate in names
+                      if pathlib.PurePosixPath(candidate).name == base]
+        return candidates[0] if len(candidates) == 1 else None
+
+    def find_camera_name(self, name: str) -> Optional[str]:
+        return self.find_name(name, self.cameras)
+
+    def find_database(self, name: str) -> Optional[DatabaseImage]:
+        found = self.find_name(name, self._by_name)
+        return None if found is None else self._by_name[found]
+
+
+def _colors_to_unit_range(rgb: np.ndarray) -> np.ndarray:
+    return ((np.asarray(rgb) / 255) * 2 - 1).astype(np.float32)
+
+
+def database_image(scene: Scene, image_id, max_points: int, rng: np.random.Generator
+                   ) -> DatabaseImage | str:
+    """The database side of one map image, or the reason it is not usable.
+
+    As the evaluation's per-image samples: the image's tied points in their tied order,
+    bearing vectors in this image's camera; more than `max_points` are subsampled at random
+    (kept in order), fewer than the network's minimum make the image unusable.
+    """
+    record = scene.images[image_id]
+    if record.point_ids is None or len(record.point_ids) == 0:
+        return "no 3D point tied to its keypoints"
+    point_ids = np.asarray(record.point_ids, np.int64)
+    if len(point_ids) < MIN_POINTS:
+        return f"{len(point_ids)} tied 3D points, fewer than {MIN_POINTS}"
+    if len(point_ids) > max_points:
+        point_ids = point_ids[np.sort(rng.choice(len(point_ids), max_points, replace=False))]
+    rows = scene.point_rows(point_ids)
+    xyz = scene.point_xyz[rows]
+    return DatabaseImage(
+        image_id=image_id, name=record.name, point_ids=point_ids,
+        pts3d=project_normalized(record.R, record.t, xyz)[0].astype(np.float32),
+        xyz=xyz.astype(np.float32), color3d=_colors_to_unit_range(scene.point_rgb[rows]))
+
+
+def _database_of_scene(scene: Scene, max_points: int, seed: int
+                       ) -> tuple[list[DatabaseImage], dict[str, str]]:
+    rng = np.random.default_rng(seed)
+    database, left_out = [], {}
+    for image_id, record in sorted(scene.images.items(), key=lambda item: item[1].name):
+        image = database_image(scene, image_id, max_points, rng)
+        if isinstance(image, str):
+            left_out[record.name] = image
+        else:
+            database.append(image)
+    return database, left_out
+
+
+def resolve_detection(recorded: dict, overrides: dict, where: str) -> colmap.PrepareOptions:
+    """The map's detection settings with the user's explicit choices on top.
+
+    A choice that differs from what the map was made with is honoured with a warning: the
+    query's keypoints then differ from the database's in kind.
+    """
+    fields = dict(recorded)
+    for field, value in overrides.items():
+        if value is None:
+            continue
+        if field in fields and fields[field] != value:
+            print(f"warning: {where} was prepared with {field}={fields[field]!r}; using "
+                  f"{field}={value!r} for the queries as asked", file=sys.stderr)
+        fields[field] = value
+    return colmap.PrepareOptions(**fields)
+
+
+def is_colmap_model(path: pathlib.Path) -> bool:
+    return path.is_dir() and all(
+        any((path / f"{stem}{suffix}").is_file() for suffix in (".bin", ".txt"))
+        for stem in ("cameras", "images", "points3D"))
+
+
+def find_model_images(model_dir: pathlib.Path) -> pathlib.Path:
+    """The `images` folder of a COLMAP project: in the model folder or up to two above it
+    (`<project>/sparse/0` -> `<project>/images`)."""
+    model_dir = model_dir.resolve()
+    for folder in (model_dir, model_dir.parent, model_dir.parent.parent):
+        if (folder / "images").is_dir():
+            return folder / "images"
+    raise FileNotFoundError(f"{model_dir}: no 'images' folder in it or up to two folders "
+                            f"above it; give the map's images with --map-images DIR")
+
+
+def load_colmap_map(model_dir: str | pathlib.Path, image_dir: str | pathlib.Path,
+                    detection: colmap.PrepareOptions, max_points: int = EVAL_NPTS[1],
+                    seed: int = 0, progress: Optional[Callable[[Iterable], Iterable]] = None
+                    ) -> LocalizationMap:
+    """A map from a COLMAP model and its images, prepared in memory as `prepare colmap`.
+
+    Every registered image whose file can be read is a database image; keypoints are
+    detected with `detection` and the model's points tied to them as the dataset reader
+    does (`colmap.tie_database_points`).
+    """
+    model_dir, image_dir = pathlib.Path(model_dir), pathlib.Path(image_dir)
+    options = dataclasses.replace(detection, query_names=(), pairs=None)
+    scene, report = colmap.build_scene(model_dir, image_dir, "map", options, progress)
+    colmap.tie_database_points(scene)
+    database, left_out = _database_of_scene(scene, max_points, seed)
+    left_out.update({name: "image file missing or unreadable"
+                     for name in report.missing_images})
+    reconstruction = pycolmap.Reconstruction(str(model_dir))
+    cameras = {image.name: reconstruction.cameras[image.camera_id]
+               for image in reconstruction.images.values() if image.has_pose}
+    return LocalizationMap(name=str(model_dir), database=database, cameras=cameras,
+                           detection=detection, image_root=image_dir, left_out=left_out)
+
+
+def _only(choices: Sequence[str], what: str, flag: str, where: str) -> str:
+    if len(choices) != 1:
+        raise ValueError(f"{where}: {len(choices)} {what}s ({', '.join(choices)}); choose one "
+                         f"with {flag}")
+    return choices[0]
+
+
+def pinhole_camera(K: np.ndarray, width: int, height: int) -> pycolmap.Camera:
+    """A PINHOLE camera with intrinsics K (fx, fy, cx, cy)."""
+    return pycolmap.Camera(model="PINHOLE", width=int(width), height=int(height),
+                           params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+
+
+def load_dataset_map(dataset_root: str | pathlib.Path, detection_overrides: dict,
+                     dataset: Optional[str] = None, split: Optional[str] = None,
+                     scene_name: Optional[str] = None, max_points: int = EVAL_NPTS[1],
+                     seed: int = 0) -> LocalizationMap:
+    """A map from one scene of a prepared dataset (datasets.yml + data_processed).
+
+    `dataset`, `split` and `scene_name` may be left out where the file has only one.
+    Queries that are images of the scene get its K (the dataset keeps no distortion model).
+    """
+    dataset_root = pathlib.Path(dataset_root)
+    yml_path = dataset_root / "datasets.yml"
+    try:
+        entries = yaml.safe_load(yml_path.read_text())
+    except (OSError, yaml.YAMLError) as error:
+        raise ValueError(f"{yml_path}: cannot read the dataset list ({error})") from error
+    if not isinstance(entries, dict) or not entries:
+        raise ValueError(f"{yml_path}: expected a mapping of dataset entries, got {entries!r}")
+    dataset = dataset or _only(sorted(entries), "dataset", "--dataset", str(yml_path))
+    config = gomatch_format.read_dataset_config(yml_path, dataset)
+    split = split or _only(sorted(config.splits), "split", "--split", f"{yml_path} {dataset}")
+    if split not in config.splits:
+        raise ValueError(f"{yml_path}: dataset {dataset!r} has no split {split!r}; splits: "
+                         f"{sorted(config.splits)}")
+    scene_name = scene_name or _only(list(config.splits[split]), "scene", "--scene",
+                                     f"{yml_path} {dataset}/{split}")
+    if scene_name not in config.splits[split]:
+        raise ValueError(f"{yml_path}: split {split!r} of dataset {dataset!r} has no scene "
+                         f"{scene_name!r}; scenes: {list(config.splits[split])}")
+    one_scene = dataclasses.replace(config, splits={split: (scene_name,)})
+    skipped = gomatch_format.SkipCounter()
+    scenes = gomatch_format.load_scenes(dataset_root, one_scene, split, on_bad="skip",
+                                        skipped=skipped)
+    if not scenes:
+        raise ValueError(f"{yml_path}: scene {scene_name!r} could not be read: {skipped}")
+    scene = scenes[0]
+    keypoint_file = (dataset_root / config.data_processed_dir / "desc_cache"
+                     / gomatch_format.KEYPOINT_DIRS["SIFT1024"] / f"{scene_name}.npy")
+    recorded = colmap.read_detection_options(keypoint_file) or RELEASED_DETECTION
+    detection = resolve_detection(recorded, detection_overrides,
+                                  f"dataset {dataset!r} scene {scene_name!r}")
+    database, left_out = _database_of_scene(scene, max_points, seed)
+    cameras = {record.name: pinhole_camera(record.K, record.width, record.height)
+               for record in scene.images.values()}
+    return LocalizationMap(name=f"{dataset_root} ({dataset}/{split}/{scene_name})",
+                           database=database, cameras=cameras, detection=detection,
+                           image_root=dataset_root / config.data_dir, left_out=left_out)
+
+
+# ---------------------------------------------------------------------------- the query
+@dataclasses.dataclass
+class QueryImage:
+    """A query image ready to match (M keypoints).
+
+    Attributes:
+      name: the name written to the pose file.
+      map_name: the name of the same image in the map, if it is one (its intrinsics were
+        used; it is left out of its own database).
+      K: (3, 3) float64 pinhole intrinsics of the keypoints.
+      intrinsics: where K came from ("map", "--focal", "prior 1.2*max(w,h)").
+      pts2d: (M, 2) float32 bearing vectors; color2d: (M, 3) float32 in [-1, 1].
+    """
+
+    name: str
+    map_name: Optional[str]
+    K: np.ndarray
+    intrinsics: str
+    pts2d: np.ndarray
+    color2d: np.ndarray
+
+    @property
+    def num_keypoints(self) -> int:
+        return len(self.pts2d)
+
+
+def query_name(path: pathlib.Path, image_root: Optional[pathlib.Path]) -> str:
+    """The image's path relative to the map's image folder when it lies under it (the
+    name COLMAP and the pairs files use), else the path as given."""
+    if image_root is not None:
+        # Absolute paths first: an image folder of symbolic links is still that folder.
+        for inside, root in ((pathlib.Path(os.path.abspath(path)),
+                              pathlib.Path(os.path.abspath(image_root))),
+                             (path.resolve(), image_root.resolve())):
+            try:
+                return inside.relative_to(root).as_posix()
+            except ValueError:
+                continue
+    return path.as_posix()
+
+
+def image_size(path: pathlib.Path) -> tuple[int, int]:
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
+    if image is None:
+        raise QueryFailure("image file missing or unreadable")
+    return int(image.shape[1]), int(image.shape[0])
+
+
+def prepare_query(path: str | pathlib.Path, localization_map: LocalizationMap,
+                  focal: Optional[float] = None, max_points: int = EVAL_NPTS[1],
+                  seed: int = 0) -> QueryImage:
+    """Detects the query's keypoints as the map's and gives it intrinsics.
+
+    Raises:
+      QueryFailure: unreadable image, image size unlike its camera in the map, or fewer
+        keypoints than the network needs.
+    """
+    path = pathlib.Path(path)
+    name = query_name(path, localization_map.image_root)
+    map_name = localization_map.find_camera_name(name)
+    if map_name is not None:
+        camera, intrinsics = localization_map.cameras[map_name], "map"
+    else:
+        width, height = image_size(path)
+        camera = colmap.pinhole_prior_camera(width, height, focal)
+        intrinsics = "--focal" if focal is not None else (
+            f"prior {colmap.DEFAULT_FOCAL_FACTOR:g}*max(w,h)")
+    try:
+        detected = colmap.detect_image(path, camera, localization_map.detection)
+    except ValueError as error:
+        raise QueryFailure(str(error)) from error
+    if detected is None:
+        raise QueryFailure("image file missing or unreadable")
+    keypoints, colors, _ = detected
+    if len(keypoints) > max_points:
+        keep = np.sort(np.random.default_rng(seed).choice(len(keypoints), max_points,
+                                                          replace=False))
+        keypoints, colors = keypoints[keep], colors[keep]
+    if len(keypoints) < MIN_POINTS:
+        raise QueryFailure(f"{len(keypoints)} keypoints, fewer than {MIN_POINTS}")
+    K = np.asarray(camera.calibration_matrix(), np.float64)
+    return QueryImage(name=name, map_name=map_name, K=K, intrinsics=intrinsics,
+                      pts2d=pixels_to_bearing(keypoints, K).astype(np.float32),
+                      color2d=_colors_to_unit_range(colors))
+
+
+# ---------------------------------------------------------------------------- matching
+def pad_inputs(query: QueryImage, databases: Sequence[DatabaseImage], batch_size: int,
+               buckets: Sequence[int] = DEFAULT_BUCKETS) -> dict[str, np.ndarray]:
+    """The network inputs of one query against each database image, padded.
+
+    Returns (B = batch_size, M / N the 2D / 3D bucket): pts2d (B, M, 2), color2d
+    (B, M, 3), mask2d (B, M), pts3d (B, N, 2), color3d (B, N, 3), mask3d (B, N),
+    sample_valid (B,): sample b is the query against databases[b]; the rest are fillers
+    with no valid point. Padding is zero.
+    """
+    if not 0 < len(databases) <= batch_size:
+        raise ValueError(f"pad_inputs: {len(databases)} database images for a batch of "
+                         f"{batch_size}")
+    m = query.num_keypoints
+    largest = max(len(image.point_ids) for image in databases)
+    M, N = bucket_size(m, buckets), bucket_size(largest, buckets)
+    if M is None or N is None:
+        raise ValueError(f"pad_inputs: {m} keypoints / {largest} 3D points, more than the "
+                         f"largest bucket {max(buckets)}")
+    inputs = dict(
+        pts2d=np.zeros((batch_size, M, 2), np.float32),
+        color2d=np.zeros((batch_size, M, 3), np.float32),
+        mask2d=np.zeros((batch_size, M), bool),
+        pts3d=np.zeros((batch_size, N, 2), np.float32),
+        color3d=np.zeros((batch_size, N, 3), np.float32),
+        mask3d=np.zeros((batch_size, N), bool),
+        sample_valid=np.zeros((batch_size,), bool))
+    for b, image in enumerate(databases):
+        n = len(image.point_ids)
+        inputs["pts2d"][b, :m] = query.pts2d
+        inputs["color2d"][b, :m] = query.color2d
+        inputs["mask2d"][b, :m] = True
+        inputs["pts3d"][b, :n] = image.pts3d
+        inputs["color3d"][b, :n] = image.color3d
+        inputs["mask3d"][b, :n] = True
+        inputs["sample_valid"][b] = True
+    return inputs
+
+
+class Matcher:
+    """Matches one query against database images, `batch_size` pairs per network call.
+
+    The network call is evaluate's (`evaluation.NetworkMatcher`): a match is a pair of the
+    mutual assignment whose outlier-classifier probability is above `threshold` (default:
+    the config's `match_threshold`; 0 or below: every pair).
+    """
+
+    def __init__(self, params, config: ModelConfig, batch_size: int = DEFAULT_BATCH_SIZE,
+                 threshold: Optional[float] = None,
+                 buckets: Sequence[int] = DEFAULT_BUCKETS):
+        if batch_size < 1:
+            raise ValueError(f"Matcher: batch_size must be >= 1, got {batch_size}")
+        self.network = evaluation.NetworkMatcher(params, config, "localize", threshold)
+        self.config = config
+        self.threshold = self.network.threshold
+        self.batch_size = batch_size
+        self.buckets = tuple(buckets)
+
+    def __call__(self, query: QueryImage, databases: Sequence[DatabaseImage]
+                 ) -> list[np.ndarray]:
+        """The accepted matches per database image: one (n_i, M) bool array each (n_i its
+        points, M the query's keypoints)."""
+        accepted_per_image = []
+        for start in range(0, len(databases), self.batch_size):
+            chunk = list(databases[start:start + self.batch_size])
+            accepted, _ = self.network.match(
+                pad_inputs(query, chunk, self.batch_size, self.buckets))
+            for b, image in enumerate(chunk):
+                accepted_per_image.append(accepted[b, :len(image.point_ids),
+                                                   :query.num_keypoints])
+        return accepted_per_image
+
+
+def merge_matches(databases: Sequence[DatabaseImage], accepted: Sequence[np.ndarray]
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Accepted matches of several database images merged by 3D point id.
+
+    As the reference's merge after matching: a (3D point, keypoint) pair is a match when
+    at least one image accepted it (its merged score, the maximum over the images, is
+    then positive); matches are ordered by point id, then keypoint index (row-major over
+    the merged points, the order RANSAC sees in evaluate).
+
+    Args:
+      databases: the k database images; accepted: their (n_i, M) bool arrays.
+    Returns:
+      point_ids (P,) int64, keypoint_index (P,) int64, xyz (P, 3) float32 of the matches.
+    """
+    ids, keypoints, xyz = [], [], []
+    for image, image_accepted in zip(databases, accepted):
+        rows, cols = np.nonzero(image_accepted)
+        ids.append(image.point_ids[rows])
+        keypoints.append(cols.astype(np.int64))
+        xyz.append(image.xyz[rows])
+    if not ids:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3), np.float32)
+    ids, keypoints, xyz = np.concatenate(ids), np.concatenate(keypoints), np.concatenate(xyz)
+    pairs = np.stack([ids, keypoints], axis=1)
+    _, first = np.unique(pairs, axis=0, return_index=True)   # sorted by (id, keypoint)
+    return ids[first], keypoints[first], xyz[first].reshape(-1, 3)
+
+
+# ------------------------------------------------------------------------- localisation
+@dataclasses.dataclass
+class Localization:
+    """The result of one query.
+
+    Attributes:
+      name: the query's name; success: a pose was found.
+      R: (3, 3), t: (3,) world-to-camera pose, None on failure.
+      num_inliers, num_matches: RANSAC inliers among the merged matches.
+      database: names of the database images the matches came from.
+      intrinsics: where the query's K came from ("" when it failed before).
+      reason: why it failed (empty on success).
+    """
+
+    name: str
+    success: bool
+    R: Optional[np.ndarray] = None
+    t: Optional[np.ndarray] = None
+    num_inliers: int = 0
+    num_matches: int = 0
+    database: tuple[str, ...] = ()
+    intrinsics: str = ""
+    reason: str = ""
+
+
+def _pairs_of(query: QueryImage, pairs: dict[str, list[str]]) -> Optional[list[str]]:
+    for name in (query.name, query.map_name, pathlib.PurePosixPath(query.name).name):
+        if name is not None and name in pairs:
+            return pairs[name]
+    return None
+
+
+def retrieve(query: QueryImage, localization_map: LocalizationMap,
+             pairs: Optional[dict[str, list[str]]], topk: int, matcher: Matcher
+             ) -> tuple[list[DatabaseImage], list[np.ndarray]]:
+    """The query's database images (at most `topk`) and their accepted matches.
+
+    With `pairs`: its listed images in order; without: every database image matched, the
+    `topk` with the most accepted matches kept (ties by name). The query's own map image
+    is never among them.
+    """
+    def is_query(image: DatabaseImage) -> bool:
+        return query.map_name is not None and image.name == query.map_name
+
+    if pairs is not None:
+        listed = _pairs_of(query, pairs)
+        if listed is None:
+            raise QueryFailure("no line for this query in the pairs file")
+        chosen, unknown = [], []
+        for name in listed:
+            image = localization_map.find_database(name)
+            if image is None:
+                unknown.append(name)
+            elif not is_query(image) and all(image.name != other.name for other in chosen):
+                chosen.append(image)
+        if not chosen:
+            detail = f" ({len(unknown)} unknown or unusable: {', '.join(unknown[:3])})" \
+                if unknown else ""
+            raise QueryFailure(f"no usable database image in the pairs file{detail}")
+        chosen = chosen[:topk]
+        return chosen, matcher(query, chosen)
+
+    candidates = [image for image in localization_map.database if not is_query(image)]
+    if not candidates:
+        raise QueryFailure("the map has no usable database image")
+    accepted = matcher(query, candidates)
+    counts = [int(image_accepted.sum()) for image_accepted in accepted]
+    order = sorted(range(len(candidates)), key=lambda i: (-counts[i], candidates[i].name))
+    kept = order[:topk]
+    return [candidates[i] for i in kept], [accepted[i] for i in kept]
+
+
+def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
+                   matcher: Matcher, pairs: Optional[dict[str, list[str]]] = None,
+                   topk: int = DEFAULT_TOPK, focal: Optional[float] = None,
+                   max_points: int = EVAL_NPTS[1], seed: int = 0) -> Localization:
+    """Localises one image file against the map (steps in the module docstring).
+
+    `matcher(query, databases)` gives the accepted matches per database image (`Matcher`).
+    """
+    path = pathlib.Path(path)
+    try:
+        query = prepare_query(path, localization_map, focal, max_points, seed)
+    except QueryFailure as failure:
+        return Localization(name=query_name(path, localization_map.image_root),
+                            success=False, reason=str(failure))
+    try:
+        databases, accepted = retrieve(query, localization_map, pairs, topk, matcher)
+    except QueryFailure as failure:
+        return Localization(name=query.name, success=False, intrinsics=query.intrinsics,
+                            reason=str(failure))
+    _, keypoint_index, xyz = merge_matches(databases, accepted)
+    estimate = pose_lib.estimate_pose(query.pts2d[keypoint_index], xyz)
+    result = Localization(name=query.name, success=estimate.success,
+                          num_matches=len(keypoint_index),
+                          database=tuple(image.name for image in databases),
+                          intrinsics=query.intrinsics, reason=estimate.reason)
+    if estimate.success:
+        result.R, result.t = estimate.R, estimate.t
+        result.num_inliers = int(estimate.inliers.sum())
+    return result
+
+
+# ------------------------------------------------------------------------------ output
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation -> (4,) float64 unit quaternion (w, x, y, z) with w >= 0.
+
+    Shepperd's method: the largest of the four squared components decides which formula
+    is numerically safe.
+    """
+    R = np.asarray(R, np.float64)
+    trace = np.trace(R)
+    squares = np.array([1 + trace, 1 + 2 * R[0, 0] - trace, 1 + 2 * R[1, 1] - trace,
+                        1 + 2 * R[2, 2] - trace])
+    largest = int(np.argmax(squares))
+    root = np.sqrt(squares[largest])   # = 2 * |component|
+    if largest == 0:
+        q = [root / 2, (R[2, 1] - R[1, 2]) / (2 * root), (R[0, 2] - R[2, 0]) / (2 * root),
+             (R[1, 0] - R[0, 1]) / (2 * root)]
+    elif largest == 1:
+        q = [(R[2, 1] - R[1, 2]) / (2 * root), root / 2, (R[0, 1] + R[1, 0]) / (2 * root),
+             (R[0, 2] + R[2, 0]) / (2 * root)]
+    elif largest == 2:
+        q = [(R[0, 2] - R[2, 0]) / (2 * root), (R[0, 1] + R[1, 0]) / (2 * root), root / 2,
+             (R[1, 2] + R[2, 1]) / (2 * root)]
+    else:
+        q = [(R[1, 0] - R[0, 1]) / (2 * root), (R[0, 2] + R[2, 0]) / (2 * root),
+             (R[1, 2] + R[2, 1]) / (2 * root), root / 2]
+    q = np.asarray(q) / np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def status_path(out: pathlib.Path) -> pathlib.Path:
+    """`poses.txt` -> `poses_status.tsv` beside it."""
+    return out.with_name(f"{out.stem}_status.tsv")
+
+
+def pose_lines(results: Sequence[Localization]) -> list[str]:
+    """hloc pose lines `name qw qx qy qz tx ty tz` of the localised queries."""
+    lines = []
+    for result in results:
+        if not result.success:
+            continue
+        if any(character.isspace() for character in result.name):
+            raise ValueError(f"query name {result.name!r} contains white space, which the "
+                             f"hloc pose format cannot hold")
+        values = np.concatenate([rotation_to_quaternion(result.R), result.t])
+        lines.append(" ".join([result.name] + [repr(float(value)) for value in values]))
+    return lines
+
+
+def _write_atomically(path: pathlib.Path, write: Callable) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, staging = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(handle, "w", newline="") as stream:
+            write(stream)
+        os.replace(staging, path)
+    finally:
+        if os.path.exists(staging):
+            os.remove(staging)
+
+
+def write_results(out: pathlib.Path, results: Sequence[Localization]) -> pathlib.Path:
+    """Writes the hloc pose file and its status table; returns the status table's path."""
+    lines = pose_lines(results)
+    _write_atomically(out, lambda stream: stream.write("".join(f"{line}\n" for line in lines)))
+    status = status_path(out)
+
+    def write_status(stream):
+        writer = csv.writer(stream, delimiter="\t", lineterminator="\n")
+        writer.writerow(STATUS_COLUMNS)
+        for result in results:
+            writer.writerow([result.name, "localized" if result.success else "failed",
+                             result.num_inliers, result.num_matches, result.intrinsics,
+                             ",".join(result.database), result.reason])
+    _write_atomically(status, write_status)
+    return status
+
+
+def read_poses(path: str | pathlib.Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """An hloc pose file -> name -> (R (3, 3), t (3,)) world-to-camera."""
+    poses = {}
+    for line_number, line in enumerate(pathlib.Path(path).read_text().splitlines(), 1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != 8:
+            raise ValueError(f"{path}:{line_number}: expected 'name qw qx qy qz tx ty tz', "
+                             f"got {line!r}")
+        values = np.asarray(fields[1:], np.float64)
+        w, x, y, z = values[:4] / np.linalg.norm(values[:4])
+        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        poses[fields[0]] = (R, values[4:])
+    return poses
+
+
+# ------------------------------------------------------------------------------- the CLI
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m a2gnn_jax.localize",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Localise images against a COLMAP map (or a prepared dataset) with a "
+                    "trained A2-GNN / GoMatch matcher; writes hloc-style poses.",
+        epilog=__doc__.split("\n\n", 2)[2])
+    parser.add_argument("--map", required=True, type=pathlib.Path,
+                        help="COLMAP model directory (cameras, images, points3D), or a "
+                             "prepared dataset folder holding datasets.yml")
+    parser.add_argument("--queries", required=True, nargs="+", type=pathlib.Path,
+                        metavar="IMG", help="query image files")
+    parser.add_argument("--checkpoint", required=True, type=pathlib.Path,
+                        help="our orbax parameter directory or a reference .ckpt file")
+    parser.add_argument("--out", required=True, type=pathlib.Path,
+                        help="hloc pose file to write; <stem>_status.tsv is written beside it")
+    parser.add_argument("--pairs", type=pathlib.Path, default=None,
+                        help="hloc pairs file, 'query_name db_name' per line, best first. "
+                             "Without it every database image is matched (in batches) and "
+                             "the --topk with the most accepted matches are kept: fine for "
+                             "maps of a few hundred images")
+    parser.add_argument("--topk", type=_positive_int, default=DEFAULT_TOPK,
+                        help="database images whose matches are merged (default: "
+                             "%(default)s)")
+    parser.add_argument("--map-images", type=pathlib.Path, default=None,
+                        help="images of a COLMAP map (default: an 'images' folder in the "
+                             "model folder or up to two folders above it)")
+    parser.add_argument("--dataset", default=None,
+                        help="entry of the prepared dataset's datasets.yml (default: its only one)")
+    parser.add_argument("--split", default=None, help="split of that entry (default: its only one)")
+    parser.add_argument("--scene", default=None, help="scene of that split (default: its only one)")
+    parser.add_argument("--focal", type=_positive_float, default=None,
+                        help="focal length in pixels of queries that are not map images "
+                             "(default: COLMAP's prior 1.2 x max(width, height)); principal "
+                             "point at the image centre; no lens distortion. Queries that "
+                             "are map images use the map's camera")
+    parser.add_argument("--features", choices=colmap.FEATURES, default=None,
+                        help="keypoint detector (default: the map's: 'sift' for a COLMAP "
+                             "model, as recorded for a prepared dataset)")
+    parser.add_argument("--max-keypoints", type=_positive_int, default=None,
+                        help="keypoints per image at most (default: the map's, 1024)")
+    parser.add_argument("--pixel-convention", choices=colmap.PIXEL_CONVENTIONS, default=None,
+                        help="default: the map's ('colmap' for a COLMAP model; 'opencv' for "
+                             "released datasets). See `prepare colmap --help`")
+    parser.add_argument("--ignore-distortion", action="store_const", const=False,
+                        dest="undistort", default=None,
+                        help="keep distorted keypoints (default for a COLMAP map: undistort "
+                             "them through the camera model)")
+    parser.add_argument("--match-threshold", type=float, default=None,
+                        help="classifier probability above which a match is accepted "
+                             "(default: the checkpoint's model.match_threshold; 0: every "
+                             "pair of the mutual assignment), as evaluate's --or-threshold")
+    parser.add_argument("--batch-size", type=_positive_int, default=DEFAULT_BATCH_SIZE,
+                        help="query-database pairs per network call (default: %(default)s)")
+    parser.add_argument("--max-points", type=_positive_int, default=EVAL_NPTS[1],
+                        help="points per side at most; more are subsampled at random "
+                             "(default: %(default)s, the largest padding bucket)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of that subsampling (default: %(default)s)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out (and its status table)")
+    return parser
+
+
+def load_map(args: argparse.Namespace) -> LocalizationMap:
+    overrides = dict(features=args.features, max_keypoints=args.max_keypoints,
+                     pixel_convention=args.pixel_convention, undistort=args.undistort)
+    if (args.map / "datasets.yml").is_file():
+        return load_dataset_map(args.map, overrides, args.dataset, args.split, args.scene,
+                                args.max_points, args.seed)
+    if is_colmap_model(args.map):
+        image_dir = args.map_images or find_model_images(args.map)
+        detection = colmap.PrepareOptions(
+            **{field: value for field, value in overrides.items() if value is not None})
+        colmap.quiet_pycolmap()
+        return load_colmap_map(
+            args.map, image_dir, detection, args.max_points, args.seed,
+            progress=lambda items: tqdm.tqdm(items, desc="map: detecting", unit="image"))
+    raise ValueError(f"--map {args.map}: neither a COLMAP model directory (cameras, images, "
+                     f"points3D .bin or .txt) nor a prepared dataset (datasets.yml)")
+
+
+def run(args: argparse.Namespace) -> int:
+    out: pathlib.Path = args.out
+    existing = [path for path in (out, status_path(out)) if path.exists()]
+    if existing and not args.overwrite:
+        print(f"error: {', '.join(map(str, existing))} exist(s); pass --overwrite to replace",
+              file=sys.stderr)
+        return 2
+    if args.max_points > max(DEFAULT_BUCKETS):
+        print(f"error: --max-points {args.max_points} is above the largest padding bucket "
+              f"{max(DEFAULT_BUCKETS)}", file=sys.stderr)
+        return 2
+    from a2gnn_jax.convert import load_any_checkpoint   # deferred: reads torch files too
+
+    try:
+        params, config = load_any_checkpoint(args.checkpoint)
+        localization_map = load_map(args)
+        pairs = colmap.read_pairs(args.pairs) if args.pairs else None
+    except (OSError, ValueError, BadSampleError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if not localization_map.database:
+        print(f"error: {localization_map.name}: no usable database image "
+              f"({len(localization_map.left_out)} left out)", file=sys.stderr)
+        return 2
+    print(f"map {localization_map.name}: {len(localization_map.database)} database images"
+          + (f" ({len(localization_map.left_out)} left out)" if localization_map.left_out
+             else ""))
+    matcher = Matcher(params, config, args.batch_size, args.match_threshold)
+    results = []
+    for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
+        results.append(localize_query(path, localization_map, matcher, pairs, args.topk,
+                                      args.focal, args.max_points, args.seed))
+    status = write_results(out, results)
+    localized = sum(result.success for result in results)
+    print(f"localized {localized} / {len(results)} queries; poses in {out}, per-query "
+          f"status in {status}")
+    for result in results:
+        if not result.success:
+            print(f"  {result.name}: {result.reason}")
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    return run(build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,333 @@
+"""`localize` on held-out fox queries, against what evaluate reports for them.
+
+The evaluation side is evaluate's pipeline on the same queries and database images:
+`prepare colmap`'s scene written in the released format, read back by
+`evaluation.load_released_dataset`, then `evaluation.evaluate_run` (samples of
+`build_sample(merge="after")`, `pad_batch`, network, merge by max score, PnP, metrics).
+`localize` shares only the network call (`evaluation.NetworkMatcher`) with it. The weights
+are random (a small configuration, for speed): the test is that both give the same poses,
+not that the poses are good. A stub matcher that returns the ground-truth matches checks
+the geometry (intrinsics, keypoints, merge, pose file) against the COLMAP poses.
+
+Queries: the first two that `--query-every 8` picks from the fox model; database: the
+images most co-visible with them, linked into a temporary image folder (a few images keep
+the test fast).
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+import pathlib
+
+import chex
+import jax
+import numpy as np
+import pycolmap
+import pytest
+
+from a2gnn_jax import evaluation, localize, metrics
+from a2gnn_jax import model as model_lib
+from a2gnn_jax.checkpoints import orbax_io
+from a2gnn_jax.config import ModelConfig
+from a2gnn_jax.convert import load_any_checkpoint
+from a2gnn_jax.data import colmap, gomatch_format
+from a2gnn_jax.data.samples import ground_truth_matches
+from conftest import require_shared
+
+TOPK = 4
+MAX_KEYPOINTS = 256
+BATCH_SIZE = 8
+# Small so that its two compilations (evaluate's and the CLI's) stay at a few seconds each.
+SMALL_MODEL = ModelConfig(feature_dim=16, encoder_blocks=1, classifier_blocks=1,
+                          layers=("self", "cross"), sinkhorn_iters=5)
+DETECTION = colmap.PrepareOptions(max_keypoints=MAX_KEYPOINTS)
+# The random classifier's probabilities here lie in about 0.05..0.42 (median 0.26): this
+# threshold accepts about half of the mutual-assignment pairs.
+MATCH_THRESHOLD = 0.25
+
+
+@pytest.fixture(scope="module")
+def fox_dir() -> pathlib.Path:
+    return require_shared("data/fox")
+
+
+@pytest.fixture(scope="module")
+def fox_model(fox_dir) -> colmap.ColmapModel:
+    return colmap.read_colmap_model(fox_dir / "sparse/0")
+
+
+@pytest.fixture(scope="module")
+def subset(fox_dir, fox_model, tmp_path_factory):
+    """Two held-out queries and their most co-visible images, linked into one folder."""
+    names = {image.name: image_id for image_id, image in fox_model.images.items()}
+    queries = colmap.every_nth_query(list(names), 8)[:2]
+    observed = {i: image.observed_point_ids for i, image in fox_model.images.items()}
+    by_id = {i: image.name for i, image in fox_model.images.items()}
+    chosen = set(queries)
+    for query in queries:
+        ranked, _ = colmap.covisibility_ranking(observed, by_id, names[query], sorted(by_id),
+                                                TOPK + 1)
+        chosen.update(by_id[int(i)] for i in ranked)
+    image_dir = tmp_path_factory.mktemp("fox_subset") / "images"
+    image_dir.mkdir()
+    for name in sorted(chosen):
+        os.symlink(fox_dir / "images" / name, image_dir / name)
+    return dict(queries=queries, image_dir=image_dir, images=sorted(chosen))
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """Random weights of the small model (shapes traced, not compiled: fast), saved and
+    restored as the CLI reads them."""
+    shapes = jax.eval_shape(
+        lambda: model_lib.A2GNN(SMALL_MODEL).init(jax.random.PRNGKey(0),
+                                                  model_lib.dummy_batch(SMALL_MODEL)))
+    rng = np.random.default_rng(3)
+    params = jax.tree.map(lambda leaf: (0.3 * rng.normal(size=leaf.shape)).astype(leaf.dtype),
+                          shapes["params"])
+    directory = tmp_path_factory.mktemp("ckpt") / "small"
+    orbax_io.save_params(directory, params, SMALL_MODEL)
+    restored, config = load_any_checkpoint(directory)
+    assert config == SMALL_MODEL
+    return directory, restored
+
+
+@pytest.fixture(scope="module")
+def prepared(fox_dir, subset, tmp_path_factory):
+    """The subset as `prepare colmap` writes it, read back by the dataset reader."""
+    colmap.quiet_pycolmap()
+    options = dataclasses.replace(DETECTION, query_names=tuple(subset["queries"]), topk=TOPK)
+    scene, _ = colmap.build_scene(fox_dir / "sparse/0", subset["image_dir"], "fox", options)
+    root = tmp_path_factory.mktemp("dataset")
+    yml = gomatch_format.write_released_format(root, "fox", [scene], "test")
+    config = gomatch_format.read_dataset_config(yml, "fox")
+    colmap.write_detection_options(
+        root / config.data_processed_dir / "desc_cache/SIFT1024/fox.npy", options)
+    loaded = gomatch_format.load_scenes(root, config, "test")[0]
+    return root, loaded
+
+
+@pytest.fixture(scope="module")
+def evaluated(prepared, checkpoint):
+    """evaluate's per-query records (name -> record) on the prepared subset."""
+    root, _ = prepared
+    dataset = evaluation.load_released_dataset(root, "test")
+    matcher = evaluation.NetworkMatcher(checkpoint[1], SMALL_MODEL, "small", MATCH_THRESHOLD)
+    settings = evaluation.RunSettings(topk=TOPK, merge="after", batch_size=BATCH_SIZE)
+    # Stage timing compiles four more functions; it is not what is compared here.
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(evaluation, "TIMING_BATCHES", 0)
+        run = evaluation.evaluate_run(matcher, dataset, settings, progress=False)
+    return {record["name"]: record for record in run["per_query"]}
+
+
+def read_status(path: pathlib.Path) -> dict[str, dict]:
+    with open(path, newline="") as stream:
+        rows = list(csv.DictReader(stream, delimiter="\t"))
+    return {row["name"]: row for row in rows}
+
+
+@pytest.fixture(scope="module")
+def localized(fox_dir, subset, prepared, checkpoint, tmp_path_factory):
+    """The CLI run on the held-out queries (plus a missing file), pairs = the evaluation's."""
+    _, scene = prepared
+    out_dir = tmp_path_factory.mktemp("localize")
+    pairs = out_dir / "pairs.txt"
+    pairs.write_text("".join(
+        f"{scene.images[q].name} {scene.images[int(d)].name}\n"
+        for q in scene.query_ids for d in scene.images[q].topk))
+    queries = [subset["image_dir"] / name for name in subset["queries"]]
+    missing = subset["image_dir"] / "not_there.jpg"
+    out = out_dir / "poses.txt"
+    code = localize.main([
+        "--map", str(fox_dir / "sparse/0"), "--map-images", str(subset["image_dir"]),
+        "--queries", *map(str, queries + [missing]), "--checkpoint", str(checkpoint[0]),
+        "--out", str(out), "--pairs", str(pairs), "--topk", str(TOPK),
+        "--max-keypoints", str(MAX_KEYPOINTS), "--batch-size", str(BATCH_SIZE),
+        "--match-threshold", str(MATCH_THRESHOLD)])
+    assert code == 0
+    return out
+
+
+def test_cli_poses_give_the_errors_evaluate_reports(localized, evaluated, prepared,
+                                                    fox_model):
+    _, scene = prepared
+    poses = localize.read_poses(localized)
+    status = read_status(localize.status_path(localized))
+    gt = {image.name: image for image in fox_model.images.values()}
+    assert set(evaluated) == set(scene.images[q].name for q in scene.query_ids)
+    assert any(record["success"] for record in evaluated.values()), "nothing to compare"
+    for name, record in evaluated.items():
+        row = status[name]
+        topk = scene.images[next(q for q in scene.query_ids
+                                 if scene.images[q].name == name)].topk[:TOPK]
+        assert row["database"].split(",") == [scene.images[int(i)].name for i in topk]
+        assert row["intrinsics"] == "map"
+        assert int(row["matches"]) == record["n_matches"]
+        assert (row["status"] == "localized") == record["success"]
+        assert (name in poses) == record["success"]
+        if record["success"]:
+            R, t = poses[name]
+            assert int(row["inliers"]) >= 4
+            np.testing.assert_allclose(float(metrics.rotation_error_deg(gt[name].R, R)),
+                                       record["R_err"], rtol=1e-5, atol=1e-3)
+            np.testing.assert_allclose(float(metrics.translation_error(gt[name].t, t)),
+                                       record["t_err"], rtol=1e-5, atol=1e-6)
+
+
+def test_unreadable_query_is_listed_with_its_reason(localized):
+    status = read_status(localize.status_path(localized))
+    assert status["not_there.jpg"]["status"] == "failed"
+    assert status["not_there.jpg"]["reason"] == "image file missing or unreadable"
+    assert "not_there.jpg" not in localize.read_poses(localized)
+
+
+def test_existing_out_is_not_overwritten(tmp_path):
+    out = tmp_path / "poses.txt"
+    out.write_text("kept\n")
+    code = localize.main(["--map", str(tmp_path), "--queries", "q.jpg", "--checkpoint",
+                          str(tmp_path / "none"), "--out", str(out)])
+    assert code == 2
+    assert out.read_text() == "kept\n"
+
+
+@pytest.fixture(scope="module")
+def colmap_map(fox_dir, subset):
+    colmap.quiet_pycolmap()
+    return localize.load_colmap_map(fox_dir / "sparse/0", subset["image_dir"], DETECTION)
+
+
+def test_dataset_map_has_the_database_of_the_colmap_map(prepared, colmap_map):
+    root, _ = prepared
+    dataset_map = localize.load_dataset_map(root, {})
+    assert dataclasses.astuple(dataset_map.detection) == dataclasses.astuple(
+        colmap_map.detection)
+    assert [d.name for d in dataset_map.database] == [d.name for d in colmap_map.database]
+    for from_dataset, from_model in zip(dataset_map.database, colmap_map.database):
+        np.testing.assert_array_equal(from_dataset.point_ids, from_model.point_ids)
+        np.testing.assert_array_equal(from_dataset.pts3d, from_model.pts3d)
+        np.testing.assert_array_equal(from_dataset.color3d, from_model.color3d)
+
+
+def test_without_pairs_keeps_the_images_with_most_accepted_matches(subset, colmap_map,
+                                                                   checkpoint):
+    matcher = localize.Matcher(checkpoint[1], SMALL_MODEL, BATCH_SIZE, MATCH_THRESHOLD)
+    path = subset["image_dir"] / subset["queries"][1]
+    result = localize.localize_query(path, colmap_map, matcher, topk=2)
+    query = localize.prepare_query(path, colmap_map)
+    candidates = [d for d in colmap_map.database if d.name != query.name]
+    counts = {d.name: int(accepted.sum()) for d, accepted in zip(candidates,
+                                                                  matcher(query, candidates))}
+    best = sorted(counts, key=lambda name: (-counts[name], name))[:2]
+    assert list(result.database) == best
+    assert query.name not in result.database
+
+
+class GroundTruthMatcher:
+    """Stands in for the network: accepts the ground-truth matches (from the COLMAP pose of
+    the query) and nothing else."""
+
+    def __init__(self, pose: tuple[np.ndarray, np.ndarray]):
+        self.R, self.t = pose
+
+    def __call__(self, query, databases):
+        identity = np.eye(3)
+        keypoints = np.asarray(query.pts2d, np.float64)   # bearing vectors: K = identity
+        accepted = []
+        for image in databases:
+            index_2d, index_3d = ground_truth_matches(
+                keypoints, image.xyz.astype(np.float64), identity, self.R, self.t)
+            image_accepted = np.zeros((len(image.point_ids), query.num_keypoints), bool)
+            image_accepted[index_3d, index_2d] = True
+            accepted.append(image_accepted)
+        return accepted
+
+
+@pytest.mark.parametrize("query_index", [0, 1])
+def test_ground_truth_matches_give_the_colmap_pose(subset, colmap_map, fox_model, tmp_path,
+                                                   query_index):
+    name = subset["queries"][query_index]
+    gt = next(image for image in fox_model.images.values() if image.name == name)
+    result = localize.localize_query(subset["image_dir"] / name, colmap_map,
+                                     GroundTruthMatcher((gt.R, gt.t)), topk=TOPK)
+    assert result.success, result.reason
+    assert result.num_inliers > 50
+    out = tmp_path / "poses.txt"
+    localize.write_results(out, [result])
+    R, t = localize.read_poses(out)[name]
+    assert float(metrics.rotation_error_deg(gt.R, R)) < 0.2
+    assert float(metrics.translation_error(gt.t, t)) < 0.01 * np.linalg.norm(gt.t)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_quaternion_matches_pycolmap(seed):
+    rng = np.random.default_rng(seed)
+    quaternions = rng.normal(size=(50, 4))
+    quaternions[:5, 0] = 0.0          # 180-degree rotations
+    quaternions[5:10, 1:] *= 1e-9     # near identity
+    quaternions /= np.linalg.norm(quaternions, axis=1, keepdims=True)
+    for wxyz in quaternions:
+        R = pycolmap.Rotation3d(np.r_[wxyz[1:], wxyz[0]]).matrix()   # pycolmap: x, y, z, w
+        q = localize.rotation_to_quaternion(R)
+        chex.assert_shape(q, (4,))
+        assert q[0] >= 0
+        # q and -q are the same rotation; only w = 0 leaves the sign open.
+        assert min(np.abs(q - wxyz).max(), np.abs(q + wxyz).max()) < 1e-9
+        if wxyz[0] != 0:
+            np.testing.assert_allclose(q, np.sign(wxyz[0]) * wxyz, atol=1e-9)
+
+
+def test_pose_file_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    results = []
+    for index in range(3):
+        q = rng.normal(size=4)
+        R = pycolmap.Rotation3d(q / np.linalg.norm(q)).matrix()
+        results.append(localize.Localization(name=f"q/{index}.jpg", success=True, R=R,
+                                             t=rng.normal(size=3), num_inliers=7))
+    results.append(localize.Localization(name="bad.jpg", success=False, reason="why"))
+    out = tmp_path / "poses.txt"
+    localize.write_results(out, results)
+    lines = out.read_text().splitlines()
+    assert len(lines) == 3 and all(len(line.split()) == 8 for line in lines)
+    poses = localize.read_poses(out)
+    for result in results[:3]:
+        np.testing.assert_allclose(poses[result.name][0], result.R, atol=1e-12)
+        np.testing.assert_allclose(poses[result.name][1], result.t, atol=1e-12)
+    status = read_status(localize.status_path(out))
+    assert status["bad.jpg"]["reason"] == "why" and status["q/0.jpg"]["inliers"] == "7"
+
+
+@pytest.mark.parametrize("num_images,num_2d", [(1, 5), (3, 7), (4, 2)])
+def test_merge_matches_is_the_union_by_point_id(num_images, num_2d):
+    rng = np.random.default_rng(num_images)
+    xyz_of = rng.normal(size=(12, 3)).astype(np.float32)
+    databases, probabilities = [], []
+    for _ in range(num_images):
+        ids = np.sort(rng.choice(12, rng.integers(1, 9), replace=False))
+        databases.append(localize.DatabaseImage(
+            image_id=0, name="", point_ids=ids, pts3d=np.zeros((len(ids), 2), np.float32),
+            xyz=xyz_of[ids], color3d=np.zeros((len(ids), 3), np.float32)))
+        probabilities.append(rng.choice([-1.0, 0.2, 0.7, 0.9], size=(len(ids), num_2d)))
+    # The reference's merge: a dense score table over all points, max of accepted scores.
+    dense = np.zeros((12, num_2d))
+    for image, probability in zip(databases, probabilities):
+        for row, point_id in enumerate(image.point_ids):
+            dense[point_id] = np.maximum(dense[point_id], np.where(probability[row] > 0.5,
+                                                                   probability[row], 0))
+    expected_ids, expected_2d = np.nonzero(dense > 0)
+    ids, keypoints, xyz = localize.merge_matches(
+        databases, [probability > 0.5 for probability in probabilities])
+    np.testing.assert_array_equal(ids, expected_ids)
+    np.testing.assert_array_equal(keypoints, expected_2d)
+    np.testing.assert_array_equal(xyz, xyz_of[expected_ids])
+
+
+@pytest.mark.parametrize("width,height,focal", [(576, 1024, None), (640, 480, None),
+                                                (100, 50, 80.0)])
+def test_queries_outside_the_map_get_the_pinhole_prior(width, height, focal):
+    K = colmap.pinhole_prior_camera(width, height, focal).calibration_matrix()
+    expected_focal = 1.2 * max(width, height) if focal is None else focal
+    np.testing.assert_allclose(K, [[expected_focal, 0, width / 2],
+                                   [0, expected_focal, height / 2], [0, 0, 1]])
