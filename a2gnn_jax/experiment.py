@@ -13,6 +13,7 @@ from typing import Sequence
 
 from a2gnn_jax import config as config_lib
 from a2gnn_jax.config import ConfigError, ModelConfig
+from a2gnn_jax.data.synthetic import SyntheticConfig
 
 CONFIG_DIR = pathlib.Path(__file__).resolve().parents[1] / "configs"
 
@@ -25,6 +26,7 @@ class SourceConfig:
     weight: float = 1.0             # sampling weight when several sources are mixed
     num_samples: int = 1024         # synthetic: samples per epoch
     seed: int = 0                   # synthetic: scene seed (train and val must differ)
+    scene: SyntheticConfig = SyntheticConfig()   # synthetic: scene generator settings
     root: str = ""                  # released: data root holding datasets.yml
     dataset: str = ""               # released: entry name in datasets.yml
     datasets_yml: str = ""          # released: defaults to <root>/datasets.yml
@@ -32,12 +34,19 @@ class SourceConfig:
     keypoints: str = "SIFT1024"     # released: keypoint cache (SIFT1024, SuperPoint_r4)
     query_names: tuple[str, ...] = ()   # released: keep only these queries (empty = all)
     exclude_names: tuple[str, ...] = ()  # released: drop these queries
+    only_query_every: int = 0       # released: keep only the queries `--query-every N` picks
+    exclude_query_every: int = 0    # released: drop them (held-out evaluation images)
 
     def __post_init__(self):
         if self.kind not in ("synthetic", "released"):
             raise ConfigError(f"data source kind={self.kind!r}: expected synthetic or released")
         if self.kind == "released" and not (self.root and self.dataset):
             raise ConfigError("data source kind=released needs root and dataset")
+        if not self.weight > 0:
+            raise ConfigError(f"data source weight={self.weight!r}: expected > 0")
+        for name in ("only_query_every", "exclude_query_every"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"data source {name}={getattr(self, name)!r}: expected >= 0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,7 +59,12 @@ class DataConfig:
     val_npts: tuple[int, int] = (10, 1024)
     val_outlier_rate: tuple[float, float] = (0.0, 1.0)
     inls2d_thres: float = 0.001
-    buckets: tuple[int, ...] = (256, 512, 1024)
+    random_topk: bool = False
+    # Pad sizes; every (N bucket, M bucket) pair compiles the train step once, so keep
+    # the training buckets few. Validation samples (all keypoints) use val_buckets.
+    buckets: tuple[int, ...] = (1024,)
+    val_buckets: tuple[int, ...] = (256, 512, 1024)
+    train_samples: int = 0          # samples per epoch of a mix of sources (0: their total)
     prefetch: int = 2
 
 
@@ -61,13 +75,30 @@ class TrainConfig:
     lr: float = 1e-3
     seed: int = 93                  # the reference's default seed
     rpthres: float = 0.01           # classifier label threshold (normalised reprojection)
+    val_batch_size: int = 0         # 0: batch_size
     log_every: int = 10
-    eval_every: int = 200
-    checkpoint_every: int = 200
-    keep_checkpoints: int = 2
-    best_metric: str = "val_loss"   # lower is better
+    eval_every: int = 200           # validation, then a checkpoint ranked by best_metric
+    keep_checkpoints: int = 1       # best checkpoints kept besides the latest
+    best_metric: str = "val_loss"   # a validation key of metrics.jsonl ranking checkpoints
+    best_mode: str = "min"          # "min" (losses, errors) or "max" (val_auc_*px)
     init_from: str = ""             # fine-tune from our orbax dir or a reference .ckpt
     distributed: bool = False       # call jax.distributed.initialize() (multi-host)
+    pose_threads: int = 2           # host threads solving PnP during validation
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "log_every", "eval_every", "keep_checkpoints",
+                     "pose_threads"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"train.{name}={getattr(self, name)!r}: expected >= 1")
+        if self.val_batch_size < 0:
+            raise ConfigError(f"train.val_batch_size={self.val_batch_size!r}: expected >= 0")
+        if not self.lr > 0:
+            raise ConfigError(f"train.lr={self.lr!r}: expected > 0")
+        if self.best_mode not in ("min", "max"):
+            raise ConfigError(f"train.best_mode={self.best_mode!r}: expected 'min' or 'max'")
+        if not self.best_metric.startswith("val_"):
+            raise ConfigError(f"train.best_metric={self.best_metric!r}: expected a validation "
+                              "metric (val_loss, val_auc_5px, ...)")
 
 
 @dataclasses.dataclass(frozen=True)

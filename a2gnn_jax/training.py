@@ -1,0 +1,563 @@
+"""Training: the train state, the jitted train / eval steps, validation, and the loop.
+
+* `TrainState`: step, parameters, Adam state and two counters (samples whose loss was
+  not finite, steps skipped for a non-finite gradient); a pytree of arrays only, so
+  orbax saves it as is.
+* `make_train_step(model_config, optimizer, rpthres)`: the pure
+  `train_step(state, batch) -> (state, metrics)` with the reference losses
+  (`losses.total_loss`); `compile_train_step` jits it over a `data` mesh (data
+  parallelism: the batch is split along its first axis, the state replicated; the loss
+  is the mean over the global batch, so any device count gives the same step).
+* `validate`: validation loss, classifier precision / recall, and PnP on the predicted
+  matches (the reference's `match_probs > 0.5` cells) -> reprojection AUC and pose-error
+  quantiles (`metrics.summarize`).
+* `train(config, workdir)`: the loop behind `train.py`, resumable bit for bit from the
+  latest checkpoint (train state + the loader's position).
+
+Work directory layout:
+  config.yaml      the resolved experiment config (a rerun must match it except train.steps)
+  checkpoints/     orbax training checkpoints: the latest and the best by train.best_metric
+  metrics.jsonl    one JSON object per logged step (appended, never rewritten)
+  params/          the best step's parameters (`orbax_io.save_params`), for evaluate.py
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import pathlib
+import time
+from typing import Any, Callable, Iterable, Iterator, Mapping, Optional
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import yaml
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from a2gnn_jax import losses
+from a2gnn_jax import metrics as metrics_lib
+from a2gnn_jax import pose as pose_lib
+from a2gnn_jax.checkpoints import orbax_io
+from a2gnn_jax.config import ConfigError, ModelConfig, to_dict
+from a2gnn_jax.data.batching import SampleLoader
+from a2gnn_jax.data.gomatch_format import SkipCounter
+from a2gnn_jax.data.sources import build_source
+from a2gnn_jax.experiment import ExperimentConfig, load_experiment
+from a2gnn_jax.model import A2GNN, init_params
+
+CONFIG_FILE = "config.yaml"
+METRICS_FILE = "metrics.jsonl"
+CHECKPOINT_DIR = "checkpoints"
+PARAMS_DIR = "params"
+DATA_AXIS = "data"
+# What the jitted steps read of a padded batch (the rest stays on the host).
+DEVICE_KEYS = ("pts2d", "color2d", "mask2d", "pts3d", "color3d", "mask3d", "pts3d_world",
+               "R", "t", "matches_bin", "sample_valid")
+
+
+class ConfigMismatchError(ConfigError):
+    """A work directory holds a run with a different configuration."""
+
+
+# --------------------------------------------------------------------------- state
+@flax.struct.dataclass
+class TrainState:
+    """Everything a step changes. All leaves are arrays (orbax saves it directly)."""
+
+    step: jax.Array                # () int32, steps taken (skipped ones included)
+    params: Any
+    opt_state: Any
+    nonfinite_samples: jax.Array   # () int32, samples left out for a non-finite loss
+    skipped_steps: jax.Array       # () int32, steps not applied (non-finite gradient)
+
+
+def make_optimizer(lr: float) -> optax.GradientTransformation:
+    """Adam, as the reference (torch defaults: b1 0.9, b2 0.999, eps 1e-8)."""
+    return optax.adam(lr)
+
+
+def create_train_state(params: Any, optimizer: optax.GradientTransformation) -> TrainState:
+    params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)
+    zero = jnp.zeros((), jnp.int32)
+    return TrainState(step=zero, params=params, opt_state=optimizer.init(params),
+                      nonfinite_samples=zero, skipped_steps=zero)
+
+
+# ---------------------------------------------------------------------------- steps
+def _usable_mean(values: jax.Array, usable: jax.Array) -> jax.Array:
+    """Mean of (B,) values over the usable samples (0 when none)."""
+    total = jnp.sum(jnp.where(usable, values, 0.0))
+    return total / jnp.maximum(jnp.sum(usable), 1).astype(total.dtype)
+
+
+def _batch_metrics(pieces: Mapping[str, jax.Array], sample_valid: jax.Array) -> dict:
+    usable = pieces["finite"]
+    return {
+        "loss": _usable_mean(pieces["loss"], usable),
+        "loss_m": _usable_mean(pieces["loss_log"], usable),
+        "loss_or": _usable_mean(pieces["loss_cls"], usable),
+        "cls_precision": _usable_mean(pieces["cls_precision"], usable),
+        "cls_recall": _usable_mean(pieces["cls_recall"], usable),
+        "n_usable": jnp.sum(usable).astype(jnp.int32),
+        "n_nonfinite": jnp.sum(sample_valid & ~usable).astype(jnp.int32),
+    }
+
+
+def _device_view(batch: Mapping[str, Any]) -> dict:
+    missing = [key for key in DEVICE_KEYS if key not in batch]
+    if missing:
+        raise KeyError(f"batch lacks {missing} (has {sorted(batch)})")
+    return {key: batch[key] for key in DEVICE_KEYS}
+
+
+def make_train_step(model_config: ModelConfig, optimizer: optax.GradientTransformation,
+                    rpthres: float) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
+    """The pure `train_step(state, batch) -> (state, metrics)` (jit it yourself or with
+    `compile_train_step`).
+
+    batch: the padded arrays of `DEVICE_KEYS` (see the shared array interface).
+    Samples whose loss is not finite are left out of the mean (and counted); when the
+    gradient is not finite, or no sample is usable, parameters and Adam state stay as
+    they were (the step is counted in `skipped_steps`).
+    metrics: scalars loss, loss_m, loss_or, cls_precision, cls_recall (means over the
+    usable samples), n_usable, n_nonfinite, grad_norm, skipped (0 / 1).
+    """
+    model = A2GNN(model_config)
+    log_eps = model_config.loss_log_eps
+
+    def loss_fn(params, batch):
+        outputs = model.apply({"params": params}, batch)
+        return losses.total_loss(outputs, batch, rpthres, log_eps)
+
+    def train_step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
+        batch = _device_view(batch)
+        (_, pieces), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch)
+        metrics = _batch_metrics(pieces, jnp.asarray(batch["sample_valid"], bool))
+        grad_norm = optax.tree.norm(grads)
+        apply = jnp.isfinite(grad_norm) & (metrics["n_usable"] > 0)
+        # Zeros instead of a non-finite gradient: the update is discarded below, and
+        # Adam's arithmetic stays free of NaN on the branch that is not taken.
+        safe_grads = jax.tree.map(lambda g: jnp.where(apply, g, 0.0), grads)
+        updates, new_opt_state = optimizer.update(safe_grads, state.opt_state, state.params)
+        new_params = optax.apply_updates(state.params, updates)
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(apply, a, b), new, old)
+        state = TrainState(
+            step=state.step + 1,
+            params=keep(new_params, state.params),
+            opt_state=keep(new_opt_state, state.opt_state),
+            nonfinite_samples=state.nonfinite_samples + metrics["n_nonfinite"],
+            skipped_steps=state.skipped_steps + (~apply).astype(jnp.int32),
+        )
+        metrics.update(grad_norm=grad_norm, skipped=(~apply).astype(jnp.int32))
+        return state, metrics
+
+    return train_step
+
+
+def make_eval_step(model_config: ModelConfig, rpthres: float) -> Callable[[Any, dict], dict]:
+    """The pure `eval_step(params, batch) -> per-sample outputs` of validation.
+
+    Returns (B,) loss, loss_m, loss_or, cls_precision, cls_recall, finite and the
+    selected pairs `pair_i3d`, `pair_i2d` (B, S) with `accepted` (B, S): the pairs whose
+    classifier probability is above `match_threshold` (the reference's
+    `match_probs > sc_thres` cells).
+    """
+    model = A2GNN(model_config)
+
+    def eval_step(params, batch: dict) -> dict:
+        batch = _device_view(batch)
+        outputs = model.apply({"params": params}, batch)
+        _, pieces = losses.total_loss(outputs, batch, rpthres, model_config.loss_log_eps)
+        accepted = outputs["pair_valid"] & (outputs["pair_probs"] > model_config.match_threshold)
+        return {"loss": pieces["loss"], "loss_m": pieces["loss_log"],
+                "loss_or": pieces["loss_cls"], "cls_precision": pieces["cls_precision"],
+                "cls_recall": pieces["cls_recall"], "finite": pieces["finite"],
+                "pair_i3d": outputs["pair_i3d"], "pair_i2d": outputs["pair_i2d"],
+                "accepted": accepted}
+
+    return eval_step
+
+
+# ----------------------------------------------------------------- data parallelism
+def data_mesh(devices: Optional[Iterable] = None) -> Mesh:
+    """A 1-D mesh (axis `data`) over `devices` (default: every device of every process)."""
+    devices = list(jax.devices() if devices is None else devices)
+    return Mesh(np.asarray(devices), (DATA_AXIS,))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+
+
+def shard_batch(batch: Mapping[str, np.ndarray], mesh: Mesh,
+                keys: Iterable[str] = DEVICE_KEYS) -> dict:
+    """Global arrays split along the batch axis over the mesh.
+
+    Every process holds the whole global batch (the loaders are seeded alike) and
+    contributes the slices its own devices hold.
+    """
+    sharding = batch_sharding(mesh)
+    out = {}
+    for key in keys:
+        array = np.asarray(batch[key])
+        if array.shape[0] % mesh.size:
+            raise ValueError(f"batch of {array.shape[0]} samples cannot be split over "
+                             f"{mesh.size} devices; choose a batch size divisible by it")
+        out[key] = jax.make_array_from_callback(array.shape, sharding,
+                                                lambda index, a=array: a[index])
+    return out
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    return jax.device_put(tree, replicated(mesh))
+
+
+def compile_train_step(train_step: Callable, mesh: Mesh) -> Callable:
+    """`train_step` jitted with the state replicated and the batch split on `data`."""
+    return jax.jit(train_step, in_shardings=(replicated(mesh), batch_sharding(mesh)),
+                   out_shardings=(replicated(mesh), replicated(mesh)))
+
+
+def compile_eval_step(eval_step: Callable, mesh: Mesh) -> Callable:
+    return jax.jit(eval_step, in_shardings=(replicated(mesh), batch_sharding(mesh)),
+                   out_shardings=replicated(mesh))
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_steps(model_config: ModelConfig, lr: float, rpthres: float, mesh: Mesh
+                   ) -> tuple[optax.GradientTransformation, Callable, Callable]:
+    """(optimizer, jitted train step, jitted eval step), shared by the `train` calls of
+    one process (compiling the network takes tens of seconds on a CPU)."""
+    optimizer = make_optimizer(lr)
+    return (optimizer,
+            compile_train_step(make_train_step(model_config, optimizer, rpthres), mesh),
+            compile_eval_step(make_eval_step(model_config, rpthres), mesh))
+
+
+# ----------------------------------------------------------------------- validation
+def _sample_record(batch: Mapping[str, np.ndarray], out: Mapping[str, np.ndarray], b: int,
+                   estimate: pose_lib.PoseEstimate, n_matches: int) -> dict:
+    n, m = int(batch["mask3d"][b].sum()), int(batch["mask2d"][b].sum())
+    gt_i3d, gt_i2d = np.nonzero(batch["matches_bin"][b, :n, :m])
+    record = {"name": str(int(batch["index"][b])), "scene": "val", "success": estimate.success,
+              "R_err": None, "t_err": None, "reproj_err_px": math.inf, "n2d": m, "n3d": n,
+              "n_gt": len(gt_i3d), "n_matches": n_matches}
+    if estimate.success:
+        R_gt, t_gt = batch["R"][b], batch["t"][b]
+        record["R_err"] = float(metrics_lib.rotation_error_deg(R_gt, estimate.R))
+        record["t_err"] = float(metrics_lib.translation_error(t_gt, estimate.t))
+        if len(gt_i3d):
+            record["reproj_err_px"] = metrics_lib.mean_reprojection_error_px(
+                batch["pts2d_pix"][b, gt_i2d], batch["pts3d_world"][b, gt_i3d],
+                batch["K"][b], estimate.R, estimate.t)
+    return record
+
+
+def _accepted_matches(out: Mapping[str, np.ndarray], b: int) -> tuple[np.ndarray, np.ndarray]:
+    """(i3d, i2d) of the accepted pairs, row-major over (3D, 2D) as the reference's
+    `torch.where` (RANSAC's sampling depends on the order)."""
+    keep = out["accepted"][b]
+    i3d, i2d = out["pair_i3d"][b][keep], out["pair_i2d"][b][keep]
+    order = np.lexsort((i2d, i3d))
+    return i3d[order], i2d[order]
+
+
+def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np.ndarray]],
+             mesh: Mesh, pose_threads: int = 2) -> dict:
+    """Validation metrics over padded host batches (with `pts2d_pix`, `K`, `index`).
+
+    Returns val_loss, val_loss_m, val_loss_or, val_cls_precision, val_cls_recall (means
+    over the samples with a finite loss), val_auc_{1,5,10}px (percent), val_R_err_q{25,
+    50,75} (deg), val_t_err_q{25,50,75}, val_failed, val_n_queries, val_n_nonfinite.
+    """
+    sums = {key: 0.0 for key in ("loss", "loss_m", "loss_or", "cls_precision", "cls_recall")}
+    n_finite = n_nonfinite = 0
+    futures = []
+    with pose_lib.PoseSolverPool(pose_threads) as pool:
+        for batch in batches:
+            out = jax.device_get(eval_step(params, shard_batch(batch, mesh)))
+            valid = np.asarray(batch["sample_valid"], bool)
+            finite = np.asarray(out["finite"], bool)
+            for key in sums:
+                sums[key] += float(np.sum(np.where(finite, out[key], 0.0)))
+            n_finite += int(finite.sum())
+            n_nonfinite += int((valid & ~finite).sum())
+            for b in np.flatnonzero(valid):
+                i3d, i2d = _accepted_matches(out, b)
+                future = pool.submit(batch["pts2d"][b, i2d], batch["pts3d_world"][b, i3d])
+                futures.append((batch, out, b, future, len(i3d)))
+        records = [_sample_record(batch, out, b, future.result(), n_matches)
+                   for batch, out, b, future, n_matches in futures]
+    row = {f"val_{key}": value / max(n_finite, 1) for key, value in sums.items()}
+    if n_finite == 0:
+        row["val_loss"] = math.inf
+    summary = metrics_lib.summarize(records)
+    for threshold, value in summary["auc_px"].items():
+        row[f"val_auc_{threshold}px"] = value
+    for name, key in (("R_err", "rot_err_deg_q"), ("t_err", "trans_err_q")):
+        for quantile, value in zip((25, 50, 75), summary[key]):
+            row[f"val_{name}_q{quantile}"] = value
+    row.update(val_failed=summary["failed"], val_n_queries=summary["n_queries"],
+               val_n_nonfinite=n_nonfinite)
+    return row
+
+
+# ---------------------------------------------------------------------- work directory
+def _flatten(tree: Any, prefix: str = "") -> dict:
+    if isinstance(tree, dict):
+        flat = {}
+        for key, value in tree.items():
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        return flat
+    return {prefix[:-1]: tree}
+
+
+def config_differences(saved: dict, current: dict, ignore: Iterable[str] = ("train.steps",)
+                       ) -> list[str]:
+    """'key: saved X, now Y' for every dotted key whose value differs."""
+    saved, current = _flatten(saved), _flatten(current)
+    ignored = set(ignore)
+    lines = []
+    for key in sorted(set(saved) | set(current)):
+        if key in ignored:
+            continue
+        before, after = saved.get(key, "<absent>"), current.get(key, "<absent>")
+        if before != after:
+            lines.append(f"{key}: saved {before!r}, now {after!r}")
+    return lines
+
+
+def prepare_workdir(workdir: pathlib.Path, config: ExperimentConfig) -> None:
+    """Checks DIR/config.yaml against `config` (only train.steps may differ) and writes it."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    path = workdir / CONFIG_FILE
+    current = to_dict(config)
+    if path.exists():
+        # Through the dataclasses, so a file from an older field set compares by value.
+        saved = to_dict(load_experiment(path))
+        differences = config_differences(saved, current)
+        if differences:
+            raise ConfigMismatchError(
+                f"{path}: the work directory holds a run with another configuration; only "
+                f"train.steps may change when continuing it. Differences: "
+                + "; ".join(differences) + ". Use a new --workdir, or the saved settings.")
+    staging = path.with_name(f".{CONFIG_FILE}.tmp")
+    staging.write_text(yaml.safe_dump(current, sort_keys=False))
+    os.replace(staging, path)
+
+
+def append_metrics(path: pathlib.Path, row: dict) -> None:
+    with path.open("a") as handle:
+        handle.write(json.dumps(row, allow_nan=True) + "\n")
+
+
+def _json_number(value):
+    value = np.asarray(value).item() if isinstance(value, (np.generic, np.ndarray, jax.Array)) \
+        else value
+    if isinstance(value, float) and not math.isfinite(value):
+        return None if math.isnan(value) else value
+    return value
+
+
+# ------------------------------------------------------------------------------ loop
+@dataclasses.dataclass
+class TrainResult:
+    """What `train` did: the final step, the best step and its metric, the params dir."""
+
+    step: int
+    best_step: Optional[int]
+    best_metric: Optional[float]
+    params_dir: Optional[pathlib.Path]
+    last_row: dict
+
+
+def initial_params(config: ExperimentConfig) -> Any:
+    """Fresh parameters (seed `train.seed`) or those of `train.init_from`."""
+    fresh = init_params(config.model, jax.random.PRNGKey(config.train.seed))
+    if not config.train.init_from:
+        return fresh
+    from a2gnn_jax.convert import load_any_checkpoint
+    params, loaded_config = load_any_checkpoint(config.train.init_from)
+    if loaded_config != config.model:
+        differences = config_differences(to_dict(loaded_config), to_dict(config.model))
+        raise ConfigMismatchError(f"train.init_from={config.train.init_from}: its model config "
+                                  f"differs from this run's: " + "; ".join(differences))
+    fresh_shapes = jax.tree.map(np.shape, fresh)
+    loaded_shapes = jax.tree.map(np.shape, params)
+    if fresh_shapes != loaded_shapes:
+        raise ConfigMismatchError(f"train.init_from={config.train.init_from}: its parameter "
+                                  "tree does not match the model's (names or shapes)")
+    return params
+
+
+def make_loaders(config: ExperimentConfig, mesh_size: int) -> tuple[SampleLoader, SampleLoader]:
+    """The training loader (endless, shuffled) and the validation loader (one pass)."""
+    data, train_config = config.data, config.train
+    for name, size in (("train.batch_size", train_config.batch_size),
+                       ("train.val_batch_size", train_config.val_batch_size)):
+        if size % mesh_size:
+            raise ConfigError(f"{name}={size} is not divisible by the {mesh_size} devices")
+    train_source = build_source(data.train, data, "train", seed=train_config.seed,
+                                num_samples=data.train_samples or None, where="data.train")
+    val_source = build_source(data.val, data, "eval", seed=train_config.seed, where="data.val")
+    train_loader = SampleLoader(train_source, train_config.batch_size, train_config.seed,
+                                shuffle=True, drop_last=True, buckets=data.buckets,
+                                prefetch=data.prefetch, skipped=SkipCounter())
+    val_loader = SampleLoader(val_source, train_config.val_batch_size or train_config.batch_size,
+                              train_config.seed + 1, shuffle=False, drop_last=False,
+                              num_epochs=1, buckets=data.val_buckets, prefetch=data.prefetch,
+                              skipped=SkipCounter())
+    return train_loader, val_loader
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    import tqdm
+    return tqdm.tqdm(total=total, initial=initial, disable=not enabled, unit="step",
+                     dynamic_ncols=True)
+
+
+def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bool = True,
+          stop_after: Optional[int] = None, devices: Optional[Iterable] = None) -> TrainResult:
+    """Runs (or continues) training in `workdir` up to `config.train.steps`.
+
+    Args:
+      config: the resolved experiment config.
+      workdir: the work directory (created; see the module doc for its layout).
+      progress: show a tqdm bar with loss and steps/s.
+      stop_after: return after this step as if killed there (after its checkpoint
+        when it is a validation step), without the final validation or params export.
+      devices: the devices of the data mesh (default: all).
+    """
+    train_config = config.train
+    if train_config.distributed:
+        jax.distributed.initialize()
+    workdir = pathlib.Path(workdir)
+    is_main = jax.process_index() == 0
+    if is_main:
+        prepare_workdir(workdir, config)
+    mesh = data_mesh(devices)
+    train_loader, val_loader = make_loaders(config, mesh.size)
+    optimizer, train_step, eval_step = compiled_steps(config.model, train_config.lr,
+                                                      train_config.rpthres, mesh)
+
+    state = replicate(create_train_state(initial_params(config), optimizer), mesh)
+    manager = orbax_io.make_checkpoint_manager(
+        workdir / CHECKPOINT_DIR, keep_best_metric=train_config.best_metric,
+        best_mode=train_config.best_mode,
+        max_to_keep=train_config.keep_checkpoints)
+    metrics_path = workdir / METRICS_FILE
+    bad_samples = 0
+    try:
+        restored = orbax_io.restore_latest(manager, state)
+        if restored is not None:
+            _, state, data_state = restored
+            train_loader.restore(data_state["loader"])
+            bad_samples = int(data_state.get("bad_samples", 0))
+        start = int(jax.device_get(state.step))
+        val_batches: Optional[list] = None
+
+        def run_validation() -> dict:
+            nonlocal val_batches
+            if val_batches is None:
+                val_batches = list(val_loader)   # built once, reused at every validation
+            return validate(eval_step, state.params, val_batches, mesh,
+                            train_config.pose_threads)
+
+        total = train_config.steps
+        last_row: dict = {}
+        bar = _progress(total, start, progress and is_main)
+        batches = iter(train_loader)
+        window_start, window_steps = time.perf_counter(), 0
+        try:
+            for step in range(start + 1, total + 1):
+                host_batch = next(batches)
+                state, step_metrics = train_step(state, shard_batch(host_batch, mesh))
+                window_steps += 1
+                bar.update(1)
+                is_last = step == total
+                evaluate = step % train_config.eval_every == 0 or is_last
+                if step % train_config.log_every == 0 or is_last or evaluate:
+                    values = {key: _json_number(value)
+                              for key, value in jax.device_get(step_metrics).items()}
+                    now = time.perf_counter()
+                    row = {"step": step, **values,
+                           "steps_per_s": window_steps / max(now - window_start, 1e-9),
+                           "nonfinite_samples": int(jax.device_get(state.nonfinite_samples)),
+                           "skipped_steps": int(jax.device_get(state.skipped_steps)),
+                           "bad_samples": bad_samples + train_loader.skipped.total}
+                    window_start, window_steps = now, 0
+                    bar.set_postfix(loss=f"{row['loss']:.4f}",
+                                    steps_per_s=f"{row['steps_per_s']:.2f}")
+                    if evaluate:
+                        row.update({key: _json_number(value)
+                                    for key, value in run_validation().items()})
+                        data_state = {"loader": train_loader.state(),
+                                      "bad_samples": bad_samples + train_loader.skipped.total}
+                        orbax_io.save_train_state(manager, step, state, data_state,
+                                                  metrics={train_config.best_metric:
+                                                           _rank_value(row, train_config)})
+                        window_start = time.perf_counter()   # steps/s counts training only
+                    if is_main:
+                        append_metrics(metrics_path, row)
+                    last_row = row
+                if stop_after is not None and step >= stop_after:
+                    manager.wait_until_finished()
+                    return TrainResult(step, None, None, None, last_row)
+        finally:
+            bar.close()
+            if hasattr(batches, "close"):
+                batches.close()
+        manager.wait_until_finished()
+        final_step = int(jax.device_get(state.step))
+        best_step = manager.best_step()
+        params_dir = None
+        best_value = None
+        if best_step is not None:
+            best_state, _ = orbax_io.restore_step(manager, best_step, state)
+            best_value = _logged_metric(metrics_path, best_step, train_config.best_metric)
+            if is_main:
+                params_dir = orbax_io.save_params(
+                    workdir / PARAMS_DIR, jax.device_get(best_state.params), config.model,
+                    extra={"step": best_step, train_config.best_metric: best_value,
+                           "config": to_dict(config)}, overwrite=True)
+        return TrainResult(final_step, best_step, best_value, params_dir, last_row)
+    finally:
+        manager.close()
+
+
+def _rank_value(row: dict, train_config) -> float:
+    """The checkpoint's ranking value; a missing number (no successful pose) ranks last."""
+    name = train_config.best_metric
+    if name not in row:
+        raise ConfigError(f"train.best_metric={name!r} is not a validation metric; have "
+                          f"{sorted(key for key in row if key.startswith('val_'))}")
+    value = row[name]
+    if isinstance(value, (int, float)) and math.isfinite(value):
+        return float(value)
+    return math.inf if train_config.best_mode == "min" else -math.inf
+
+
+def _logged_metric(metrics_path: pathlib.Path, step: int, name: str) -> Optional[float]:
+    """The value of `name` logged at `step` (the last row for it), or None."""
+    from a2gnn_jax.plot import read_metrics
+    if not metrics_path.exists():
+        return None
+    for row in read_metrics(metrics_path):
+        if row["step"] == step and isinstance(row.get(name), (int, float)):
+            return float(row[name])
+    return None
+
+
+def train_from_files(config_path: str | pathlib.Path, workdir: str | pathlib.Path,
+                     overrides: Iterable[str] = (), **kwargs) -> TrainResult:
+    """`train` on `load_experiment(config_path, overrides)` (what train.py runs)."""
+    return train(load_experiment(config_path, list(overrides)), workdir, **kwargs)
