@@ -27,9 +27,11 @@ class SourceConfig:
     num_samples: int = 1024         # synthetic: samples per epoch
     seed: int = 0                   # synthetic: scene seed (train and val must differ)
     scene: SyntheticConfig = SyntheticConfig()   # synthetic: scene generator settings
-    root: str = ""                  # released: data root holding datasets.yml
+    cache_scenes: int = 256         # synthetic: scenes kept in memory (about 1.3 MB each)
+    root: str = ""                  # released: data root (relative: to data.root)
     dataset: str = ""               # released: entry name in datasets.yml
-    datasets_yml: str = ""          # released: defaults to <root>/datasets.yml
+    datasets_yml: str = ""          # released: default <root>/datasets.yml (relative: to the
+                                    # current directory)
     split: str = "train"            # released: split of that entry
     keypoints: str = "SIFT1024"     # released: keypoint cache (SIFT1024, SuperPoint_r4)
     query_names: tuple[str, ...] = ()   # released: keep only these queries (empty = all)
@@ -44,6 +46,8 @@ class SourceConfig:
             raise ConfigError("data source kind=released needs root and dataset")
         if not self.weight > 0:
             raise ConfigError(f"data source weight={self.weight!r}: expected > 0")
+        if self.cache_scenes < 1:
+            raise ConfigError(f"data source cache_scenes={self.cache_scenes!r}: expected >= 1")
         for name in ("only_query_every", "exclude_query_every"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"data source {name}={getattr(self, name)!r}: expected >= 0")
@@ -51,6 +55,7 @@ class SourceConfig:
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
+    root: str = ""                  # base of relative released-source roots (--set data.root=...)
     train: tuple[SourceConfig, ...] = (SourceConfig(),)
     val: tuple[SourceConfig, ...] = (SourceConfig(num_samples=64, seed=1),)
     topk: int = 1

@@ -192,8 +192,10 @@ class ConcatSource:
 
 
 # --------------------------------------------------------------------- from the config
-def _released_scenes(source_config, where: str) -> list[Scene]:
+def _released_scenes(source_config, data_root: str, where: str) -> list[Scene]:
     root = pathlib.Path(source_config.root).expanduser()
+    if data_root and not root.is_absolute():
+        root = pathlib.Path(data_root).expanduser() / root
     yml = pathlib.Path(source_config.datasets_yml).expanduser() if source_config.datasets_yml \
         else root / "datasets.yml"
     if not yml.is_file():
@@ -228,8 +230,9 @@ def build_one_source(source_config, data_config, mode: str, where: str = "data")
         return SyntheticSource(source_config.scene, source_config.num_samples,
                                source_config.seed, mode=mode, topk=data_config.topk,
                                npts=tuple(npts), outlier_rate=tuple(outlier_rate),
-                               inls2d_thres=data_config.inls2d_thres)
-    scenes = _released_scenes(source_config, where)
+                               inls2d_thres=data_config.inls2d_thres,
+                               cache_size=source_config.cache_scenes)
+    scenes = _released_scenes(source_config, data_config.root, where)
     queries = {scene.name: select_queries(scene, source_config.query_names,
                                           source_config.exclude_names,
                                           source_config.only_query_every,

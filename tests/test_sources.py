@@ -1,0 +1,145 @@
+"""sources: the weighted mix and the concatenation (against brute force), the query
+filters (against the --query-every rule written out here), released scenes on fox."""
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+import pytest
+
+from a2gnn_jax.config import ConfigError
+from a2gnn_jax.data import gomatch_format, sources
+from a2gnn_jax.data.samples import build_sample
+from a2gnn_jax.experiment import DataConfig, SourceConfig
+from conftest import require_shared
+
+
+class CountingSource:
+    """`get` returns what it was asked for and the next draw of the generator."""
+
+    def __init__(self, name: str, length: int):
+        self.name, self.length = name, length
+
+    def __len__(self):
+        return self.length
+
+    def get(self, index, rng=None):
+        assert 0 <= index < self.length
+        return self.name, index, int(rng.integers(1 << 30)) if rng is not None else None
+
+
+@pytest.mark.parametrize("weights", [(3.0, 1.0), (1.0, 1.0, 2.0)])
+def test_mix_follows_the_weights_and_is_deterministic(weights):
+    parts = [CountingSource(f"s{k}", 5 + 7 * k) for k in range(len(weights))]
+    mix = sources.MixedSource(parts, weights, num_samples=4000, seed=11)
+    located = [mix.locate(i) for i in range(len(mix))]
+    again = sources.MixedSource(parts, weights, num_samples=4000, seed=11)
+    assert located == [again.locate(i) for i in range(len(again))]
+    other_seed = sources.MixedSource(parts, weights, num_samples=4000, seed=12)
+    assert located != [other_seed.locate(i) for i in range(len(other_seed))]
+    positions = np.array([p for p, _ in located])
+    expected = np.asarray(weights) / np.sum(weights)
+    for k, share in enumerate(expected):
+        std = np.sqrt(len(mix) * share * (1 - share))
+        assert abs(np.sum(positions == k) - len(mix) * share) < 5 * std
+        items = {item for p, item in located if p == k}
+        assert items == set(range(len(parts[k])))   # every item reachable, none outside
+
+
+def test_mix_get_delegates_with_the_callers_generator():
+    parts = [CountingSource("a", 3), CountingSource("b", 4)]
+    mix = sources.MixedSource(parts, (1.0, 1.0), seed=0)
+    assert len(mix) == 7
+    for index in range(len(mix)):
+        position, item = mix.locate(index)
+        got = mix.get(index, np.random.default_rng([5, index]))
+        want = parts[position].get(item, np.random.default_rng([5, index]))
+        assert got == want
+
+
+@pytest.mark.parametrize("weights,message", [((1.0,), "1 weights for 2"), ((1.0, 0.0), "> 0")])
+def test_mix_rejects_bad_weights(weights, message):
+    with pytest.raises(ConfigError, match=message):
+        sources.MixedSource([CountingSource("a", 1), CountingSource("b", 1)], weights)
+
+
+def test_concat_visits_every_item_once_in_order():
+    lengths = (3, 1, 5)
+    parts = [CountingSource(f"s{k}", n) for k, n in enumerate(lengths)]
+    concat = sources.ConcatSource(parts)
+    brute = [(k, item) for k, n in enumerate(lengths) for item in range(n)]
+    assert len(concat) == len(brute)
+    assert [concat.locate(i) for i in range(len(concat))] == brute
+    with pytest.raises(IndexError):
+        concat.locate(len(brute))
+
+
+# ---------------------------------------------------------------------------- fox
+@pytest.fixture(scope="module")
+def fox_root() -> pathlib.Path:
+    return require_shared("released_format/fox")
+
+
+@pytest.fixture(scope="module")
+def fox_scene(fox_root):
+    config = gomatch_format.read_dataset_config(fox_root / "datasets.yml", "fox")
+    (scene,) = gomatch_format.load_scenes(fox_root, config, "test")
+    return scene
+
+
+@pytest.mark.parametrize("every", [3, 8])
+def test_query_every_filters_split_the_queries(fox_scene, every):
+    names = sorted(record.name for record in fox_scene.images.values())
+    held_out_names = set(names[::every])          # positions 0, N, 2N, ... by name
+    held_out = sources.select_queries(fox_scene, only_query_every=every)
+    kept = sources.select_queries(fox_scene, exclude_query_every=every)
+    assert {fox_scene.images[q].name for q in held_out} == \
+        {fox_scene.images[q].name for q in fox_scene.query_ids} & held_out_names
+    assert set(held_out).isdisjoint(kept)
+    assert sorted(held_out + kept, key=fox_scene.query_ids.index) == fox_scene.query_ids
+    assert held_out and kept
+
+
+def test_query_name_filters_take_file_names(fox_scene):
+    first, second = fox_scene.query_ids[:2]
+    file_name = pathlib.PurePosixPath(fox_scene.images[first].name).name
+    assert sources.select_queries(fox_scene, query_names=[file_name]) == [first]
+    dropped = sources.select_queries(fox_scene, exclude_names=[fox_scene.images[second].name])
+    assert second not in dropped and len(dropped) == len(fox_scene.query_ids) - 1
+
+
+@pytest.mark.parametrize("mode", ["train", "eval"])
+def test_released_source_builds_the_reference_sample(fox_scene, mode):
+    npts, rate = ((100, 1024), (0.5, 0.5)) if mode == "train" else ((10, 1024), (0.0, 1.0))
+    source = sources.ReleasedSource([fox_scene], mode, npts=npts, outlier_rate=rate)
+    assert len(source) == len(fox_scene.query_ids)
+    index = 3
+    got = source.get(index, np.random.default_rng(7))
+    want = build_sample(fox_scene, fox_scene.query_ids[index], topk=1, npts=npts,
+                        outlier_rate=rate, inls2d_thres=0.001, rng=np.random.default_rng(7))
+    np.testing.assert_array_equal(got.matches_bin, want.matches_bin)
+    np.testing.assert_array_equal(got.pts2d, want.pts2d)
+    np.testing.assert_array_equal(got.point_ids, want.point_ids)
+
+
+def test_build_source_from_config_on_fox(fox_root, fox_scene):
+    held_out = SourceConfig(kind="released", root=str(fox_root), dataset="fox", split="test",
+                            only_query_every=8)
+    training_part = SourceConfig(kind="released", root=str(fox_root), dataset="fox",
+                                 split="test", exclude_query_every=8)
+    data = DataConfig(train=(training_part,), val=(held_out,))
+    val = sources.build_source(data.val, data, "eval", seed=0)
+    train = sources.build_source(data.train, data, "train", seed=0)
+    assert len(val) + len(train) == len(fox_scene.query_ids)
+    val_names = {fox_scene.images[q].name for _, q in val.items}
+    train_names = {fox_scene.images[q].name for _, q in train.items}
+    assert val_names.isdisjoint(train_names)
+    sample = val.get(0, np.random.default_rng(0))
+    query = fox_scene.images[val.items[0][1]]
+    assert sample.num_2d == min(len(query.keypoints), 1024)   # evaluation keeps every keypoint
+
+
+def test_missing_released_dataset_names_the_file(tmp_path):
+    config = SourceConfig(kind="released", root=str(tmp_path), dataset="nowhere")
+    with pytest.raises(FileNotFoundError, match="datasets.yml"):
+        sources.build_source([config], DataConfig(), "train", seed=0)
