@@ -704,9 +704,13 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=__doc__.split("\n\n", 2)[2])
     parser.add_argument("--map", required=True, type=pathlib.Path,
                         help="COLMAP model directory (cameras, images, points3D), or a "
-                             "prepared dataset folder holding datasets.yml")
+                             "prepared dataset folder holding datasets.yml (which keeps no "
+                             "lens distortion: for distorted cameras prefer the model)")
     parser.add_argument("--queries", required=True, nargs="+", type=pathlib.Path,
-                        metavar="IMG", help="query image files")
+                        metavar="IMG",
+                        help="query image files; named in the outputs (and looked up in "
+                             "--pairs) by their path relative to the map's image folder "
+                             "when they lie in it, else as given")
     parser.add_argument("--checkpoint", required=True, type=pathlib.Path,
                         help="our orbax parameter directory or a reference .ckpt file")
     parser.add_argument("--out", required=True, type=pathlib.Path,
@@ -750,8 +754,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--batch-size", type=_positive_int, default=DEFAULT_BATCH_SIZE,
                         help="query-database pairs per network call (default: %(default)s)")
     parser.add_argument("--max-points", type=_positive_int, default=EVAL_NPTS[1],
-                        help="points per side at most; more are subsampled at random "
-                             "(default: %(default)s, the largest padding bucket)")
+                        help="points per side at most; more are subsampled at random with "
+                             "--seed (not evaluate's generator, so such images' draws differ "
+                             "from evaluate's) (default: %(default)s, the largest padding "
+                             "bucket)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of that subsampling (default: %(default)s)")
     parser.add_argument("--overwrite", action="store_true",
