@@ -243,17 +243,23 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
 
 
 # ------------------------------------------------------------- data parallelism
+# Plain SGD here: the first Adam step is lr * sign(g), and the gradients of the biases
+# that feed an instance norm are exactly zero in theory, round-off in practice, so
+# their sign (and an Adam step of +-lr) depends on the summation order. SGD keeps the
+# comparison about the data-parallel step itself.
 TWO_DEVICE_SCRIPT = textwrap.dedent("""
-    import jax, numpy as np
+    import jax, numpy as np, optax
     from a2gnn_jax import training
     from a2gnn_jax.config import ModelConfig
     from a2gnn_jax.model import init_params
     assert len(jax.devices()) == 2, jax.devices()
     batch = dict(np.load(BATCH))
+    optimizer = optax.sgd(1e-3)
+    step_fn = training.make_train_step(ModelConfig(), optimizer, 0.01)
     results = []
     for devices in (jax.devices()[:1], jax.devices()):
         mesh = training.data_mesh(devices)
-        optimizer, step, _ = training.compiled_steps(ModelConfig(), 1e-3, 0.01, mesh)
+        step = training.compile_train_step(step_fn, mesh)
         state = training.create_train_state(init_params(ModelConfig(), jax.random.PRNGKey(0)),
                                             optimizer)
         sharded = training.shard_batch(batch, mesh)
@@ -265,7 +271,8 @@ TWO_DEVICE_SCRIPT = textwrap.dedent("""
                 zip(jax.tree.leaves(p1), jax.tree.leaves(p2)))
     print("MAXDIFF", worst, "LOSS", float(m1["loss"]), float(m2["loss"]))
     assert worst <= 1e-5, worst
-    assert abs(float(m1["loss"]) - float(m2["loss"])) <= 1e-5 * abs(float(m1["loss"]))
+    for key in ("loss", "grad_norm", "loss_m", "loss_or"):
+        assert abs(float(m1[key]) - float(m2[key])) <= 1e-5 * max(1.0, abs(float(m1[key]))), key
     try:
         training.shard_batch({k: v[:1] for k, v in batch.items()}, training.data_mesh())
     except ValueError as err:
