@@ -49,12 +49,9 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from a2gnn_jax import graph as graph_lib
-from a2gnn_jax import layers
 from a2gnn_jax import matching
 from a2gnn_jax import metrics
 from a2gnn_jax import model as model_lib
-from a2gnn_jax import sinkhorn
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.convert import load_any_checkpoint
 from a2gnn_jax.data import gomatch_format
@@ -419,62 +416,27 @@ def stage_functions(config: ModelConfig) -> tuple[Callable, Callable, Callable, 
       attention(params, inputs, desc2d, desc3d) -> L2-normalised (desc2d, desc3d);
       transport(params, inputs, desc2d, desc3d) -> OT plan (B, N+1, M+1);
       rejection(params, inputs, desc2d, desc3d, scores) -> match_probs (B, N+1, M+1).
-    Composed they compute `A2GNN(config)`'s `match_probs` (the tests check it); they
-    rebuild its wiring from the same layers, so they exist for timing only.
+    Each is one of `A2GNN`'s stage methods (`encode`, `attend`, `transport`,
+    `reject`), which its `__call__` composes.
     """
-    cfg = config
+    module = model_lib.A2GNN(config)
+
+    def run(method, params, *args):
+        return module.apply({"params": params}, *args, method=method)
 
     def encoder(params, inputs):
-        mask2d, mask3d = inputs["mask2d"], inputs["mask3d"]
-        kp = layers.PointResNet(cfg.feature_dim, cfg.encoder_blocks)
-        kp_params = {"params": params["kp_encoder"]}
-        desc2d = kp.apply(kp_params, inputs["pts2d"], mask2d)
-        desc3d = kp.apply(kp_params, inputs["pts3d"], mask3d)
-        if cfg.use_color_encoder:
-            colour = layers.PointResNet(cfg.feature_dim, cfg.encoder_blocks)
-            colour_params = {"params": params["color_encoder"]}
-            desc2d = desc2d + colour.apply(colour_params, inputs["color2d"], mask2d)
-            desc3d = desc3d + colour.apply(colour_params, inputs["color3d"], mask3d)
-        return desc2d, desc3d
+        encoded = run("encode", params, inputs)
+        return encoded["desc2d_enc"], encoded["desc3d_enc"]
 
     def attention(params, inputs, desc2d, desc3d):
-        pts2d, pts3d = inputs["pts2d"], inputs["pts3d"]
-        mask2d, mask3d = inputs["mask2d"], inputs["mask3d"]
-        graph2d = graph_lib.knn_graph(pts2d, mask2d, cfg.num_neighbors)
-        graph3d = graph_lib.knn_graph(pts3d, mask3d, cfg.num_neighbors)
-        for index, kind in enumerate(cfg.layers):
-            layer_params = {"params": params[f"layer_{index}"]}
-            if kind == "self":
-                layer = layers.SelfLayer(cfg)
-                desc2d = layer.apply(layer_params, desc2d, pts2d, mask2d, graph2d)[0]
-                desc3d = layer.apply(layer_params, desc3d, pts3d, mask3d, graph3d)[0]
-            else:
-                layer = layers.CrossLayer(cfg.num_heads)
-                desc2d = desc2d + layer.apply(layer_params, desc2d, mask2d, desc3d, mask3d)
-                desc3d = desc3d + layer.apply(layer_params, desc3d, mask3d, desc2d, mask2d)
-        return layers.l2_normalize(desc2d, mask2d), layers.l2_normalize(desc3d, mask3d)
+        attended = run("attend", params, inputs, desc2d, desc3d)
+        return attended["desc2d"], attended["desc3d"]
 
     def transport(params, inputs, desc2d, desc3d):
-        mask2d, mask3d = inputs["mask2d"], inputs["mask3d"]
-        cost = sinkhorn.cost_with_dustbins(desc3d, desc2d, params["bin_score"], mask3d, mask2d)
-        return sinkhorn.sinkhorn(cost, mask3d, mask2d, cfg.sinkhorn_iters, cfg.sinkhorn_eps).scores
+        return run("transport", params, inputs, desc2d, desc3d)["scores"]
 
     def rejection(params, inputs, desc2d, desc3d, scores):
-        pts2d, pts3d = inputs["pts2d"], inputs["pts3d"]
-        assignment = matching.mutual_assignment(scores, inputs["mask3d"], inputs["mask2d"],
-                                                cfg.mutual_fallback_max)
-        take = lambda x, idx: jnp.take_along_axis(x, idx[..., None], axis=1)
-        if cfg.classifier_input == "bearing_vectors":
-            pair_inputs = jnp.concatenate([take(pts2d, assignment.pair_i2d),
-                                           take(pts3d, assignment.pair_i3d)], axis=-1)
-        else:
-            pair_inputs = jnp.concatenate([take(desc2d, assignment.pair_i2d),
-                                           take(desc3d, assignment.pair_i3d)], axis=-1)
-        pair_inputs = jnp.where(assignment.pair_valid[..., None], pair_inputs, 0.0)
-        logits = layers.OutlierClassifier(cfg).apply({"params": params["classifier"]},
-                                                     pair_inputs, assignment.pair_valid)
-        probs = jnp.where(assignment.pair_valid, jax.nn.sigmoid(logits), 0.0)
-        return matching.scatter_pair_values(probs, assignment, pts3d.shape[1], pts2d.shape[1])
+        return run("reject", params, inputs, desc2d, desc3d, scores)["match_probs"]
 
     return tuple(jax.jit(function) for function in (encoder, attention, transport, rejection))
 

@@ -52,8 +52,23 @@ def masked_max(x: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
       x: (..., C); mask: x.shape[:-1] bool.
     """
     lowest = jnp.finfo(x.dtype).min
-    reduced = jnp.max(jnp.where(mask[..., None], x, lowest), axis=axis)
+    reduced = sum_or_max_over_axis(jnp.where(mask[..., None], x, lowest), axis, jnp.maximum)
     return jnp.where(jnp.any(mask, axis=axis)[..., None], reduced, 0.0)
+
+
+def sum_or_max_over_axis(x: jax.Array, axis: int, combine=jnp.add) -> jax.Array:
+    """Reduces a short middle axis (neighbours, ring positions) by `combine` of its slices.
+
+    XLA:CPU runs a reduction over a short non-minor axis several times slower than
+    the same reduction written as elementwise ops over the slices, which it fuses
+    into one loop. Slices are combined in order (for sums, the order of `jnp.sum`
+    on CPU).
+    """
+    slices = [jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]
+    result = slices[0]
+    for part in slices[1:]:
+        result = combine(result, part)
+    return result
 
 
 def l2_normalize(x: jax.Array, mask: jax.Array) -> jax.Array:
@@ -130,7 +145,7 @@ class EdgeConv(nn.Module):
         gathered = graph_lib.gather_neighbors(
             per_position.reshape(batch, num_points * self.ring_size, self.features), flat_idx)
         rings = gathered.reshape(batch, num_points, num_rings, self.ring_size, self.features)
-        y = centre[:, :, None, :] + jnp.sum(rings, axis=3)
+        y = centre[:, :, None, :] + sum_or_max_over_axis(rings, axis=3)
         if self.use_bias:
             y = y + self.param("bias", torch_uniform_init(fan_in), (self.features,))
         return y
@@ -250,12 +265,17 @@ def masked_multihead_attention(query: jax.Array, key: jax.Array, value: jax.Arra
       (B, N, d, H).
     """
     head_dim = query.shape[2]
-    scores = jnp.einsum("bndh,bmdh->bhnm", query, key) / math.sqrt(head_dim)
+    # Head-major (B, H, N, d) operands make both products plain batched matmuls
+    # (contracting the interleaved layout directly is several times slower on CPU).
+    to_head_major = lambda x: jnp.transpose(x, (0, 3, 1, 2))
+    query = to_head_major(query) / math.sqrt(head_dim)
+    scores = jnp.einsum("bhnd,bhmd->bhnm", query, to_head_major(key))
     # A padded source gets the lowest float (weight exactly 0 after the max shift);
     # an all-padding filler sample stays finite.
     scores = jnp.where(key_mask[:, None, None, :], scores, jnp.finfo(scores.dtype).min)
     prob = jax.nn.softmax(scores, axis=-1)
-    return jnp.einsum("bhnm,bmdh->bndh", prob, value)
+    message = jnp.einsum("bhnm,bhmd->bhnd", prob, to_head_major(value))
+    return jnp.transpose(message, (0, 2, 3, 1))
 
 
 class CrossLayer(nn.Module):

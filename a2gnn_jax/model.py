@@ -31,10 +31,29 @@ MIN_POINTS_PER_SIDE = 10
 
 
 class A2GNN(nn.Module):
-    """The matcher. All shape and count choices come from `config` (static)."""
+    """The matcher. All shape and count choices come from `config` (static).
+
+    `__call__` composes four stages that are also methods, so they can be run (and
+    timed) on their own with `model.apply(variables, ..., method="encode")`:
+    `encode` -> `attend` -> `transport` -> `reject`. Each returns a dict of named
+    arrays, the stage's result plus its intermediates (unused ones cost nothing
+    under jit).
+    """
     config: ModelConfig
 
-    @nn.compact
+    def setup(self):
+        cfg = self.config
+        # The bearing-vector encoder is shared by both sides, as is the colour one.
+        self.kp_encoder = layers.PointResNet(cfg.feature_dim, cfg.encoder_blocks)
+        if cfg.use_color_encoder:
+            self.color_encoder = layers.PointResNet(cfg.feature_dim, cfg.encoder_blocks)
+        self.attention_layers = [
+            layers.SelfLayer(cfg, name=f"layer_{index}") if kind == "self"
+            else layers.CrossLayer(cfg.num_heads, name=f"layer_{index}")
+            for index, kind in enumerate(cfg.layers)]
+        self.bin_score = self.param("bin_score", nn.initializers.constant(cfg.bin_score_init), ())
+        self.classifier = layers.OutlierClassifier(cfg)
+
     def __call__(self, batch: Mapping[str, Any], iters: int | None = None,
                  return_intermediates: bool = False) -> dict[str, jax.Array]:
         """Matches every sample of a padded batch.
@@ -53,87 +72,112 @@ class A2GNN(nn.Module):
           (max-pool branch), `knn_idx2d` (B, M, k), `knn_idx3d` (B, N, k) (-1 at
           invalid slots), `ot_cost`, `u`, `v`, `pair_inputs`.
         """
+        encoded = self.encode(batch)
+        attended = self.attend(batch, encoded["desc2d_enc"], encoded["desc3d_enc"])
+        desc2d, desc3d = attended["desc2d"], attended["desc3d"]
+        transported = self.transport(batch, desc2d, desc3d, iters)
+        rejected = self.reject(batch, desc2d, desc3d, transported["scores"])
+        outputs = {"scores": transported["scores"], "log_scores": transported["log_scores"],
+                   "desc2d": desc2d, "desc3d": desc3d}
+        outputs.update({key: rejected[key] for key in OUTPUT_KEYS_OF_REJECT})
+        if return_intermediates:
+            for stage in (encoded, attended, transported, rejected):
+                outputs.update(stage)
+        return outputs
+
+    def encode(self, batch: Mapping[str, Any]) -> dict[str, jax.Array]:
+        """Per-point encoders. Returns `desc{2d,3d}_enc` (B, M|N, D), plus `desc*_kp`
+        and (with the colour encoder) `desc*_color`, whose sum they are."""
+        pts2d, pts3d, mask2d, mask3d = _points_and_masks(batch)
+        out = {"desc2d_kp": self.kp_encoder(pts2d, mask2d),
+               "desc3d_kp": self.kp_encoder(pts3d, mask3d)}
+        desc2d, desc3d = out["desc2d_kp"], out["desc3d_kp"]
+        if self.config.use_color_encoder:
+            out["desc2d_color"] = self.color_encoder(jnp.asarray(batch["color2d"], jnp.float32), mask2d)
+            out["desc3d_color"] = self.color_encoder(jnp.asarray(batch["color3d"], jnp.float32), mask3d)
+            desc2d, desc3d = desc2d + out["desc2d_color"], desc3d + out["desc3d_color"]
+        out["desc2d_enc"], out["desc3d_enc"] = desc2d, desc3d
+        return out
+
+    def attend(self, batch: Mapping[str, Any], desc2d: jax.Array,
+               desc3d: jax.Array) -> dict[str, jax.Array]:
+        """The self / cross stack from the encoded descriptors. Returns the L2-normalised
+        `desc2d` (B, M, D), `desc3d` (B, N, D), plus `knn_idx*`, `desc*_att<l>`, `self<l>_*`."""
         cfg = self.config
-        iters = cfg.sinkhorn_iters if iters is None else iters
-        pts2d = jnp.asarray(batch["pts2d"], jnp.float32)
-        pts3d = jnp.asarray(batch["pts3d"], jnp.float32)
-        mask2d = jnp.asarray(batch["mask2d"], bool)
-        mask3d = jnp.asarray(batch["mask3d"], bool)
-        stages: dict[str, jax.Array] = {}
-
-        # Encoders; the bearing-vector encoder is shared by both sides, as is the colour one.
-        kp_encoder = layers.PointResNet(cfg.feature_dim, cfg.encoder_blocks, name="kp_encoder")
-        desc2d, desc3d = kp_encoder(pts2d, mask2d), kp_encoder(pts3d, mask3d)
-        stages["desc2d_kp"], stages["desc3d_kp"] = desc2d, desc3d
-        if cfg.use_color_encoder:
-            color_encoder = layers.PointResNet(cfg.feature_dim, cfg.encoder_blocks,
-                                               name="color_encoder")
-            color2d = color_encoder(jnp.asarray(batch["color2d"], jnp.float32), mask2d)
-            color3d = color_encoder(jnp.asarray(batch["color3d"], jnp.float32), mask3d)
-            stages["desc2d_color"], stages["desc3d_color"] = color2d, color3d
-            desc2d, desc3d = desc2d + color2d, desc3d + color3d
-        stages["desc2d_enc"], stages["desc3d_enc"] = desc2d, desc3d
-
-        # Attention stack. The graphs depend only on the coordinates: built once per side.
+        pts2d, pts3d, mask2d, mask3d = _points_and_masks(batch)
+        # The graphs depend only on the coordinates: built once per side.
         graph2d = graph_lib.knn_graph(pts2d, mask2d, cfg.num_neighbors)
         graph3d = graph_lib.knn_graph(pts3d, mask3d, cfg.num_neighbors)
-        stages["knn_idx2d"] = graph_lib.knn_indices_for_output(graph2d)
-        stages["knn_idx3d"] = graph_lib.knn_indices_for_output(graph3d)
-        for index, kind in enumerate(cfg.layers):
+        out = {"knn_idx2d": graph_lib.knn_indices_for_output(graph2d),
+               "knn_idx3d": graph_lib.knn_indices_for_output(graph3d)}
+        for index, (kind, layer) in enumerate(zip(cfg.layers, self.attention_layers)):
             if kind == "self":
-                layer = layers.SelfLayer(cfg, name=f"layer_{index}")
                 desc2d, aux2d = layer(desc2d, pts2d, mask2d, graph2d)
                 desc3d, aux3d = layer(desc3d, pts3d, mask3d, graph3d)
                 for key in aux2d:
-                    stages[f"self{index}_{key}_2d"] = aux2d[key]
-                    stages[f"self{index}_{key}_3d"] = aux3d[key]
+                    out[f"self{index}_{key}_2d"] = aux2d[key]
+                    out[f"self{index}_{key}_3d"] = aux3d[key]
             else:
-                layer = layers.CrossLayer(cfg.num_heads, name=f"layer_{index}")
                 # 2D first; the 3D side then attends to the updated 2D descriptors.
                 desc2d = desc2d + layer(desc2d, mask2d, desc3d, mask3d)
                 desc3d = desc3d + layer(desc3d, mask3d, desc2d, mask2d)
-            stages[f"desc2d_att{index}"], stages[f"desc3d_att{index}"] = desc2d, desc3d
-        desc2d = layers.l2_normalize(desc2d, mask2d)
-        desc3d = layers.l2_normalize(desc3d, mask3d)
+            out[f"desc2d_att{index}"], out[f"desc3d_att{index}"] = desc2d, desc3d
+        out["desc2d"] = layers.l2_normalize(desc2d, mask2d)
+        out["desc3d"] = layers.l2_normalize(desc3d, mask3d)
+        return out
 
-        # Optimal transport with dustbins.
-        bin_score = self.param("bin_score", nn.initializers.constant(cfg.bin_score_init), ())
-        cost = sinkhorn.cost_with_dustbins(desc3d, desc2d, bin_score, mask3d, mask2d)
+    def transport(self, batch: Mapping[str, Any], desc2d: jax.Array, desc3d: jax.Array,
+                  iters: int | None = None) -> dict[str, jax.Array]:
+        """Sinkhorn OT with dustbins on the normalised descriptors. Returns `scores`,
+        `log_scores`, `ot_cost` (B, N+1, M+1) and the potentials `u` (B, N+1), `v` (B, M+1)."""
+        cfg = self.config
+        _, _, mask2d, mask3d = _points_and_masks(batch)
+        iters = cfg.sinkhorn_iters if iters is None else iters
+        cost = sinkhorn.cost_with_dustbins(desc3d, desc2d, self.bin_score, mask3d, mask2d)
         plan = sinkhorn.sinkhorn(cost, mask3d, mask2d, iters, cfg.sinkhorn_eps)
-        stages["ot_cost"], stages["u"], stages["v"] = cost, plan.u, plan.v
+        return {"scores": plan.scores, "log_scores": plan.log_scores, "ot_cost": cost,
+                "u": plan.u, "v": plan.v}
 
-        # Mutual assignment (no gradient through argmax) and the outlier classifier.
-        assignment = matching.mutual_assignment(jax.lax.stop_gradient(plan.scores), mask3d,
+    def reject(self, batch: Mapping[str, Any], desc2d: jax.Array, desc3d: jax.Array,
+               scores: jax.Array) -> dict[str, jax.Array]:
+        """Mutual assignment on `scores` (no gradient through its argmax) and the outlier
+        classifier on the selected pairs. Returns `match_probs`, `mutual_mask`
+        (B, N+1, M+1), `pair_*` (B, S) and `pair_inputs` (B, S, C)."""
+        cfg = self.config
+        pts2d, pts3d, mask2d, mask3d = _points_and_masks(batch)
+        assignment = matching.mutual_assignment(jax.lax.stop_gradient(scores), mask3d,
                                                 mask2d, cfg.mutual_fallback_max)
         if cfg.classifier_input == "bearing_vectors":
-            pair_inputs = jnp.concatenate([_take_points(pts2d, assignment.pair_i2d),
-                                           _take_points(pts3d, assignment.pair_i3d)], axis=-1)
+            side2d, side3d = pts2d, pts3d
         else:
-            pair_inputs = jnp.concatenate([_take_points(desc2d, assignment.pair_i2d),
-                                           _take_points(desc3d, assignment.pair_i3d)], axis=-1)
+            side2d, side3d = desc2d, desc3d
+        pair_inputs = jnp.concatenate([_take_points(side2d, assignment.pair_i2d),
+                                       _take_points(side3d, assignment.pair_i3d)], axis=-1)
         pair_inputs = jnp.where(assignment.pair_valid[..., None], pair_inputs, 0.0)
-        stages["pair_inputs"] = pair_inputs
-        pair_logits = layers.OutlierClassifier(cfg, name="classifier")(pair_inputs,
-                                                                      assignment.pair_valid)
+        pair_logits = self.classifier(pair_inputs, assignment.pair_valid)
         pair_probs = jnp.where(assignment.pair_valid, jax.nn.sigmoid(pair_logits), 0.0)
-        match_probs = matching.scatter_pair_values(pair_probs, assignment, pts3d.shape[1],
-                                                   pts2d.shape[1])
-        outputs = {
-            "scores": plan.scores,
-            "log_scores": plan.log_scores,
-            "desc2d": desc2d,
-            "desc3d": desc3d,
+        return {
+            "pair_inputs": pair_inputs,
             "pair_i3d": assignment.pair_i3d,
             "pair_i2d": assignment.pair_i2d,
             "pair_valid": assignment.pair_valid,
             "pair_logits": pair_logits,
             "pair_probs": pair_probs,
-            "match_probs": match_probs,
+            "match_probs": matching.scatter_pair_values(pair_probs, assignment, pts3d.shape[1],
+                                                        pts2d.shape[1]),
             "mutual_mask": assignment.mutual_mask,
         }
-        if return_intermediates:
-            outputs.update(stages)
-        return outputs
+
+
+# What `reject` contributes to the outputs without intermediates.
+OUTPUT_KEYS_OF_REJECT = ("pair_i3d", "pair_i2d", "pair_valid", "pair_logits", "pair_probs",
+                         "match_probs", "mutual_mask")
+
+
+def _points_and_masks(batch: Mapping[str, Any]):
+    """(pts2d (B, M, 2) float32, pts3d (B, N, 2) float32, mask2d (B, M), mask3d (B, N) bool)."""
+    return (jnp.asarray(batch["pts2d"], jnp.float32), jnp.asarray(batch["pts3d"], jnp.float32),
+            jnp.asarray(batch["mask2d"], bool), jnp.asarray(batch["mask3d"], bool))
 
 
 def _take_points(x: jax.Array, idx: jax.Array) -> jax.Array:

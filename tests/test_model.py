@@ -61,10 +61,48 @@ def single_batch(sample):
             "mask2d": np.ones((1, n2d), bool), "mask3d": np.ones((1, n3d), bool)}
 
 
+def random_params(config, seed=3):
+    """Parameters in the model's shapes without compiling `init`: kernels
+    U(+-1/sqrt(fan_in)) as torch's default, biases U(+-0.25), bin_score 1."""
+    shapes = jax.eval_shape(lambda: model_lib.A2GNN(config).init(
+        jax.random.PRNGKey(0), model_lib.dummy_batch(config))["params"])
+    rng = np.random.default_rng(seed)
+
+    def draw(leaf):
+        if leaf.ndim == 0:
+            return np.float32(1.0)
+        bound = 1.0 / np.sqrt(leaf.shape[0]) if leaf.ndim >= 2 else 0.25
+        return rng.uniform(-bound, bound, leaf.shape).astype(np.float32)
+    return jax.tree_util.tree_map(draw, shapes)
+
+
 @pytest.fixture(scope="module", params=sorted(CONFIGS))
 def setup(request):
     config = CONFIGS[request.param]
-    return config, model_lib.init_params(config, jax.random.PRNGKey(3))
+    return config, random_params(config)
+
+
+@pytest.fixture(scope="module")
+def padded_run(setup):
+    """One compiled forward + loss gradient on a padded batch (two samples and an
+    all-padding filler, garbage in the padding), shared by the padding and gradient tests.
+
+    Returns (config, params, samples, batch, outputs with intermediates, loss, pieces, grads).
+    """
+    config, params = setup
+    rng = np.random.default_rng(0)
+    samples = [make_sample(rng, *size) for size in SIZES]
+    batch = gt_batch_extras(pad_batch(samples, M_MAX, N_MAX, filler=True), SIZES, rng)
+    model_lib.check_batch(batch, config)
+    net = model_lib.A2GNN(config)
+
+    def loss_fn(p):
+        outputs = net.apply({"params": p}, batch, return_intermediates=True)
+        loss, pieces = losses.total_loss(outputs, batch, 0.01, config.loss_log_eps)
+        return loss, (pieces, outputs)
+    (loss, (pieces, outputs)), grads = jax.device_get(
+        jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(params))
+    return config, params, samples, outputs, loss, pieces, grads
 
 
 def dustbin_block(matrix, n3d, n2d):
@@ -74,26 +112,19 @@ def dustbin_block(matrix, n3d, n2d):
     return matrix[np.ix_(rows, cols)]
 
 
-def test_padding_invariance(setup):
-    config, params = setup
-    rng = np.random.default_rng(0)
-    samples = [make_sample(rng, *size) for size in SIZES]
-    batch = pad_batch(samples, M_MAX, N_MAX, filler=True)
-    model_lib.check_batch(batch, config)
+def test_padding_invariance(padded_run):
+    config, params, samples, padded, *_ = padded_run
     net = model_lib.A2GNN(config)
-    apply = jax.jit(lambda b: net.apply({"params": params}, b, return_intermediates=True))
-    padded = jax.device_get(apply(batch))
     chex.assert_shape(padded["scores"], (len(SIZES) + 1, N_MAX + 1, M_MAX + 1))
     chex.assert_shape([padded["pair_i3d"], padded["pair_valid"], padded["pair_probs"]],
                       (len(SIZES) + 1, N_MAX + M_MAX))
     for key in ("scores", "log_scores", "match_probs", "desc2d", "desc3d", "pair_logits"):
         assert np.all(np.isfinite(padded[key])), key       # the filler sample included
 
+    run_alone = jax.jit(lambda p, s: net.apply({"params": p}, s, return_intermediates=True))
     for b, sample in enumerate(samples):
         n2d, n3d = SIZES[b]
-        alone = jax.device_get(jax.jit(lambda s: net.apply({"params": params}, s,
-                                                           return_intermediates=True))(
-            single_batch(sample)))
+        alone = jax.device_get(run_alone(params, single_batch(sample)))
         for key, n in (("desc2d", n2d), ("desc3d", n3d), ("desc2d_enc", n2d), ("desc3d_att1", n3d)):
             np.testing.assert_allclose(padded[key][b, :n], alone[key][0], atol=1e-5, err_msg=key)
         for side, n in (("2d", n2d), ("3d", n3d)):
@@ -131,18 +162,8 @@ def gt_batch_extras(batch, sizes, rng):
             "t": np.zeros((count, 3), np.float32)}
 
 
-def test_gradients_finite_with_padding(setup):
-    config, params = setup
-    rng = np.random.default_rng(1)
-    samples = [make_sample(rng, *size) for size in SIZES]
-    batch = gt_batch_extras(pad_batch(samples, M_MAX, N_MAX, filler=True), SIZES, rng)
-    net = model_lib.A2GNN(config)
-
-    def loss_fn(p):
-        loss, pieces = losses.total_loss(net.apply({"params": p}, batch), batch, 0.01,
-                                         config.loss_log_eps)
-        return loss, pieces
-    (loss, pieces), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(params)
+def test_gradients_finite_with_padding(padded_run):
+    *_, loss, pieces, grads = padded_run
     assert np.isfinite(loss) and loss > 0
     np.testing.assert_array_equal(np.asarray(pieces["finite"]), [True, True, False])
     leaves = jax.tree_util.tree_leaves_with_path(grads)

@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a2gnn_jax import graph, layers, parity
+from a2gnn_jax import graph, layers, losses, parity
 from a2gnn_jax import model as model_lib
-from a2gnn_jax.checkpoints import torch_mapping
+from a2gnn_jax.checkpoints import torch_mapping, torch_reader
 from a2gnn_jax.config import ModelConfig, load_model_config
 from conftest import REPO_ROOT, require_shared
 
@@ -148,6 +148,126 @@ def test_comparison_rules_catch_each_kind_of_error():
     assert failed == {"desc3d_att1", "mutual_mask", "loss_cls"}
 
 
+# ---------------------------------------------------------------- parity of the cases with gradients
+# The default run checks the two cases that have reference gradients, padded into one
+# batch and run by one compiled per-sample forward + gradient per fixture directory
+# (the CLI compiles once per case; its full runs are the slow tests below). The common
+# Sinkhorn iteration count is the larger of the two cases': the reference stopped the
+# other case early because its potentials had converged (change < 1e-6), so the
+# further iterations stay far inside the tolerances (checked here, not assumed).
+GRADIENT_CASES = ("10x12", "37x45")
+PADDED_SLOTS = (40, 48)           # (2D, 3D) slots, more than either case has
+
+
+def padded_case_batches(cases, m_slots, n_slots):
+    """Each case as a one-sample batch padded to (m_slots, n_slots), dustbins last;
+    stacked on a new leading axis (vmapped). Padding holds garbage, not zeros."""
+    rng = np.random.default_rng(5)
+    batches = []
+    for case in cases:
+        batch = parity.case_batch(case)
+        n2d, n3d = batch["pts2d"].shape[1], batch["pts3d"].shape[1]
+        padded = {}
+        for key, slots, n in (("pts2d", m_slots, n2d), ("color2d", m_slots, n2d),
+                              ("pts3d", n_slots, n3d), ("color3d", n_slots, n3d),
+                              ("pts3d_world", n_slots, n3d)):
+            filler = rng.normal(size=(1, slots - n, batch[key].shape[-1])).astype(np.float32)
+            padded[key] = np.concatenate([batch[key], filler], axis=1)
+        padded["mask2d"] = np.arange(m_slots)[None] < n2d
+        padded["mask3d"] = np.arange(n_slots)[None] < n3d
+        matches = np.zeros((1, n_slots + 1, m_slots + 1), bool)
+        rows, cols = list(range(n3d)) + [n_slots], list(range(n2d)) + [m_slots]
+        matches[np.ix_([0], rows, cols)] = batch["matches_bin"]
+        padded.update(matches_bin=matches, R=batch["R"], t=batch["t"], K=batch["K"],
+                      sample_valid=batch["sample_valid"])
+        batches.append(padded)
+    return {key: np.stack([b[key] for b in batches]) for key in batches[0]}
+
+
+def unpadded_outputs(outputs, index, n2d, n3d):
+    """Sample `index` of vmapped padded outputs, cut back to the case's own shapes."""
+    cut = {}
+    for key, value in outputs.items():
+        value = np.asarray(value[index])                  # (1, ...)
+        if key in ("ot_cost", "scores", "log_scores", "mutual_mask", "match_probs"):
+            rows = list(range(n3d)) + [value.shape[1] - 1]
+            cols = list(range(n2d)) + [value.shape[2] - 1]
+            cut[key] = value[:, rows][:, :, cols]
+        elif key == "u":
+            cut[key] = np.concatenate([value[:, :n3d], value[:, -1:]], axis=1)
+        elif key == "v":
+            cut[key] = np.concatenate([value[:, :n2d], value[:, -1:]], axis=1)
+        elif key.startswith(("desc2d", "knn_idx2d")) or re.fullmatch(r"self\d+_x\d_2d", key):
+            cut[key] = value[:, :n2d]
+        elif key.startswith(("desc3d", "knn_idx3d")) or re.fullmatch(r"self\d+_x\d_3d", key):
+            cut[key] = value[:, :n3d]
+    return cut
+
+
+@pytest.fixture(scope="module", params=sorted(ARCHITECTURES))
+def gradient_cases_report(request):
+    """{case: (rows, per-tensor gradient results)} for both gradient cases of a fixture."""
+    fixture = request.param
+    directory = require_shared(fixture)
+    config = config_for(fixture)
+    params = torch_mapping.state_dict_to_params(
+        torch_reader.read_state_dict(directory / "reference.ckpt"), config)
+    cases = [dict(np.load(directory / f"case_{name}.npz")) for name in GRADIENT_CASES]
+    iters = max(int(case["sinkhorn_iters"]) for case in cases)
+    net = model_lib.A2GNN(config)
+
+    def forward_and_loss(p, batch):
+        outputs = net.apply({"params": p}, batch, iters=iters, return_intermediates=True)
+        loss, pieces = losses.total_loss(outputs, batch, parity.RPTHRES, config.loss_log_eps)
+        return loss, (pieces, outputs)
+
+    per_sample = jax.jit(jax.vmap(jax.value_and_grad(forward_and_loss, has_aux=True),
+                                  in_axes=(None, 0)))
+    batches = padded_case_batches(cases, *PADDED_SLOTS)
+    (_, (pieces, outputs)), grads = jax.device_get(per_sample(params, batches))
+    report = {}
+    for index, (name, case) in enumerate(zip(GRADIENT_CASES, cases)):
+        n2d, n3d = len(case["pts2d_bvs"]), len(case["pts3d_bvs"])
+        rows = parity.compare_case(unpadded_outputs(outputs, index, n2d, n3d),
+                                   {key: value[index] for key, value in pieces.items()}, case)
+        sample_grads = jax.tree_util.tree_map(lambda g: g[index], grads)
+        grad_rows, per_tensor = parity.compare_gradients(
+            torch_mapping.params_to_state_dict(sample_grads, config, include_aliases=False),
+            dict(np.load(directory / f"grads_{name}.npz")))
+        report[name] = (rows + grad_rows, per_tensor)
+    return fixture, report
+
+
+def test_gradient_cases_match_reference_padded(gradient_cases_report):
+    fixture, report = gradient_cases_report
+    for name, (rows, per_tensor) in report.items():
+        failed = [(row["stage"], row["rel"], row.get("note", "")) for row in rows if not row["ok"]]
+        assert not failed, (fixture, name, failed)
+        stages = {row["stage"] for row in rows}
+        assert {"desc2d_att2", "knn_idx3d", "ot_scores", "mutual_mask", "match_probs",
+                "loss"} <= stages
+        assert len(per_tensor) == (221 if fixture == "parity" else 121)
+        assert all(result["ok"] for result in per_tensor.values())
+
+
+def test_cli_reports_unreadable_inputs_with_exit_2(tmp_path, capsys):
+    status = parity.main(["--checkpoint", str(tmp_path / "missing.ckpt"),
+                          "--fixtures", str(tmp_path)])
+    assert status == 2
+    assert capsys.readouterr().err.startswith("parity: error:")
+
+
+def test_format_report_last_line():
+    case = dict(np.load(require_shared("parity") / "case_10x12.npz"))
+    outputs, pieces = fixture_as_outputs(case)
+    rows = parity.compare_case(outputs, pieces, case)
+    report = parity.summarise({"architecture": "a2gnn", "checkpoint": "-",
+                               "cases": {"10x12": {"rows": rows, "ok": True}}})
+    match = LAST_LINE.fullmatch(parity.format_report(report).splitlines()[-1])
+    assert match and match.group(1) == "1" and match.group(5) == "yes"
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("fixture", sorted(ARCHITECTURES))
 def test_parity_tool_smallest_case(fixture, tmp_path, capsys):
     directory = require_shared(fixture)
