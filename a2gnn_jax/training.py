@@ -29,7 +29,7 @@ import math
 import os
 import pathlib
 import time
-from typing import Any, Callable, Iterable, Iterator, Mapping, Optional
+from typing import Any, Callable, Iterable, Mapping, Optional
 
 import flax
 import jax

@@ -25,7 +25,6 @@ import pytest
 from a2gnn_jax import losses, training
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ModelConfig
-from a2gnn_jax.data.batching import pad_batch
 from a2gnn_jax.data.synthetic import SyntheticConfig
 from a2gnn_jax.experiment import DataConfig, ExperimentConfig, SourceConfig, TrainConfig
 from a2gnn_jax.model import A2GNN, init_params
@@ -78,6 +77,7 @@ def test_step_is_adam_on_the_reference_loss(fixed_batch, steps_1dev):
     """One step == numpy Adam (lr 1e-3, b 0.9 / 0.999, eps 1e-8) on the gradient of the
     mean per-sample loss, the loss recomputed here from the model outputs."""
     mesh, optimizer, train_step = steps_1dev
+    chex.assert_shape(fixed_batch["matches_bin"], (2, 129, 129))
     state = fresh_state(optimizer, mesh)
     params = jax.device_get(state.params)
     model = A2GNN(MODEL)
