@@ -80,17 +80,33 @@ def load_yaml(path: str | pathlib.Path, overrides: Sequence[str] = ()) -> dict:
 
 
 def apply_override(data: dict, item: str) -> None:
-    """Sets `a.b.c=value` in a nested dict in place (value parsed as YAML)."""
+    """Sets `a.b.c=value` in a nested dict in place (value parsed as YAML).
+
+    A numeric part indexes a list: `data.train.0.root=DIR` sets the root of the first
+    training source.
+    """
     if "=" not in item:
         raise ConfigError(f"override {item!r}: expected key=value")
     key, raw = item.split("=", 1)
     parts = key.strip().split(".")
     node = data
-    for part in parts[:-1]:
-        node = node.setdefault(part, {})
-        if not isinstance(node, dict):
-            raise ConfigError(f"override {item!r}: {part!r} is not a section")
-    node[parts[-1]] = yaml.safe_load(raw)
+    for depth, part in enumerate(parts):
+        last = depth == len(parts) - 1
+        if isinstance(node, list):
+            if not part.isdigit() or int(part) >= len(node):
+                raise ConfigError(f"override {item!r}: {part!r} is not an index of a "
+                                  f"list of {len(node)}")
+            slot = int(part)
+        elif isinstance(node, dict):
+            slot = part
+        else:
+            raise ConfigError(f"override {item!r}: {parts[depth - 1]!r} is not a section")
+        if last:
+            node[slot] = yaml.safe_load(raw)
+        elif isinstance(node, dict):
+            node = node.setdefault(slot, {})
+        else:
+            node = node[slot]
 
 
 def from_dict(cls, data: dict | None, where: str = ""):

@@ -1,0 +1,46 @@
+"""Config loading: dotted overrides (incl. list indices), strict fields, round trips."""
+import pytest
+
+from a2gnn_jax import config as config_lib
+from a2gnn_jax.config import ConfigError, ModelConfig
+from a2gnn_jax.experiment import CONFIG_DIR as REPO_CONFIGS, load_experiment
+
+
+@pytest.mark.parametrize("item, expected", [
+    ("a.b=3", {"a": {"b": 3}, "l": [{"x": 1}, {"x": 2}]}),
+    ("l.1.x=7", {"a": {"b": 1}, "l": [{"x": 1}, {"x": 7}]}),
+    ("new.deep.key=[1, 2]", {"a": {"b": 1}, "l": [{"x": 1}, {"x": 2}],
+                             "new": {"deep": {"key": [1, 2]}}}),
+])
+def test_apply_override(item, expected):
+    data = {"a": {"b": 1}, "l": [{"x": 1}, {"x": 2}]}
+    config_lib.apply_override(data, item)
+    assert data == expected
+
+
+@pytest.mark.parametrize("item", ["l.5.x=1", "l.x=1", "a.b.c=1", "no_equals_sign"])
+def test_bad_override_is_named(item):
+    data = {"a": {"b": 1}, "l": [{"x": 1}]}
+    with pytest.raises(ConfigError, match="override"):
+        config_lib.apply_override(data, item)
+
+
+def test_unknown_field_is_named():
+    with pytest.raises(ConfigError, match="num_neighbours"):
+        config_lib.from_dict(ModelConfig, {"num_neighbours": 9})
+
+
+def test_model_config_round_trip_and_validation():
+    cfg = config_lib.from_dict(ModelConfig, {"num_neighbors": 12, "num_groups": 4})
+    assert config_lib.from_dict(ModelConfig, config_lib.to_dict(cfg)) == cfg
+    with pytest.raises(ConfigError, match="divisible"):
+        ModelConfig(num_neighbors=10, num_groups=3)
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in REPO_CONFIGS.glob("*.yaml")
+                                        if p.stem not in ("a2gnn", "gomatch", "datasets")))
+def test_every_experiment_config_loads_and_opens_with_its_command(name):
+    path = REPO_CONFIGS / f"{name}.yaml"
+    assert path.read_text().startswith("# python train.py --config"), path
+    config = load_experiment(path, ["train.steps=3"])
+    assert config.train.steps == 3
