@@ -10,6 +10,7 @@ import pytest
 
 from a2gnn_jax import losses, matching, sinkhorn
 from conftest import require_shared
+from helpers import pad_dustbin_matrix
 
 CASES = ([("parity", c, 1e-6) for c in ["10x12", "37x45", "128x128", "300x257", "1024x1024"]]
          + [("parity_gomatch", c, 0.0) for c in ["10x12", "37x45", "128x128", "300x257"]])
@@ -23,14 +24,6 @@ def rel(actual, expected):
     return abs(float(actual) - float(expected)) / max(abs(float(expected)), 1e-12)
 
 
-def pad_dustbin_matrix(matrix, n3d_max, n2d_max, fill):
-    n3d, n2d = matrix.shape[0] - 1, matrix.shape[1] - 1
-    out = np.full((n3d_max + 1, n2d_max + 1), fill, matrix.dtype)
-    out[:n3d, :n2d] = matrix[:n3d, :n2d]
-    out[:n3d, n2d_max] = matrix[:n3d, n2d]
-    out[n3d_max, :n2d] = matrix[n3d, :n2d]
-    out[n3d_max, n2d_max] = matrix[n3d, n2d]
-    return out
 
 
 def pad_rows(array, n_max):

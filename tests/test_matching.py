@@ -10,6 +10,7 @@ import pytest
 
 from a2gnn_jax import matching
 from conftest import require_shared
+from helpers import pad_dustbin_matrix
 
 CASES = ([("parity", c, 12) for c in ["10x12", "37x45", "128x128", "300x257", "1024x1024"]]
          + [("parity_gomatch", c, 4) for c in ["10x12", "37x45", "128x128", "300x257"]])
@@ -33,14 +34,6 @@ def brute_force_assignment(scores: np.ndarray, fallback_max: int) -> np.ndarray:
     return mask
 
 
-def pad_dustbin_matrix(matrix, n3d_max, n2d_max, fill):
-    n3d, n2d = matrix.shape[0] - 1, matrix.shape[1] - 1
-    out = np.full((n3d_max + 1, n2d_max + 1), fill, matrix.dtype)
-    out[:n3d, :n2d] = matrix[:n3d, :n2d]
-    out[:n3d, n2d_max] = matrix[:n3d, n2d]
-    out[n3d_max, :n2d] = matrix[n3d, :n2d]
-    out[n3d_max, n2d_max] = matrix[n3d, n2d]
-    return out
 
 
 def masks(sizes3d, sizes2d, n3d_max, n2d_max):

@@ -10,6 +10,7 @@ import pytest
 
 from a2gnn_jax import sinkhorn as sk
 from conftest import require_shared
+from helpers import pad_dustbin_matrix
 
 A2GNN_CASES = ["10x12", "37x45", "128x128", "300x257", "1024x1024"]
 GOMATCH_CASES = ["10x12", "37x45", "128x128", "300x257"]
@@ -21,16 +22,6 @@ def load_case(fixture: str, case: str):
     return np.load(require_shared(fixture) / f"case_{case}.npz")
 
 
-def pad_dustbin_matrix(matrix: np.ndarray, n3d_max: int, n2d_max: int,
-                       fill: float) -> np.ndarray:
-    """(n3d+1, n2d+1) with dustbins last -> (n3d_max+1, n2d_max+1), dustbins last."""
-    n3d, n2d = matrix.shape[0] - 1, matrix.shape[1] - 1
-    out = np.full((n3d_max + 1, n2d_max + 1), fill, matrix.dtype)
-    out[:n3d, :n2d] = matrix[:n3d, :n2d]
-    out[:n3d, n2d_max] = matrix[:n3d, n2d]
-    out[n3d_max, :n2d] = matrix[n3d, :n2d]
-    out[n3d_max, n2d_max] = matrix[n3d, n2d]
-    return out
 
 
 def unpad_dustbin_matrix(matrix: np.ndarray, n3d: int, n2d: int) -> np.ndarray:
