@@ -22,7 +22,9 @@ import dataclasses
 import pathlib
 import sys
 
-SHIPPED_WEIGHTS = (pathlib.Path("weights/a2gnn"), pathlib.Path("weights/gomatch"))
+# The shipped weights live in the repository, wherever the command is run from.
+REPO_ROOT = pathlib.Path(__file__).resolve().parent
+SHIPPED_WEIGHTS = (REPO_ROOT / "weights" / "a2gnn", REPO_ROOT / "weights" / "gomatch")
 SHIPPED_SYNTHETIC_QUERIES = 6
 
 

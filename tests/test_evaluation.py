@@ -290,11 +290,12 @@ def test_load_checkpoint_reads_a_reference_ckpt():
 
 
 def test_no_arguments_without_shipped_weights_exits_2(tmp_path, monkeypatch, capsys):
-    monkeypatch.chdir(tmp_path)
+    missing = (tmp_path / "weights" / "a2gnn", tmp_path / "weights" / "gomatch")
+    monkeypatch.setattr(evaluate, "SHIPPED_WEIGHTS", missing)
     with pytest.raises(SystemExit) as exit_info:
         evaluate.main([])
     assert exit_info.value.code == 2
-    assert "no shipped weights yet at weights/a2gnn" in capsys.readouterr().err
+    assert f"no shipped weights yet at {missing[0]}" in capsys.readouterr().err
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
