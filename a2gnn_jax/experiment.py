@@ -55,7 +55,9 @@ class SourceConfig:
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-    root: str = ""                  # base of relative released-source roots (--set data.root=...)
+    # Base of the released sources' relative roots (relative: to the current directory):
+    # --set data.root=DIR moves them all, --set data.train.0.root=DIR one source.
+    root: str = ""
     train: tuple[SourceConfig, ...] = (SourceConfig(),)
     val: tuple[SourceConfig, ...] = (SourceConfig(num_samples=64, seed=1),)
     topk: int = 1

@@ -380,9 +380,19 @@ class TrainResult:
     last_row: dict
 
 
+# `model.init_params` jits a fresh function at every call (a recompile); this one keeps
+# its compiled init per model config, so repeated or resumed `train` calls compile it once.
+_compiled_init = jax.jit(init_params, static_argnums=0)
+
+
+def fresh_params(model_config: ModelConfig, seed: int) -> Any:
+    """`model.init_params(model_config, PRNGKey(seed))`, compiled once per model config."""
+    return _compiled_init(model_config, jax.random.PRNGKey(seed))
+
+
 def initial_params(config: ExperimentConfig) -> Any:
     """Fresh parameters (seed `train.seed`) or those of `train.init_from`."""
-    fresh = init_params(config.model, jax.random.PRNGKey(config.train.seed))
+    fresh = fresh_params(config.model, config.train.seed)
     if not config.train.init_from:
         return fresh
     from a2gnn_jax.convert import load_any_checkpoint

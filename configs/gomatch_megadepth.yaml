@@ -7,6 +7,10 @@
 # 0.001, classifier labels at rpthres 0.01, best checkpoint by validation loss.
 # train.steps = 50 epochs x (training queries / 16); with about 49.5k training queries
 # (up to 500 per scene) that is about 155k steps: set it to 50 * len / 16 of your copy.
+# data.root (relative: to the current directory) is the base of the sources' relative
+# roots, so one --set data.root=DIR moves both; a list index sets one source alone:
+# --set data.val.0.root=DIR (absolute, or relative to data.root). datasets_yml is
+# relative to the current directory (run from the repo root).
 # Training pads to 512 or 1024 points per side: at most 4 (N, M) shapes, each compiling
 # the train step once (samples are equally large on both sides, so usually 2).
 model: gomatch

@@ -1,17 +1,26 @@
-# python train.py --config configs/synthetic_ship.yaml --workdir runs/ship_a2gnn --set data.root=data
-# python train.py --config configs/synthetic_ship.yaml --workdir runs/ship_gomatch --set data.root=data model=gomatch
-# The run that produces the shipped weights: synthetic MegaDepth-like scenes mixed with the
+# python train.py --config configs/synthetic_ship.yaml --workdir runs/ship_a2gnn
+# python train.py --config configs/synthetic_ship.yaml --workdir runs/ship_gomatch --set model=gomatch
+# The run that produced the shipped weights: synthetic MegaDepth-like scenes mixed with the
 # real fox scene, the same config and budget for A2-GNN and GoMatch (model=gomatch). First
 # prepare fox twice (from the repo root, shared material in ../shared):
 #   python -m a2gnn_jax.prepare colmap --model ../shared/data/fox/sparse/0 --images ../shared/data/fox/images --out data/fox_all --query-every 1 --split train
 #   python -m a2gnn_jax.prepare colmap --model ../shared/data/fox/sparse/0 --images ../shared/data/fox/images --out data/fox_heldout --query-every 8 --split test
 # fox_all makes every image a query; training drops the ones --query-every 8 picks, which
-# are the queries of fox_heldout and only ever seen in validation.
+# are the queries of fox_heldout and only ever seen in validation. The fox roots are
+# relative to data.root (itself relative to the current directory): --set data.root=DIR
+# moves both fox sources at once; one source alone: --set data.train.1.root=DIR
+# (a list index picks the source, counting from 0).
 # Aimed at unseen real scenes, not at fox: most samples are synthetic (240 varied scenes,
-# each query drawn afresh every epoch), fox only 15 %; the sampling protocol is the
-# paper's (1024 SIFT-like keypoints, outlier rate 0.5, 100..1024 points, top-1), so the
-# weights see the point density of the released test data. One pad size (1024): the train
-# step compiles once. Validation: held-out synthetic scenes plus the held-out fox queries.
+# each query drawn afresh every epoch), fox only 15 %; outlier rate 0.5, top-1, as the
+# paper. Sized for the CPU budget of the shipped run (about 1 hour on a shared 2-core
+# machine, both models at once): 600 steps of batch 4, each side subsampled to 100..256
+# points (scenes keep 1024 SIFT-like keypoints), one pad size (256), so the train step
+# compiles once. Validation sees every keypoint (up to 1024): 16 held-out synthetic
+# samples plus the held-out fox queries, every 150 steps.
+# A longer budget would train as the paper samples: npts [100, 1024] and buckets [1024]
+# (the density of the released test data), batch 8-16, several thousand steps (e.g.
+# 6000, eval_every 500, 48 synthetic validation samples); a 1024-point batch of 16 needs
+# about 11.5 GB and a minute per step on 2 cores (docs/benchmarks.md).
 model: a2gnn
 data:
   root: data
@@ -28,24 +37,24 @@ data:
       split: train
       exclude_query_every: 8
   val:
-    - {kind: synthetic, num_samples: 48, seed: 1}
+    - {kind: synthetic, num_samples: 16, seed: 1}
     - {kind: released, root: fox_heldout, dataset: fox, split: test}
   train_samples: 4000          # samples per epoch of the mix
   topk: 1
-  npts: [100, 1024]
+  npts: [100, 256]
   outlier_rate: [0.5, 0.5]
   val_npts: [10, 1024]
   val_outlier_rate: [0.0, 1.0]
   inls2d_thres: 0.001
-  buckets: [1024]
+  buckets: [256]
   val_buckets: [256, 512, 1024]
 train:
-  steps: 6000
-  batch_size: 8
+  steps: 600
+  batch_size: 4
   lr: 1.0e-3
   seed: 93
   rpthres: 0.01
-  log_every: 20
-  eval_every: 500
+  log_every: 10
+  eval_every: 150
   best_metric: val_loss
   best_mode: min

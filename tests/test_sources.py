@@ -1,5 +1,6 @@
 """sources: the weighted mix and the concatenation (against brute force), the query
-filters (against the --query-every rule written out here), released scenes on fox."""
+filters (against the --query-every rule written out here), released scenes on fox,
+source roots against data.root and list-index overrides."""
 from __future__ import annotations
 
 import pathlib
@@ -10,8 +11,10 @@ import pytest
 from a2gnn_jax.config import ConfigError
 from a2gnn_jax.data import gomatch_format, sources
 from a2gnn_jax.data.samples import build_sample
-from a2gnn_jax.experiment import DataConfig, SourceConfig
-from conftest import require_shared
+from a2gnn_jax.experiment import DataConfig, SourceConfig, load_experiment
+from conftest import REPO_ROOT, require_shared
+
+SHIP_CONFIG = REPO_ROOT / "configs" / "synthetic_ship.yaml"
 
 
 class CountingSource:
@@ -143,3 +146,17 @@ def test_missing_released_dataset_names_the_file(tmp_path):
     config = SourceConfig(kind="released", root=str(tmp_path), dataset="nowhere")
     with pytest.raises(FileNotFoundError, match="datasets.yml"):
         sources.build_source([config], DataConfig(), "train", seed=0)
+
+
+def test_source_roots_resolve_against_data_root(fox_root, fox_scene):
+    """The ship config's held-out fox source (data.val.1): a relative root joins
+    data.root, an absolute one set by a list-index override ignores it."""
+    relative = load_experiment(SHIP_CONFIG, [f"data.root={fox_root.parent}",
+                                             f"data.val.1.root={fox_root.name}"])
+    absolute = load_experiment(SHIP_CONFIG, ["data.root=elsewhere", f"data.val.1.root={fox_root}"])
+    for config in (relative, absolute):
+        source = sources.build_one_source(config.data.val[1], config.data, "eval")
+        assert len(source) == len(fox_scene.query_ids)
+    unmoved = load_experiment(SHIP_CONFIG, [f"data.root={fox_root.parent}"])
+    with pytest.raises(FileNotFoundError, match=r"datasets\.yml .*fox_heldout"):
+        sources.build_one_source(unmoved.data.val[1], unmoved.data, "eval", where="data.val[1]")

@@ -1,10 +1,16 @@
 """training: the train step against a numpy Adam, masking of non-finite samples, skipped
 steps, learning on a fixed batch, exact resumption after a kill, the work-directory
-config check, the params export, and one step on 2 devices == one step on 1 device.
+config check, the params export, and one step on 2 devices against the loss gradient.
 
-The network is the released A2-GNN configuration throughout; sizes are kept small by the
-point counts (one 128 bucket) and batch 2. The train step compiles once per process
-(`training.compiled_steps` caches it), so the tests share it.
+Sized for CI: one tiny network (TINY: 32 features, one encoder and one classifier block;
+every branch of the released architecture still on) on 32 points per side, batch 2.
+What costs time on a CPU is compiling, so each program compiles once per process: the
+train / eval steps through `training.compiled_steps` (shared by the step tests and the
+`train` calls of the resumption test), the init through `training.fresh_params`, the
+reference gradient in one module fixture (also the reference of the 2-device step).
+The released configurations' forward pass and gradients are checked against the
+reference in test_parity.py; their train step here is `slow`, as is learning on
+configs/synthetic_quick.yaml.
 """
 from __future__ import annotations
 
@@ -24,47 +30,77 @@ import pytest
 
 from a2gnn_jax import losses, training
 from a2gnn_jax.checkpoints import orbax_io
-from a2gnn_jax.config import ModelConfig
+from a2gnn_jax.config import ModelConfig, load_model_config
 from a2gnn_jax.data.synthetic import SyntheticConfig
 from a2gnn_jax.experiment import DataConfig, ExperimentConfig, SourceConfig, TrainConfig
-from a2gnn_jax.model import A2GNN, init_params
+from a2gnn_jax.model import A2GNN
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-MODEL = ModelConfig()
+TINY_FIELDS = dict(feature_dim=32, encoder_blocks=1, classifier_blocks=1)
+TINY = ModelConfig(**TINY_FIELDS)
+POINTS = 32
 LR = 1e-3
 RPTHRES = 0.01
 SCENE = SyntheticConfig(max_keypoints=256, sfm_features=1024)
 
 
-def tiny_experiment(steps: int, eval_every: int) -> ExperimentConfig:
-    """Synthetic data capped at 128 points per side, batch 2, one pad size."""
+def tiny_experiment(steps: int, eval_every: int, model: ModelConfig = TINY) -> ExperimentConfig:
+    """Synthetic data capped at 32 points per side, batch 2, one pad size."""
     data = DataConfig(
         train=(SourceConfig(kind="synthetic", num_samples=8, seed=0, scene=SCENE),),
         val=(SourceConfig(kind="synthetic", num_samples=2, seed=1, scene=SCENE),),
-        npts=(32, 128), val_npts=(10, 128), buckets=(128,), val_buckets=(128,), prefetch=1)
+        npts=(16, POINTS), val_npts=(10, POINTS), buckets=(POINTS,), val_buckets=(POINTS,),
+        prefetch=1)
     train = TrainConfig(steps=steps, batch_size=2, val_batch_size=2, lr=LR, rpthres=RPTHRES,
                         log_every=1, eval_every=eval_every, pose_threads=1)
-    return ExperimentConfig(model=MODEL, data=data, train=train)
+    return ExperimentConfig(model=model, data=data, train=train)
 
 
 @pytest.fixture(scope="module")
 def fixed_batch() -> dict:
-    """Two training samples of the tiny experiment, padded to 128."""
+    """Two training samples of the tiny experiment, padded to 32."""
     config = tiny_experiment(1, 1)
     loader, _ = training.make_loaders(config, 1)
     loader.prefetch = 0
-    return next(iter(loader))
+    batch = next(iter(loader))
+    chex.assert_shape(batch["matches_bin"], (2, POINTS + 1, POINTS + 1))
+    assert batch["matches_bin"][:, :-1, :-1].sum() > 0      # some ground-truth matches
+    return batch
 
 
 @pytest.fixture(scope="module")
 def steps_1dev():
     mesh = training.data_mesh(jax.devices()[:1])
-    optimizer, train_step, eval_step = training.compiled_steps(MODEL, LR, RPTHRES, mesh)
+    optimizer, train_step, _ = training.compiled_steps(TINY, LR, RPTHRES, mesh)
     return mesh, optimizer, train_step
 
 
-def fresh_state(optimizer, mesh, seed: int = 0):
-    params = init_params(MODEL, jax.random.PRNGKey(seed))
+def reference_gradient(config: ModelConfig, batch: dict, params) -> tuple:
+    """(mean loss, (B,) per-sample losses, gradient of the mean), written out here from
+    the model and `losses.total_loss` (all samples usable)."""
+    model = A2GNN(config)
+    device_batch = {key: jnp.asarray(batch[key]) for key in training.DEVICE_KEYS}
+
+    def mean_loss(p):
+        outputs = model.apply({"params": p}, device_batch)
+        _, pieces = losses.total_loss(outputs, device_batch, RPTHRES, config.loss_log_eps)
+        return jnp.mean(pieces["loss"]), pieces["loss"]
+
+    (loss, per_sample), grads = jax.device_get(
+        jax.jit(jax.value_and_grad(mean_loss, has_aux=True))(params))
+    return float(loss), np.asarray(per_sample), grads
+
+
+@pytest.fixture(scope="module")
+def reference(fixed_batch):
+    """Fresh tiny parameters (seed 0) and the reference loss / gradient at them."""
+    params = jax.device_get(training.fresh_params(TINY, 0))
+    loss, per_sample, grads = reference_gradient(TINY, fixed_batch, params)
+    return params, loss, per_sample, grads
+
+
+def fresh_state(optimizer, mesh, seed: int = 0, config: ModelConfig = TINY):
+    params = training.fresh_params(config, seed)
     return training.replicate(training.create_train_state(params, optimizer), mesh)
 
 
@@ -73,41 +109,50 @@ def leaves(tree):
 
 
 # ------------------------------------------------------------------------ the step
-def test_step_is_adam_on_the_reference_loss(fixed_batch, steps_1dev):
-    """One step == numpy Adam (lr 1e-3, b 0.9 / 0.999, eps 1e-8) on the gradient of the
-    mean per-sample loss, the loss recomputed here from the model outputs."""
-    mesh, optimizer, train_step = steps_1dev
-    chex.assert_shape(fixed_batch["matches_bin"], (2, 129, 129))
-    state = fresh_state(optimizer, mesh)
-    params = jax.device_get(state.params)
-    model = A2GNN(MODEL)
-
-    def mean_loss(p):
-        batch = {k: jnp.asarray(fixed_batch[k]) for k in training.DEVICE_KEYS}
-        outputs = model.apply({"params": p}, batch)
-        loss, pieces = losses.total_loss(outputs, batch, RPTHRES, MODEL.loss_log_eps)
-        return loss, pieces["loss"]
-
-    (loss, per_sample), grads = jax.value_and_grad(mean_loss, has_aux=True)(params)
-    np.testing.assert_allclose(float(loss), np.mean(np.asarray(per_sample)), rtol=1e-6)
-    new_state, metrics = train_step(state, training.shard_batch(fixed_batch, mesh))
+def assert_step_is_numpy_adam(train_step, mesh, batch, params, loss, grads):
+    """One step from `params` == numpy Adam (lr 1e-3, b 0.9 / 0.999, eps 1e-8) on `grads`,
+    the reported loss == `loss`."""
+    state = training.replicate(training.create_train_state(params, training.make_optimizer(LR)),
+                               mesh)
+    new_state, metrics = train_step(state, training.shard_batch(batch, mesh))
     metrics = jax.device_get(metrics)
-    np.testing.assert_allclose(metrics["loss"], float(loss), rtol=1e-5)
+    np.testing.assert_allclose(metrics["loss"], loss, rtol=1e-5)
     assert int(metrics["skipped"]) == 0 and int(metrics["n_usable"]) == 2
     assert int(jax.device_get(new_state.step)) == 1
-    checked = 0
+    checked = total = 0
     for got, p, g in zip(leaves(new_state.params), leaves(params), leaves(grads)):
         g = g.astype(np.float64)
         m_hat = (0.1 * g) / (1 - 0.9)
         v_hat = (0.001 * g * g) / (1 - 0.999)
         expected = p - LR * m_hat / (np.sqrt(v_hat) + 1e-8)
         # The first Adam step is lr * sign(g): where g is round-off small its sign is
-        # arbitrary (jit vs eager), so the exact value is checked where |g| is clear of it.
+        # arbitrary (one compiled program vs another), so the exact value is checked where
+        # |g| is clear of it.
         clear = np.abs(g) > 1e-4
         np.testing.assert_allclose(got[clear], expected[clear], rtol=1e-5, atol=1e-7)
         assert np.all(np.abs(got - p) <= LR * (1 + 1e-5) + 1e-7)
         checked += int(clear.sum())
-    assert checked > 1000
+        total += g.size
+    assert checked > total / 2, (checked, total)
+
+
+def test_step_is_adam_on_the_reference_loss(fixed_batch, steps_1dev, reference):
+    mesh, _, train_step = steps_1dev
+    params, loss, per_sample, grads = reference
+    np.testing.assert_allclose(loss, np.mean(per_sample), rtol=1e-6)
+    assert_step_is_numpy_adam(train_step, mesh, fixed_batch, params, loss, grads)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["a2gnn", "gomatch"])
+def test_released_config_step_is_adam_on_the_reference_loss(fixed_batch, name):
+    """The same check on the released networks (about a minute each on 2 cores)."""
+    config = load_model_config(REPO_ROOT / "configs" / f"{name}.yaml")
+    mesh = training.data_mesh(jax.devices()[:1])
+    _, train_step, _ = training.compiled_steps(config, LR, RPTHRES, mesh)
+    params = jax.device_get(training.fresh_params(config, 0))
+    loss, _, grads = reference_gradient(config, fixed_batch, params)
+    assert_step_is_numpy_adam(train_step, mesh, fixed_batch, params, loss, grads)
 
 
 def _with_nan_sample(batch: dict, which: int) -> dict:
@@ -116,22 +161,18 @@ def _with_nan_sample(batch: dict, which: int) -> dict:
     return broken
 
 
-def test_nonfinite_sample_is_left_out_and_counted(fixed_batch, steps_1dev):
+def test_nonfinite_sample_is_left_out_and_counted(fixed_batch, steps_1dev, reference):
     mesh, optimizer, train_step = steps_1dev
+    _, _, per_sample, _ = reference
     state = fresh_state(optimizer, mesh)
     new_state, metrics = train_step(state, training.shard_batch(_with_nan_sample(fixed_batch, 1),
                                                                 mesh))
     metrics = jax.device_get(metrics)
     assert int(metrics["n_nonfinite"]) == 1 and int(metrics["n_usable"]) == 1
     assert int(jax.device_get(new_state.nonfinite_samples)) == 1
-    assert np.isfinite(metrics["loss"])
-    # Whatever happened to the gradient, the parameters stay finite.
+    # The reported loss is the other sample's alone; the parameters stay finite.
+    np.testing.assert_allclose(metrics["loss"], per_sample[0], rtol=1e-5)
     assert all(np.all(np.isfinite(leaf)) for leaf in leaves(new_state.params))
-    # The reported loss is the other sample's alone.
-    _, alone_metrics = train_step(state, training.shard_batch(
-        {k: v[:1].repeat(2, axis=0) for k, v in fixed_batch.items()}, mesh))
-    np.testing.assert_allclose(metrics["loss"], float(jax.device_get(alone_metrics["loss"])),
-                               rtol=1e-5)
 
 
 def test_step_without_usable_sample_is_skipped(fixed_batch, steps_1dev):
@@ -173,7 +214,7 @@ def test_workdir_refuses_another_config_but_accepts_more_steps(tmp_path):
     other_lr = dataclasses.replace(config, train=dataclasses.replace(config.train, lr=2e-3))
     with pytest.raises(training.ConfigMismatchError, match=r"train\.lr: saved 0\.001, now 0\.002"):
         training.prepare_workdir(tmp_path, other_lr)
-    other_model = dataclasses.replace(config, model=dataclasses.replace(MODEL, num_neighbors=12))
+    other_model = dataclasses.replace(config, model=dataclasses.replace(TINY, num_neighbors=12))
     with pytest.raises(training.ConfigMismatchError, match=r"model\.num_neighbors"):
         training.prepare_workdir(tmp_path, other_model)
 
@@ -194,27 +235,27 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
     """Killed after step 3 (checkpoint at 2), rerun with train.steps raised to 6: the
     parameters equal those of an uninterrupted 6-step run exactly."""
     interrupted, straight = tmp_path / "interrupted", tmp_path / "straight"
+    one_device = jax.devices()[:1]
     training.train(tiny_experiment(4, 2), interrupted, progress=False, stop_after=3,
-                   devices=jax.devices()[:1])
+                   devices=one_device)
     assert sorted(int(p.name) for p in (interrupted / "checkpoints").iterdir()
                   if p.name.isdigit()) == [2]
     resumed = training.train(tiny_experiment(6, 2), interrupted, progress=False,
-                             devices=jax.devices()[:1])
+                             devices=one_device)
     reference = training.train(tiny_experiment(6, 2), straight, progress=False,
-                               devices=jax.devices()[:1])
+                               devices=one_device)
     assert resumed.step == reference.step == 6
 
-    def final_params(workdir):
+    def final_state(workdir):
         manager = orbax_io.make_checkpoint_manager(workdir / "checkpoints",
                                                    keep_best_metric="val_loss")
         with manager:
-            template = training.create_train_state(init_params(MODEL, jax.random.PRNGKey(0)),
+            template = training.create_train_state(training.fresh_params(TINY, 0),
                                                    training.make_optimizer(LR))
-            step, state, data_state = orbax_io.restore_latest(manager, template)
-        return step, state, data_state
+            return orbax_io.restore_latest(manager, template)
 
-    step_a, state_a, data_a = final_params(interrupted)
-    step_b, state_b, data_b = final_params(straight)
+    step_a, state_a, data_a = final_state(interrupted)
+    step_b, state_b, data_b = final_state(straight)
     assert step_a == step_b == 6
     assert data_a == data_b
     for a, b in zip(leaves(state_a), leaves(state_b)):
@@ -231,7 +272,7 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
 
     # The exported params are the best checkpoint's, loadable as a params checkpoint.
     params, model_config, extra = orbax_io.restore_params(straight / "params")
-    assert model_config == MODEL
+    assert model_config == TINY
     assert extra["step"] == reference.best_step
     best_val = min(r["val_loss"] for r in rows_b if "val_loss" in r)
     assert extra["val_loss"] == pytest.approx(best_val)
@@ -243,55 +284,68 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
 
 
 # ------------------------------------------------------------- data parallelism
-# Plain SGD here: the first Adam step is lr * sign(g), and the gradients of the biases
-# that feed an instance norm are exactly zero in theory, round-off in practice, so
-# their sign (and an Adam step of +-lr) depends on the summation order. SGD keeps the
-# comparison about the data-parallel step itself.
+# One plain SGD step (lr 1, so the update is the gradient itself) on 2 devices against
+# the reference gradient of the mean loss over the global batch (the fixture above, one
+# device). SGD, not Adam: the first Adam step is lr * sign(g), and the gradients of the
+# biases that feed an instance norm are zero in theory, round-off in practice, so their
+# sign depends on the summation order.
 TWO_DEVICE_SCRIPT = textwrap.dedent("""
     import jax, numpy as np, optax
     from a2gnn_jax import training
     from a2gnn_jax.config import ModelConfig
     from a2gnn_jax.model import init_params
     assert len(jax.devices()) == 2, jax.devices()
-    batch = dict(np.load(BATCH))
-    optimizer = optax.sgd(1e-3)
-    step_fn = training.make_train_step(ModelConfig(), optimizer, 0.01)
-    results = []
-    for devices in (jax.devices()[:1], jax.devices()):
-        mesh = training.data_mesh(devices)
-        step = training.compile_train_step(step_fn, mesh)
-        state = training.create_train_state(init_params(ModelConfig(), jax.random.PRNGKey(0)),
-                                            optimizer)
-        sharded = training.shard_batch(batch, mesh)
-        assert len(sharded["pts2d"].sharding.device_set) == len(devices)
-        new_state, metrics = step(training.replicate(state, mesh), sharded)
-        results.append((jax.device_get(new_state.params), jax.device_get(metrics)))
-    (p1, m1), (p2, m2) = results
-    worst = max(float(np.max(np.abs(a - b))) for a, b in
-                zip(jax.tree.leaves(p1), jax.tree.leaves(p2)))
-    print("MAXDIFF", worst, "LOSS", float(m1["loss"]), float(m2["loss"]))
-    assert worst <= 1e-5, worst
-    for key in ("loss", "grad_norm", "loss_m", "loss_or"):
-        assert abs(float(m1[key]) - float(m2[key])) <= 1e-5 * max(1.0, abs(float(m1[key]))), key
+    config = ModelConfig(**MODEL_FIELDS)
+    arrays = np.load(INPUTS)
+    batch = {key: arrays["batch_" + key] for key in training.DEVICE_KEYS}
+    treedef = jax.tree.structure(jax.eval_shape(lambda: init_params(config, jax.random.PRNGKey(0))))
+    params = jax.tree.unflatten(treedef, [arrays[f"param_{i}"] for i in range(treedef.num_leaves)])
+    optimizer = optax.sgd(1.0)
+    mesh = training.data_mesh()
+    step = training.compile_train_step(training.make_train_step(config, optimizer, RPTHRES), mesh)
+    sharded = training.shard_batch(batch, mesh)
+    assert len(sharded["pts2d"].sharding.device_set) == 2
+    state = training.replicate(training.create_train_state(params, optimizer), mesh)
+    new_state, metrics = step(state, sharded)
+    new_params = jax.tree.leaves(jax.device_get(new_state.params))
+    np.savez(OUTPUTS, **{f"param_{i}": leaf for i, leaf in enumerate(new_params)},
+             **{f"metric_{key}": value for key, value in jax.device_get(metrics).items()})
     try:
-        training.shard_batch({k: v[:1] for k, v in batch.items()}, training.data_mesh())
+        training.shard_batch({k: v[:1] for k, v in batch.items()}, mesh)
     except ValueError as err:
         assert "cannot be split over 2 devices" in str(err), err
     else:
         raise AssertionError("an odd batch was split over 2 devices")
+    print("TWO DEVICES DONE")
 """)
 
 
-def test_one_step_on_two_devices_equals_one_device(tmp_path, fixed_batch):
-    path = tmp_path / "batch.npz"
-    np.savez(path, **{key: fixed_batch[key] for key in training.DEVICE_KEYS})
+def test_one_step_on_two_devices_is_the_global_batch_gradient(tmp_path, fixed_batch, reference):
+    params, loss, _, grads = reference
+    inputs, outputs = tmp_path / "inputs.npz", tmp_path / "outputs.npz"
+    np.savez(inputs, **{f"batch_{key}": fixed_batch[key] for key in training.DEVICE_KEYS},
+             **{f"param_{i}": leaf for i, leaf in enumerate(leaves(params))})
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                JAX_PLATFORMS="cpu")
-    script = f"BATCH = {str(path)!r}\n" + TWO_DEVICE_SCRIPT
+    script = (f"MODEL_FIELDS = {TINY_FIELDS!r}\nRPTHRES = {RPTHRES!r}\n"
+              f"INPUTS = {str(inputs)!r}\nOUTPUTS = {str(outputs)!r}\n" + TWO_DEVICE_SCRIPT)
     result = subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO_ROOT,
-                            capture_output=True, text=True, timeout=900)
+                            capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    assert "MAXDIFF" in result.stdout
+    assert "TWO DEVICES DONE" in result.stdout
+    got = dict(np.load(outputs))
+    np.testing.assert_allclose(got["metric_loss"], loss, rtol=1e-5)
+    grad_leaves = leaves(grads)
+    grad_norm = np.sqrt(sum(np.sum(g.astype(np.float64) ** 2) for g in grad_leaves))
+    np.testing.assert_allclose(got["metric_grad_norm"], grad_norm, rtol=1e-5)
+    assert int(got["metric_n_usable"]) == 2 and int(got["metric_skipped"]) == 0
+    scale = max(float(np.max(np.abs(g))) for g in grad_leaves)
+    for i, (p, g) in enumerate(zip(leaves(params), grad_leaves)):
+        # p - new = g up to the round-off of two differently summed float32 gradients
+        # (measured up to 2e-5 of the largest entry); a gradient of half the batch, or
+        # a sum instead of the mean, would be off by its own size.
+        np.testing.assert_allclose(p - got[f"param_{i}"], g, rtol=1e-3, atol=1e-4 * scale,
+                                   err_msg=f"parameter leaf {i}")
 
 
 # ------------------------------------------------------------------ learning (slow)
@@ -304,8 +358,9 @@ def test_synthetic_quick_lowers_val_loss_and_raises_precision(tmp_path):
     _, _, eval_step = training.compiled_steps(config.model, config.train.lr,
                                               config.train.rpthres, mesh)
     _, val_loader = training.make_loaders(config, mesh.size)
-    untrained = training.validate(eval_step, init_params(config.model, jax.random.PRNGKey(
-        config.train.seed)), list(val_loader), mesh)
+    untrained = training.validate(eval_step, training.fresh_params(config.model,
+                                                                   config.train.seed),
+                                  list(val_loader), mesh)
     result = training.train(config, tmp_path, progress=False)
     final = [r for r in _rows(tmp_path / "metrics.jsonl") if "val_loss" in r][-1]
     assert result.step == final["step"] == config.train.steps
