@@ -27,6 +27,10 @@ import jax.numpy as jnp
 # far below any real log-probability (float32 exp of it is exactly 0).
 LOG_ZERO = -1e30
 
+# Cost at padded cells inside the early-stopping iterations: `exp(-PADDED_COST / eps)`
+# is exactly 0, and the value stays finite.
+PADDED_COST = 1e30
+
 # The reference adds it to the marginals before taking their log.
 MARGINAL_LOG_OFFSET = 1e-8
 
@@ -107,38 +111,74 @@ def log_marginals(mask3d: jax.Array, mask2d: jax.Array) -> tuple[jax.Array, jax.
     return log_mu, log_nu
 
 
-def _masked_logsumexp(x: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
-    """logsumexp of `x` over the entries where `mask` holds; 0 where none does.
+def _log_kernel(cost: jax.Array, cells: jax.Array, eps: float) -> jax.Array:
+    """(B, N+1, M+1) `-C / eps` at the transport cells, `LOG_ZERO` elsewhere.
 
-    Masked entries enter as -inf (weight exactly 0, gradient 0); a slice with no
-    valid entry is replaced by zeros first, so neither its value nor its gradient
-    is NaN (the caller discards it).
+    Built once per solve, so the masks never enter the iterations: a padded cell's
+    `exp` is exactly 0 beside any valid cell of its row or column, and a padded row
+    or column (all `LOG_ZERO`) gets a finite value and gradient that the potentials'
+    mask then discards (every valid row and column holds its dustbin cell).
     """
-    any_valid = jnp.any(mask, axis=axis, keepdims=True)
-    safe = jnp.where(mask, x, -jnp.inf)
-    safe = jnp.where(any_valid, safe, 0.0)
-    lse = jax.nn.logsumexp(safe, axis=axis)
-    return jnp.where(jnp.squeeze(any_valid, axis), lse, 0.0)
+    return jnp.where(cells, -cost / eps, LOG_ZERO)
 
 
-def _log_plan(cost, u, v, eps):
-    """(B, N+1, M+1) `(-C + u_i + v_j) / eps`, the reference's `M(u, v)`."""
-    return (-cost + u[:, :, None] + v[:, None, :]) / eps
+def _sinkhorn_step(kernel, kernel_t, log_mu, log_nu, rows, cols, u, v):
+    """One reference iteration in potentials scaled by 1/eps: u from v, then v from u.
 
-
-def _sinkhorn_step(cost, cells, log_mu, log_nu, rows, cols, u, v, eps):
-    """One reference iteration: u from (u, v), then v from (new u, v)."""
-    lse_rows = _masked_logsumexp(_log_plan(cost, u, v, eps), cells, axis=2)
-    u = jnp.where(rows, eps * (log_mu - lse_rows) + u, 0.0)
-    lse_cols = _masked_logsumexp(_log_plan(cost, u, v, eps), cells, axis=1)
-    v = jnp.where(cols, eps * (log_nu - lse_cols) + v, 0.0)
+    The reference's `u += eps * (log_mu - lse_j((-C + u_i + v_j) / eps))` is
+    `u / eps = log_mu - lse_j(-C_ij / eps + v_j / eps)` (u_i leaves the logsumexp).
+    Both logsumexps run over the last axis: `kernel_t` is the transposed kernel,
+    (B, M+1, N+1), as XLA:CPU reduces a long minor axis fastest.
+    """
+    u = jnp.where(rows, log_mu - jax.nn.logsumexp(kernel + v[:, None, :], axis=2), 0.0)
+    v = jnp.where(cols, log_nu - jax.nn.logsumexp(kernel_t + u[:, None, :], axis=2), 0.0)
     return u, v
 
 
-def _result(cost, cells, u, v, eps) -> SinkhornResult:
-    log_scores = jnp.where(cells, _log_plan(cost, u, v, eps), LOG_ZERO)
+def _reference_step(masked_cost, masked_cost_t, log_mu, log_nu, rows, cols, u, v, eps):
+    """One iteration in the reference's own arithmetic, unscaled potentials.
+
+    The early stop compares the change of u with 1e-6, which is at float32 round-off
+    for these potentials; only the reference's operations in its order reproduce the
+    iteration at which it stops. `masked_cost` is the cost with `PADDED_COST` at
+    padded cells (their `exp` is exactly 0 beside the valid cells, as the
+    reference's absent cells).
+    """
+    plan_rows = (-masked_cost + u[:, :, None] + v[:, None, :]) / eps
+    u = jnp.where(rows, eps * (log_mu - jax.nn.logsumexp(plan_rows, axis=2)) + u, 0.0)
+    plan_cols = (-masked_cost_t + v[:, :, None] + u[:, None, :]) / eps
+    v = jnp.where(cols, eps * (log_nu - jax.nn.logsumexp(plan_cols, axis=2)) + v, 0.0)
+    return u, v
+
+
+def _result(kernel, cells, u, v, eps) -> SinkhornResult:
+    """The plan from scaled potentials; `u`, `v` returned in the reference's scale."""
+    log_scores = jnp.where(cells, kernel + u[:, :, None] + v[:, None, :], LOG_ZERO)
     scores = jnp.where(cells, jnp.exp(log_scores), 0.0)
-    return SinkhornResult(log_scores=log_scores, scores=scores, u=u, v=v)
+    return SinkhornResult(log_scores=log_scores, scores=scores, u=eps * u, v=eps * v)
+
+
+class _Problem(NamedTuple):
+    """What the iterations read, computed once per solve."""
+    cells: jax.Array      # (B, N+1, M+1) bool
+    rows: jax.Array       # (B, N+1) bool
+    cols: jax.Array       # (B, M+1) bool
+    log_mu: jax.Array     # (B, N+1), 0 at padded rows
+    log_nu: jax.Array     # (B, M+1), 0 at padded columns
+    kernel: jax.Array     # (B, N+1, M+1)
+    kernel_t: jax.Array   # (B, M+1, N+1)
+
+
+def _problem(cost, mask3d, mask2d, eps) -> _Problem:
+    _check_shapes(cost, mask3d, mask2d)
+    cells = cell_mask(mask3d, mask2d)
+    rows, cols = _with_dustbin(mask3d), _with_dustbin(mask2d)
+    log_mu, log_nu = log_marginals(mask3d, mask2d)
+    kernel = _log_kernel(cost, cells, eps)
+    # The marginals' -inf at padded entries is never used (those potentials are 0).
+    return _Problem(cells, rows, cols, jnp.where(rows, log_mu, 0.0).astype(cost.dtype),
+                    jnp.where(cols, log_nu, 0.0).astype(cost.dtype), kernel,
+                    jnp.swapaxes(kernel, 1, 2))
 
 
 def _check_shapes(cost, mask3d, mask2d):
@@ -151,7 +191,7 @@ def _check_shapes(cost, mask3d, mask2d):
 
 
 def sinkhorn(cost: jax.Array, mask3d: jax.Array, mask2d: jax.Array, iters: int,
-             eps: float) -> SinkhornResult:
+             eps: float, sample_iters: jax.Array | None = None) -> SinkhornResult:
     """Log-domain Sinkhorn with a fixed number of iterations (`lax.scan`).
 
     The training port (DESIGN.md): the reference's early stop is data dependent;
@@ -163,26 +203,29 @@ def sinkhorn(cost: jax.Array, mask3d: jax.Array, mask2d: jax.Array, iters: int,
       mask3d: (B, N) bool; mask2d: (B, M) bool.
       iters: number of iterations (static).
       eps: entropic regularisation (0.1 in the reference).
+      sample_iters: optional (B,) int, sample b stops after `min(iters,
+        sample_iters[b])` iterations (samples with different counts in one program).
     Returns:
       SinkhornResult.
     """
-    _check_shapes(cost, mask3d, mask2d)
-    cells = cell_mask(mask3d, mask2d)
-    rows, cols = _with_dustbin(mask3d), _with_dustbin(mask2d)
-    log_mu, log_nu = log_marginals(mask3d, mask2d)
-    log_mu, log_nu = log_mu.astype(cost.dtype), log_nu.astype(cost.dtype)
+    problem = _problem(cost, mask3d, mask2d, eps)
 
     # Rematerialised: the backward pass recomputes each iteration's (B, N+1, M+1)
     # intermediates instead of storing them for all iterations (at B = 16,
     # N = M = 1024 the gradient's scratch memory drops from about 2.9 GB).
     @jax.checkpoint
-    def step(carry, _):
+    def step(carry, count):
         u, v = carry
-        return _sinkhorn_step(cost, cells, log_mu, log_nu, rows, cols, u, v, eps), None
+        new_u, new_v = _sinkhorn_step(problem.kernel, problem.kernel_t, problem.log_mu,
+                                      problem.log_nu, problem.rows, problem.cols, u, v)
+        if sample_iters is not None:
+            going = (count < sample_iters)[:, None]
+            new_u, new_v = jnp.where(going, new_u, u), jnp.where(going, new_v, v)
+        return (new_u, new_v), None
 
-    init = (jnp.zeros(rows.shape, cost.dtype), jnp.zeros(cols.shape, cost.dtype))
-    (u, v), _ = jax.lax.scan(step, init, None, length=iters)
-    return _result(cost, cells, u, v, eps)
+    init = (jnp.zeros(problem.rows.shape, cost.dtype), jnp.zeros(problem.cols.shape, cost.dtype))
+    (u, v), _ = jax.lax.scan(step, init, jnp.arange(iters))
+    return _result(problem.kernel, problem.cells, u, v, eps)
 
 
 def sinkhorn_until_converged(cost: jax.Array, mask3d: jax.Array, mask2d: jax.Array,
@@ -202,11 +245,9 @@ def sinkhorn_until_converged(cost: jax.Array, mask3d: jax.Array, mask2d: jax.Arr
     Returns:
       (SinkhornResult, iterations (B,) int32 run per sample).
     """
-    _check_shapes(cost, mask3d, mask2d)
-    cells = cell_mask(mask3d, mask2d)
-    rows, cols = _with_dustbin(mask3d), _with_dustbin(mask2d)
-    log_mu, log_nu = log_marginals(mask3d, mask2d)
-    log_mu, log_nu = log_mu.astype(cost.dtype), log_nu.astype(cost.dtype)
+    problem = _problem(cost, mask3d, mask2d, eps)
+    masked_cost = jnp.where(problem.cells, cost, PADDED_COST)
+    masked_cost_t = jnp.swapaxes(masked_cost, 1, 2)
     batch = cost.shape[0]
 
     def keep_going(state):
@@ -215,7 +256,8 @@ def sinkhorn_until_converged(cost: jax.Array, mask3d: jax.Array, mask2d: jax.Arr
 
     def body(state):
         count, iterations, u, v, active = state
-        new_u, new_v = _sinkhorn_step(cost, cells, log_mu, log_nu, rows, cols, u, v, eps)
+        new_u, new_v = _reference_step(masked_cost, masked_cost_t, problem.log_mu,
+                                       problem.log_nu, problem.rows, problem.cols, u, v, eps)
         change = jnp.sqrt(jnp.sum(jnp.square(new_u - u), axis=1))
         u = jnp.where(active[:, None], new_u, u)
         v = jnp.where(active[:, None], new_v, v)
@@ -224,7 +266,7 @@ def sinkhorn_until_converged(cost: jax.Array, mask3d: jax.Array, mask2d: jax.Arr
         return count + 1, iterations, u, v, active
 
     init = (jnp.int32(0), jnp.zeros((batch,), jnp.int32),
-            jnp.zeros(rows.shape, cost.dtype), jnp.zeros(cols.shape, cost.dtype),
+            jnp.zeros(problem.rows.shape, cost.dtype), jnp.zeros(problem.cols.shape, cost.dtype),
             jnp.ones((batch,), bool))
     _, iterations, u, v, _ = jax.lax.while_loop(keep_going, body, init)
-    return _result(cost, cells, u, v, eps), iterations
+    return _result(problem.kernel, problem.cells, u / eps, v / eps, eps), iterations
