@@ -20,7 +20,7 @@
 # A longer budget would train as the paper samples: npts [100, 1024] and buckets [1024]
 # (the density of the released test data), batch 8-16, several thousand steps (e.g.
 # 6000, eval_every 500, 48 synthetic validation samples); a 1024-point batch of 16 needs
-# about 11.5 GB and a minute per step on 2 cores (docs/benchmarks.md).
+# about 12 GB and 1-2 minutes per step on 2 shared cores (docs/benchmarks.md).
 model: a2gnn
 data:
   root: data
