@@ -54,8 +54,19 @@ class Assignment(NamedTuple):
 
 
 def _first_argmax(values: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
-    """Index of the largest valid entry along `axis`, the first one on ties."""
-    return jnp.argmax(jnp.where(mask, values, -jnp.inf), axis=axis).astype(jnp.int32)
+    """Index of the largest valid entry along `axis`, the first one on ties.
+
+    As a max and then the first index holding it: XLA:CPU runs these two plain
+    reductions several times faster than `argmax`'s (value, index) pair reduction,
+    along either axis. A slice without a valid entry (or with a NaN) gives 0, as
+    `argmax` of all -inf does.
+    """
+    masked = jnp.where(mask, values, -jnp.inf)
+    best = jnp.max(masked, axis=axis, keepdims=True)
+    size = values.shape[axis]
+    positions = jax.lax.broadcasted_iota(jnp.int32, masked.shape, axis)
+    first = jnp.min(jnp.where(masked == best, positions, size), axis=axis)
+    return jnp.where(first < size, first, 0)
 
 
 def mutual_assignment(scores: jax.Array, mask3d: jax.Array, mask2d: jax.Array,
