@@ -13,7 +13,7 @@
 # Aimed at unseen real scenes, not at fox: most samples are synthetic (240 varied scenes,
 # each query drawn afresh every epoch), fox only 15 %; outlier rate 0.5, top-1, as the
 # paper. Sized for the CPU budget of the shipped run (about 1 hour on a shared 2-core
-# machine, both models at once): 600 steps of batch 4, each side subsampled to 100..256
+# machine, both models at once): 300 steps of batch 4, each side subsampled to 100..256
 # points (scenes keep 1024 SIFT-like keypoints), one pad size (256), so the train step
 # compiles once. Validation sees every keypoint (up to 1024): 16 held-out synthetic
 # samples plus the held-out fox queries, every 150 steps.
@@ -49,7 +49,7 @@ data:
   buckets: [256]
   val_buckets: [256, 512, 1024]
 train:
-  steps: 600
+  steps: 300
   batch_size: 4
   lr: 1.0e-3
   seed: 93
