@@ -371,7 +371,19 @@ class NetworkMatcher:
         self.stages = stage_functions(config)
 
     def inputs(self, batch: dict) -> dict:
-        return _device_inputs(batch, model_lib.required_keys(self.config))
+        """The model's inputs. When the batch's real samples are one query against
+        several database images (top-k), in the model's shared-query layout: the 2D
+        keys with batch 1, so the query side runs once (same outputs)."""
+        inputs = _device_inputs(batch, model_lib.required_keys(self.config))
+        keys2d = [key for key in inputs if key.endswith("2d")]
+        real = np.flatnonzero(np.asarray(batch.get("sample_valid", np.ones(len(batch["mask3d"]), bool))))
+        shared = len(real) > 1 and real[0] == 0 and all(
+            np.array_equal(np.asarray(inputs[key])[real], np.broadcast_to(
+                np.asarray(inputs[key])[:1], (len(real),) + np.shape(inputs[key])[1:]))
+            for key in keys2d)
+        if shared:
+            inputs.update({key: np.asarray(inputs[key])[:1] for key in keys2d})
+        return inputs
 
     def match(self, batch: dict) -> tuple[np.ndarray, np.ndarray]:
         model_lib.check_batch(batch, self.config)

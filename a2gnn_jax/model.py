@@ -61,6 +61,11 @@ class A2GNN(nn.Module):
         Args:
           batch: `pts2d` (B, M, 2), `mask2d` (B, M), `pts3d` (B, N, 2), `mask3d` (B, N),
             and with the colour encoder `color2d` (B, M, 3), `color3d` (B, N, 3).
+            Shared-query layout (one query against B database images, top-k
+            retrieval): the 2D keys with batch 1, (1, M, ...). The query's encoders,
+            kNN graph and the self layers before the first cross layer then run
+            once, and their result is broadcast to the B samples there; the outputs
+            equal those of the query repeated B times.
           iters: Sinkhorn iterations (static); default `config.sinkhorn_iters`.
           return_intermediates: also return every stage (see below).
         Returns:
@@ -70,7 +75,8 @@ class A2GNN(nn.Module):
           `pair_logits`, `pair_probs` (B, S) with S = N + M. With intermediates also
           `desc{2d,3d}_{kp,color,enc,att<l>}`, `self<l>_x1_{2d,3d}`, `self<l>_x2_{2d,3d}`
           (max-pool branch), `knn_idx2d` (B, M, k), `knn_idx3d` (B, N, k) (-1 at
-          invalid slots), `ot_cost`, `u`, `v`, `pair_inputs`.
+          invalid slots), `ot_cost`, `u`, `v`, `pair_inputs` (in the shared-query
+          layout the 2D ones before the first cross layer have batch 1).
         """
         encoded = self.encode(batch)
         attended = self.attend(batch, encoded["desc2d_enc"], encoded["desc3d_enc"])
@@ -105,7 +111,10 @@ class A2GNN(nn.Module):
         `desc2d` (B, M, D), `desc3d` (B, N, D), plus `knn_idx*`, `desc*_att<l>`, `self<l>_*`."""
         cfg = self.config
         pts2d, pts3d, mask2d, mask3d = _points_and_masks(batch)
+        if desc2d.shape[0] != pts2d.shape[0]:     # a shared query's per-sample descriptors
+            pts2d, _, mask2d, _ = _points_and_masks(batch, desc2d.shape[0])
         # The graphs depend only on the coordinates: built once per side.
+        # In the shared-query layout the 2D side has batch 1 until the first cross layer.
         graph2d = graph_lib.knn_graph(pts2d, mask2d, cfg.num_neighbors)
         graph3d = graph_lib.knn_graph(pts3d, mask3d, cfg.num_neighbors)
         out = {"knn_idx2d": graph_lib.knn_indices_for_output(graph2d),
@@ -118,10 +127,17 @@ class A2GNN(nn.Module):
                     out[f"self{index}_{key}_2d"] = aux2d[key]
                     out[f"self{index}_{key}_3d"] = aux3d[key]
             else:
+                if desc2d.shape[0] != desc3d.shape[0]:
+                    samples = desc3d.shape[0]
+                    desc2d, pts2d, mask2d, graph2d = jax.tree.map(
+                        lambda x: jnp.broadcast_to(x, (samples,) + x.shape[1:]),
+                        (desc2d, pts2d, mask2d, graph2d))
                 # 2D first; the 3D side then attends to the updated 2D descriptors.
                 desc2d = desc2d + layer(desc2d, mask2d, desc3d, mask3d)
                 desc3d = desc3d + layer(desc3d, mask3d, desc2d, mask2d)
             out[f"desc2d_att{index}"], out[f"desc3d_att{index}"] = desc2d, desc3d
+        if desc2d.shape[0] != desc3d.shape[0]:
+            raise ValueError("A2GNN: the shared-query layout needs a cross layer")
         out["desc2d"] = layers.l2_normalize(desc2d, mask2d)
         out["desc3d"] = layers.l2_normalize(desc3d, mask3d)
         return out
@@ -131,7 +147,7 @@ class A2GNN(nn.Module):
         """Sinkhorn OT with dustbins on the normalised descriptors. Returns `scores`,
         `log_scores`, `ot_cost` (B, N+1, M+1) and the potentials `u` (B, N+1), `v` (B, M+1)."""
         cfg = self.config
-        _, _, mask2d, mask3d = _points_and_masks(batch)
+        _, _, mask2d, mask3d = _points_and_masks(batch, desc3d.shape[0])
         iters = cfg.sinkhorn_iters if iters is None else iters
         cost = sinkhorn.cost_with_dustbins(desc3d, desc2d, self.bin_score, mask3d, mask2d)
         plan = sinkhorn.sinkhorn(cost, mask3d, mask2d, iters, cfg.sinkhorn_eps)
@@ -144,7 +160,7 @@ class A2GNN(nn.Module):
         classifier on the selected pairs. Returns `match_probs`, `mutual_mask`
         (B, N+1, M+1), `pair_*` (B, S) and `pair_inputs` (B, S, C)."""
         cfg = self.config
-        pts2d, pts3d, mask2d, mask3d = _points_and_masks(batch)
+        pts2d, pts3d, mask2d, mask3d = _points_and_masks(batch, desc3d.shape[0])
         assignment = matching.mutual_assignment(jax.lax.stop_gradient(scores), mask3d,
                                                 mask2d, cfg.mutual_fallback_max)
         if cfg.classifier_input == "bearing_vectors":
@@ -174,10 +190,17 @@ OUTPUT_KEYS_OF_REJECT = ("pair_i3d", "pair_i2d", "pair_valid", "pair_logits", "p
                          "match_probs", "mutual_mask")
 
 
-def _points_and_masks(batch: Mapping[str, Any]):
-    """(pts2d (B, M, 2) float32, pts3d (B, N, 2) float32, mask2d (B, M), mask3d (B, N) bool)."""
-    return (jnp.asarray(batch["pts2d"], jnp.float32), jnp.asarray(batch["pts3d"], jnp.float32),
-            jnp.asarray(batch["mask2d"], bool), jnp.asarray(batch["mask3d"], bool))
+def _points_and_masks(batch: Mapping[str, Any], samples: int | None = None):
+    """(pts2d (B, M, 2) float32, pts3d (B, N, 2) float32, mask2d (B, M), mask3d (B, N) bool).
+
+    With `samples`, a shared-query 2D side (batch 1) is broadcast to that many samples.
+    """
+    pts2d, mask2d = jnp.asarray(batch["pts2d"], jnp.float32), jnp.asarray(batch["mask2d"], bool)
+    if samples is not None and pts2d.shape[0] != samples:
+        pts2d = jnp.broadcast_to(pts2d, (samples,) + pts2d.shape[1:])
+        mask2d = jnp.broadcast_to(mask2d, (samples,) + mask2d.shape[1:])
+    return (pts2d, jnp.asarray(batch["pts3d"], jnp.float32), mask2d,
+            jnp.asarray(batch["mask3d"], bool))
 
 
 def _take_points(x: jax.Array, idx: jax.Array) -> jax.Array:
@@ -214,16 +237,18 @@ def check_batch(batch: Mapping[str, Any], config: ModelConfig) -> None:
         if pts.shape[1] < config.num_neighbors:
             raise ValueError(f"batch: pts{side} has {pts.shape[1]} slots, fewer than "
                              f"num_neighbors={config.num_neighbors}")
-    batch_size = arrays["pts2d"].shape[0]
-    if arrays["pts3d"].shape[0] != batch_size:
-        raise ValueError(f"batch: pts2d has {batch_size} samples but pts3d "
-                         f"{arrays['pts3d'].shape[0]}")
+    batch_size = arrays["pts3d"].shape[0]
+    if arrays["pts2d"].shape[0] not in (batch_size, 1):
+        raise ValueError(f"batch: pts3d has {batch_size} samples but pts2d "
+                         f"{arrays['pts2d'].shape[0]} (expected as many, or 1 for a "
+                         "shared query)")
     sample_valid = np.asarray(batch.get("sample_valid", np.ones(batch_size, bool)), bool)
     min_points = MIN_POINTS_PER_SIDE
     if config.use_annular_branch:
         min_points = max(min_points, config.num_neighbors + 1)   # rings need every slot
     for side in ("2d", "3d"):
-        mask = arrays[f"mask{side}"].astype(bool)
+        mask = np.broadcast_to(arrays[f"mask{side}"].astype(bool),
+                               (batch_size,) + arrays[f"mask{side}"].shape[1:])
         counts = mask.sum(axis=1)
         valid_first = np.arange(mask.shape[1])[None, :] < counts[:, None]
         for b in range(batch_size):

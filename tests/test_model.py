@@ -172,6 +172,37 @@ def test_gradients_finite_with_padding(padded_run):
     assert any(np.any(g != 0) for _, g in leaves)
 
 
+def test_shared_query_layout_equals_repeated_query(setup):
+    """One query against three database sides (and a filler with no 3D point): the 2D
+    keys with batch 1 give the outputs of the plain batch that repeats the query."""
+    config, params = setup
+    rng = np.random.default_rng(5)
+    query = make_sample(rng, 14, 10)
+    databases = [make_sample(rng, 14, n3d) for n3d in (15, 11, 18)]
+    samples = [{**db, "pts2d": query["pts2d"], "color2d": query["color2d"]} for db in databases]
+    repeated = pad_batch(samples, M_MAX, N_MAX, filler=True)
+    repeated["pts2d"][-1], repeated["color2d"][-1] = repeated["pts2d"][0], repeated["color2d"][0]
+    repeated["mask2d"][-1] = repeated["mask2d"][0]
+    shared = {**repeated, **{key: repeated[key][:1] for key in ("pts2d", "color2d", "mask2d")}}
+    model_lib.check_batch(shared, config)
+    net = model_lib.A2GNN(config)
+    run = jax.jit(lambda p, b: net.apply({"params": p}, b))
+    plain, sharing = jax.device_get((run(params, repeated), run(params, shared)))
+    assert sharing.keys() == plain.keys()
+    for key in plain:
+        chex.assert_shape(sharing[key], plain[key].shape)
+        np.testing.assert_allclose(sharing[key], plain[key], atol=1e-5, rtol=1e-5, err_msg=key)
+    for key in ("mutual_mask", "pair_valid", "pair_i3d", "pair_i2d"):
+        np.testing.assert_array_equal(sharing[key], plain[key], err_msg=key)
+
+
+def test_check_batch_refuses_other_2d_batch_sizes():
+    batch = pad_batch([make_sample(np.random.default_rng(0), 12, 12)] * 3, M_MAX, N_MAX)
+    batch = {**batch, **{key: batch[key][:2] for key in ("pts2d", "color2d", "mask2d")}}
+    with pytest.raises(ValueError, match="pts3d has 3 samples but pts2d 2"):
+        model_lib.check_batch(batch, A2GNN_SMALL)
+
+
 @pytest.mark.parametrize("config_name", sorted(CONFIGS))
 def test_check_batch_names_sample_and_side(config_name):
     config = CONFIGS[config_name]
