@@ -54,7 +54,10 @@ def plot_curves(workdir: pathlib.Path, out: pathlib.Path | None = None) -> pathl
     panels = [("training", [k for k in train_keys if k.startswith("loss")]),
               ("classifier (train)", [k for k in train_keys if k.startswith("cls_")]),
               ("validation losses", [k for k in val_keys if "loss" in k]),
-              ("validation matching", [k for k in val_keys if "loss" not in k])]
+              ("validation reprojection AUC (%)", [k for k in val_keys if "auc" in k]),
+              ("validation classifier", [k for k in val_keys if "cls_" in k]),
+              ("validation median errors (deg / units)",
+               [k for k in val_keys if k.endswith("_err_q50")])]
     panels = [(title, ks) for title, ks in panels if ks]
     fig, axes = plt.subplots(1, max(len(panels), 1), figsize=(5 * max(len(panels), 1), 4),
                              squeeze=False)
