@@ -291,10 +291,11 @@ def measure_inference(spec: dict) -> dict:
     samples = batch_size * topk
     host_batch = random_batch(config, n2d, n3d, samples, spec["seed"])
     if topk > 1:
-        # One query against topk database images: the same keypoints in every sample.
-        for key in ("pts2d", "color2d"):
+        # One query against topk database images, as the evaluation runs it: the 2D side
+        # once (batch 1, the model's shared-query layout), broadcast at the cross layer.
+        for key in ("pts2d", "color2d", "mask2d"):
             if key in host_batch:
-                host_batch[key][:] = host_batch[key][:1]
+                host_batch[key] = host_batch[key][:1]
     model_lib.check_batch(host_batch, config)
     inputs = jax.device_put(host_batch)
     module = model_lib.A2GNN(config)
