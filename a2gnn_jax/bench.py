@@ -44,6 +44,7 @@ import time
 from typing import Any, Callable, Optional, Sequence
 
 from a2gnn_jax.config import ConfigError, ModelConfig, apply_override, from_dict, load_yaml, to_dict
+from a2gnn_jax.cli import positive_int
 
 # Worker subprocesses print their result as one line with this prefix on stdout.
 RESULT_PREFIX = "BENCH_RESULT "
@@ -466,11 +467,6 @@ def inference_grid(sizes: Sequence[int], batches: Sequence[int],
     return grid
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -478,13 +474,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m a2gnn_jax.bench",
         description="Time the matcher (or its training step) on synthetic inputs; "
                     "each configuration in a fresh subprocess.")
-    parser.add_argument("--sizes", type=_positive_int, nargs="+", default=[256, 512, 1024],
+    parser.add_argument("--sizes", type=positive_int, nargs="+", default=[256, 512, 1024],
                         help="points per side (n 2D keypoints and n 3D points)")
-    parser.add_argument("--batch", type=_positive_int, nargs="+", default=None,
+    parser.add_argument("--batch", type=positive_int, nargs="+", default=None,
                         help="queries per batch (default: 1 16; with --train: 16)")
-    parser.add_argument("--topk", type=_positive_int, nargs="+", default=[1, 10],
+    parser.add_argument("--topk", type=positive_int, nargs="+", default=[1, 10],
                         help="database images per query, run as one batch (inference only)")
-    parser.add_argument("--runs", type=_positive_int, default=7, help="timed runs (median)")
+    parser.add_argument("--runs", type=positive_int, default=7, help="timed runs (median)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed runs after compiling")
     parser.add_argument("--train", action="store_true", help="time the training step instead")
     parser.add_argument("--no-stages", action="store_true", help="skip the per-stage split")

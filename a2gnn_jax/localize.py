@@ -57,6 +57,7 @@ from a2gnn_jax.data import gomatch_format
 from a2gnn_jax.data.batching import DEFAULT_BUCKETS, bucket_size
 from a2gnn_jax.data.records import BadSampleError, Scene
 from a2gnn_jax.data.samples import EVAL_NPTS, pixels_to_bearing, project_normalized
+from a2gnn_jax.cli import positive_int
 
 MIN_POINTS = model_lib.MIN_POINTS_PER_SIDE
 DEFAULT_TOPK = 10
@@ -681,11 +682,6 @@ def read_poses(path: str | pathlib.Path) -> dict[str, tuple[np.ndarray, np.ndarr
 
 
 # ------------------------------------------------------------------------------- the CLI
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def _positive_float(text: str) -> float:
@@ -720,7 +716,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "Without it every database image is matched (in batches) and "
                              "the --topk with the most accepted matches are kept: fine for "
                              "maps of a few hundred images")
-    parser.add_argument("--topk", type=_positive_int, default=DEFAULT_TOPK,
+    parser.add_argument("--topk", type=positive_int, default=DEFAULT_TOPK,
                         help="database images whose matches are merged (default: "
                              "%(default)s)")
     parser.add_argument("--map-images", type=pathlib.Path, default=None,
@@ -738,7 +734,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--features", choices=colmap.FEATURES, default=None,
                         help="keypoint detector (default: the map's: 'sift' for a COLMAP "
                              "model, as recorded for a prepared dataset)")
-    parser.add_argument("--max-keypoints", type=_positive_int, default=None,
+    parser.add_argument("--max-keypoints", type=positive_int, default=None,
                         help="keypoints per image at most (default: the map's, 1024)")
     parser.add_argument("--pixel-convention", choices=colmap.PIXEL_CONVENTIONS, default=None,
                         help="default: the map's ('colmap' for a COLMAP model; 'opencv' for "
@@ -751,9 +747,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="classifier probability above which a match is accepted "
                              "(default: the checkpoint's model.match_threshold; 0: every "
                              "pair of the mutual assignment), as evaluate's --or-threshold")
-    parser.add_argument("--batch-size", type=_positive_int, default=DEFAULT_BATCH_SIZE,
+    parser.add_argument("--batch-size", type=positive_int, default=DEFAULT_BATCH_SIZE,
                         help="query-database pairs per network call (default: %(default)s)")
-    parser.add_argument("--max-points", type=_positive_int, default=EVAL_NPTS[1],
+    parser.add_argument("--max-points", type=positive_int, default=EVAL_NPTS[1],
                         help="points per side at most; more are subsampled at random with "
                              "--seed (not evaluate's generator, so such images' draws differ "
                              "from evaluate's) (default: %(default)s, the largest padding "

@@ -17,6 +17,7 @@ import numpy as np
 import tqdm
 
 from a2gnn_jax.data import colmap
+from a2gnn_jax.cli import positive_int
 
 PIXEL_CONVENTION_HELP = (
     "pixel convention of the stored keypoints. 'colmap' (default, correct geometry): the "
@@ -27,11 +28,6 @@ PIXEL_CONVENTION_HELP = (
     "COLMAP SIFT keypoints are moved by -0.5 px.")
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,17 +52,17 @@ def build_parser() -> argparse.ArgumentParser:
                          "of --images itself when that is not named 'images')")
     cm.add_argument("--split", default="test",
                     help="split the scene is listed under (default: %(default)s)")
-    cm.add_argument("--query-every", type=_positive_int, default=8,
+    cm.add_argument("--query-every", type=positive_int, default=8,
                     help="every N-th registered image sorted by name is a query "
                          "(default: %(default)s)")
     cm.add_argument("--queries", type=pathlib.Path, default=None,
                     help="file of query image names, one per line (overrides --query-every)")
-    cm.add_argument("--topk", type=_positive_int, default=10,
+    cm.add_argument("--topk", type=positive_int, default=10,
                     help="database images per query (default: %(default)s)")
     cm.add_argument("--features", choices=colmap.FEATURES, default="sift",
                     help="'sift' (default): OpenCV SIFT, as the released files; 'colmap-sift': "
                          "COLMAP's SIFT through pycolmap")
-    cm.add_argument("--max-keypoints", type=_positive_int, default=1024,
+    cm.add_argument("--max-keypoints", type=positive_int, default=1024,
                     help="keypoints per image at most (default: %(default)s)")
     cm.add_argument("--pairs", type=pathlib.Path, default=None,
                     help="hloc pairs file, 'query_name db_name' per line, best first; replaces "
