@@ -8,7 +8,8 @@ Every configuration runs in a fresh Python subprocess, so its peak RSS
 (`getrusage` maxrss, which includes importing JAX and compiling) is its own. A
 configuration is `n` 2D keypoints and `n` 3D points per sample and either a batch of
 `batch` independent queries (topk 1) or one query against `topk` database images
-run as one batch of `topk` samples (the evaluation's path). For each it reports the
+(the evaluation's path, `model.apply_matcher`: the query's part once, the database
+images one after another in one program). For each it reports the
 median wall time per query over `--runs` timed runs after `--warmup` untimed ones
 (`block_until_ready`, inputs already on the device), the split into the four stages
 of `evaluation.stage_functions` (encoder / attention / OT / outlier rejection, each
@@ -292,8 +293,8 @@ def measure_inference(spec: dict) -> dict:
     samples = batch_size * topk
     host_batch = random_batch(config, n2d, n3d, samples, spec["seed"])
     if topk > 1:
-        # One query against topk database images, as the evaluation runs it: the 2D side
-        # once (batch 1, the model's shared-query layout), broadcast at the cross layer.
+        # One query against topk database images, as the evaluation runs it: the query's
+        # part once (the model's shared-query layout), the database images in sequence.
         for key in ("pts2d", "color2d", "mask2d"):
             if key in host_batch:
                 host_batch[key] = host_batch[key][:1]
@@ -302,7 +303,8 @@ def measure_inference(spec: dict) -> dict:
     module = model_lib.A2GNN(config)
 
     start = time.perf_counter()
-    forward = jax.jit(lambda p, b: module.apply({"params": p}, b)).lower(params, inputs).compile()
+    forward = jax.jit(lambda p, b: model_lib.apply_matcher(module, {"params": p}, b)
+                      ).lower(params, inputs).compile()
     compile_s = time.perf_counter() - start
     calls = {"forward": lambda: forward(params, inputs)}
     _timed_runs(calls["forward"], 0, max(spec["warmup"], 1))

@@ -364,7 +364,7 @@ class NetworkMatcher:
         threshold_value = self.threshold
 
         def forward(params, inputs):
-            outputs = module.apply({"params": params}, inputs)
+            outputs = model_lib.apply_matcher(module, {"params": params}, inputs)
             return _accepted_cells(outputs["match_probs"], threshold_value)
 
         self._forward = _CompiledByShape(forward)
@@ -373,7 +373,8 @@ class NetworkMatcher:
     def inputs(self, batch: dict) -> dict:
         """The model's inputs. When the batch's real samples are one query against
         several database images (top-k), in the model's shared-query layout: the 2D
-        keys with batch 1, so the query side runs once (same outputs)."""
+        keys with batch 1, so the query side runs once and the database images one
+        after another (`model.apply_matcher`; same outputs)."""
         inputs = _device_inputs(batch, model_lib.required_keys(self.config))
         keys2d = [key for key in inputs if key.endswith("2d")]
         real = np.flatnonzero(np.asarray(batch.get("sample_valid", np.ones(len(batch["mask3d"]), bool))))

@@ -55,7 +55,8 @@ class A2GNN(nn.Module):
         self.classifier = layers.OutlierClassifier(cfg)
 
     def __call__(self, batch: Mapping[str, Any], iters: int | None = None,
-                 return_intermediates: bool = False) -> dict[str, jax.Array]:
+                 return_intermediates: bool = False,
+                 query_state: Mapping[str, jax.Array] | None = None) -> dict[str, jax.Array]:
         """Matches every sample of a padded batch.
 
         Args:
@@ -68,6 +69,9 @@ class A2GNN(nn.Module):
             equal those of the query repeated B times.
           iters: Sinkhorn iterations (static); default `config.sinkhorn_iters`.
           return_intermediates: also return every stage (see below).
+          query_state: in the shared-query layout, the output of `encode_query` on
+            this batch's 2D keys; the query's part is then not recomputed (what
+            `match_shared_query` uses to run database samples in steps).
         Returns:
           `scores`, `log_scores`, `mutual_mask`, `match_probs` (B, N+1, M+1);
           `desc2d` (B, M, D), `desc3d` (B, N, D) final normalised descriptors;
@@ -78,8 +82,9 @@ class A2GNN(nn.Module):
           invalid slots), `ot_cost`, `u`, `v`, `pair_inputs` (in the shared-query
           layout the 2D ones before the first cross layer have batch 1).
         """
-        encoded = self.encode(batch)
-        attended = self.attend(batch, encoded["desc2d_enc"], encoded["desc3d_enc"])
+        encoded = self.encode(batch, with_query=query_state is None)
+        attended = self.attend(batch, encoded.get("desc2d_enc"), encoded["desc3d_enc"],
+                               query_state)
         desc2d, desc3d = attended["desc2d"], attended["desc3d"]
         transported = self.transport(batch, desc2d, desc3d, iters)
         rejected = self.reject(batch, desc2d, desc3d, transported["scores"])
@@ -91,41 +96,69 @@ class A2GNN(nn.Module):
                 outputs.update(stage)
         return outputs
 
-    def encode(self, batch: Mapping[str, Any]) -> dict[str, jax.Array]:
+    def encode(self, batch: Mapping[str, Any], with_query: bool = True) -> dict[str, jax.Array]:
         """Per-point encoders. Returns `desc{2d,3d}_enc` (B, M|N, D), plus `desc*_kp`
-        and (with the colour encoder) `desc*_color`, whose sum they are."""
+        and (with the colour encoder) `desc*_color`, whose sum they are. Without
+        `with_query` only the 3D side (the query's is in a `query_state`)."""
         pts2d, pts3d, mask2d, mask3d = _points_and_masks(batch)
-        out = {"desc2d_kp": self.kp_encoder(pts2d, mask2d),
-               "desc3d_kp": self.kp_encoder(pts3d, mask3d)}
-        desc2d, desc3d = out["desc2d_kp"], out["desc3d_kp"]
-        if self.config.use_color_encoder:
-            out["desc2d_color"] = self.color_encoder(jnp.asarray(batch["color2d"], jnp.float32), mask2d)
-            out["desc3d_color"] = self.color_encoder(jnp.asarray(batch["color3d"], jnp.float32), mask3d)
-            desc2d, desc3d = desc2d + out["desc2d_color"], desc3d + out["desc3d_color"]
-        out["desc2d_enc"], out["desc3d_enc"] = desc2d, desc3d
+        out = {}
+        for side, pts, mask in (("2d", pts2d, mask2d), ("3d", pts3d, mask3d)):
+            if side == "2d" and not with_query:
+                continue
+            desc = out[f"desc{side}_kp"] = self.kp_encoder(pts, mask)
+            if self.config.use_color_encoder:
+                color = jnp.asarray(batch[f"color{side}"], jnp.float32)
+                out[f"desc{side}_color"] = self.color_encoder(color, mask)
+                desc = desc + out[f"desc{side}_color"]
+            out[f"desc{side}_enc"] = desc
         return out
 
-    def attend(self, batch: Mapping[str, Any], desc2d: jax.Array,
-               desc3d: jax.Array) -> dict[str, jax.Array]:
+    def encode_query(self, batch: Mapping[str, Any]) -> dict[str, jax.Array]:
+        """The query's part of the shared-query layout: the 2D encoders and the 2D half
+        of the self layers before the first cross layer, which depend on the query
+        alone. Returns `desc2d` (1, M, D) and its kNN graph `knn_idx`, `knn_valid`
+        (1, M, k); feed it to `__call__` / `attend` as `query_state`."""
+        cfg = self.config
+        pts2d = jnp.asarray(batch["pts2d"], jnp.float32)
+        mask2d = jnp.asarray(batch["mask2d"], bool)
+        desc2d = self.kp_encoder(pts2d, mask2d)
+        if cfg.use_color_encoder:
+            desc2d = desc2d + self.color_encoder(jnp.asarray(batch["color2d"], jnp.float32), mask2d)
+        graph2d = graph_lib.knn_graph(pts2d, mask2d, cfg.num_neighbors)
+        for index in range(_first_cross_layer(cfg)):
+            desc2d, _ = self.attention_layers[index](desc2d, pts2d, mask2d, graph2d)
+        return {"desc2d": desc2d, "knn_idx": graph2d.idx, "knn_valid": graph2d.valid}
+
+    def attend(self, batch: Mapping[str, Any], desc2d: jax.Array | None,
+               desc3d: jax.Array,
+               query_state: Mapping[str, jax.Array] | None = None) -> dict[str, jax.Array]:
         """The self / cross stack from the encoded descriptors. Returns the L2-normalised
-        `desc2d` (B, M, D), `desc3d` (B, N, D), plus `knn_idx*`, `desc*_att<l>`, `self<l>_*`."""
+        `desc2d` (B, M, D), `desc3d` (B, N, D), plus `knn_idx*`, `desc*_att<l>`, `self<l>_*`.
+        With a `query_state` (see `encode_query`) `desc2d` is unused and the 2D side
+        starts at the first cross layer."""
         cfg = self.config
         pts2d, pts3d, mask2d, mask3d = _points_and_masks(batch)
-        if desc2d.shape[0] != pts2d.shape[0]:     # a shared query's per-sample descriptors
+        if query_state is None and desc2d.shape[0] != pts2d.shape[0]:   # per-sample 2D descriptors
             pts2d, _, mask2d, _ = _points_and_masks(batch, desc2d.shape[0])
         # The graphs depend only on the coordinates: built once per side.
         # In the shared-query layout the 2D side has batch 1 until the first cross layer.
-        graph2d = graph_lib.knn_graph(pts2d, mask2d, cfg.num_neighbors)
+        query_done = 0
+        if query_state is None:
+            graph2d = graph_lib.knn_graph(pts2d, mask2d, cfg.num_neighbors)
+        else:
+            desc2d = query_state["desc2d"]
+            graph2d = graph_lib.KnnGraph(idx=query_state["knn_idx"], valid=query_state["knn_valid"])
+            query_done = _first_cross_layer(cfg)
         graph3d = graph_lib.knn_graph(pts3d, mask3d, cfg.num_neighbors)
         out = {"knn_idx2d": graph_lib.knn_indices_for_output(graph2d),
                "knn_idx3d": graph_lib.knn_indices_for_output(graph3d)}
         for index, (kind, layer) in enumerate(zip(cfg.layers, self.attention_layers)):
             if kind == "self":
-                desc2d, aux2d = layer(desc2d, pts2d, mask2d, graph2d)
+                if index >= query_done:
+                    desc2d, aux2d = layer(desc2d, pts2d, mask2d, graph2d)
+                    out.update({f"self{index}_{key}_2d": value for key, value in aux2d.items()})
                 desc3d, aux3d = layer(desc3d, pts3d, mask3d, graph3d)
-                for key in aux2d:
-                    out[f"self{index}_{key}_2d"] = aux2d[key]
-                    out[f"self{index}_{key}_3d"] = aux3d[key]
+                out.update({f"self{index}_{key}_3d": value for key, value in aux3d.items()})
             else:
                 if desc2d.shape[0] != desc3d.shape[0]:
                     samples = desc3d.shape[0]
@@ -135,7 +168,9 @@ class A2GNN(nn.Module):
                 # 2D first; the 3D side then attends to the updated 2D descriptors.
                 desc2d = desc2d + layer(desc2d, mask2d, desc3d, mask3d)
                 desc3d = desc3d + layer(desc3d, mask3d, desc2d, mask2d)
-            out[f"desc2d_att{index}"], out[f"desc3d_att{index}"] = desc2d, desc3d
+            if index >= query_done:
+                out[f"desc2d_att{index}"] = desc2d
+            out[f"desc3d_att{index}"] = desc3d
         if desc2d.shape[0] != desc3d.shape[0]:
             raise ValueError("A2GNN: the shared-query layout needs a cross layer")
         out["desc2d"] = layers.l2_normalize(desc2d, mask2d)
@@ -183,6 +218,63 @@ class A2GNN(nn.Module):
                                                         pts2d.shape[1]),
             "mutual_mask": assignment.mutual_mask,
         }
+
+
+def _first_cross_layer(config: ModelConfig) -> int:
+    """Index of the first cross layer: the layers before it see one side only."""
+    if "cross" not in config.layers:
+        raise ValueError("A2GNN: the shared-query layout needs a cross layer")
+    return list(config.layers).index("cross")
+
+
+def match_shared_query(module: A2GNN, variables: Mapping[str, Any], batch: Mapping[str, Any],
+                       samples_per_step: int = 1, iters: int | None = None) -> dict[str, jax.Array]:
+    """One query against B database images, the database images `samples_per_step` at
+    a time.
+
+    Equals `module.apply(variables, batch)` in the shared-query layout (2D keys with
+    batch 1, 3D keys with batch B), without intermediates. The query's part
+    (`encode_query`) runs once; the rest runs in a `lax.map` over groups of
+    database images, so a step's working set (OT plan, attention scores) stays as
+    small as at batch 1: on a CPU a batch of k 1024-point samples costs more than k
+    times one sample once it falls out of cache.
+
+    Args:
+      batch: `pts2d` (1, M, 2), `mask2d` (1, M), [`color2d` (1, M, 3)], `pts3d`
+        (B, N, 2), `mask3d` (B, N), [`color3d` (B, N, 3)]; other keys are ignored.
+      samples_per_step: database images per step; must divide B.
+    Returns:
+      The outputs of `A2GNN.__call__`, each with leading axis B.
+    """
+    keys = required_keys(module.config)
+    query = {key: batch[key] for key in keys if key.endswith("2d")}
+    database = {key: jnp.asarray(batch[key]) for key in keys if key.endswith("3d")}
+    if query["pts2d"].shape[0] != 1:
+        raise ValueError(f"match_shared_query: pts2d must have batch 1 (one query), "
+                         f"got {query['pts2d'].shape}")
+    samples = database["pts3d"].shape[0]
+    if samples_per_step < 1 or samples % samples_per_step:
+        raise ValueError(f"match_shared_query: samples_per_step={samples_per_step} must be "
+                         f">= 1 and divide the {samples} database samples")
+    query_state = module.apply(variables, query, method="encode_query")
+    steps = samples // samples_per_step
+    grouped = jax.tree.map(lambda x: x.reshape((steps, samples_per_step) + x.shape[1:]), database)
+
+    def one_step(group):
+        return module.apply(variables, {**query, **group}, iters, query_state=query_state)
+
+    outputs = jax.lax.map(one_step, grouped)
+    return jax.tree.map(lambda x: x.reshape((samples,) + x.shape[2:]), outputs)
+
+
+def apply_matcher(module: A2GNN, variables: Mapping[str, Any],
+                  batch: Mapping[str, Any]) -> dict[str, jax.Array]:
+    """The evaluation's forward pass: `match_shared_query` one database image per step
+    for a shared-query batch (2D batch 1, 3D batch > 1), else `module.apply`.
+    Same outputs either way; the choice depends on shapes only (static under jit)."""
+    if np.shape(batch["pts2d"])[0] == 1 and np.shape(batch["pts3d"])[0] > 1:
+        return match_shared_query(module, variables, batch, samples_per_step=1)
+    return module.apply(variables, batch)
 
 
 # What `reject` contributes to the outputs without intermediates.

@@ -196,6 +196,44 @@ def test_shared_query_layout_equals_repeated_query(setup):
         np.testing.assert_array_equal(sharing[key], plain[key], err_msg=key)
 
 
+@pytest.mark.parametrize("samples_per_step", [1, 2, 4])
+def test_match_shared_query_in_steps_equals_repeated_query(setup, samples_per_step):
+    """The query's part once, the database images `samples_per_step` at a time
+    (`lax.map`): the plain batch's outputs that repeat the query, filler included."""
+    config, params = setup
+    rng = np.random.default_rng(6)
+    query = make_sample(rng, 13, 10)
+    databases = [make_sample(rng, 12, n3d) for n3d in (15, 11, 18)]
+    samples = [{**db, "pts2d": query["pts2d"], "color2d": query["color2d"]} for db in databases]
+    repeated = pad_batch(samples, M_MAX, N_MAX, filler=True)
+    for key in ("pts2d", "color2d", "mask2d"):
+        repeated[key][-1] = repeated[key][0]
+    shared = {**repeated, **{key: repeated[key][:1] for key in ("pts2d", "color2d", "mask2d")}}
+    net = model_lib.A2GNN(config)
+    plain = jax.device_get(jax.jit(lambda p, b: net.apply({"params": p}, b))(params, repeated))
+    stepped = jax.device_get(jax.jit(
+        lambda p, b: model_lib.match_shared_query(net, {"params": p}, b, samples_per_step)
+    )(params, shared))
+    assert stepped.keys() == plain.keys()
+    for key in plain:
+        chex.assert_shape(stepped[key], plain[key].shape)
+        np.testing.assert_allclose(stepped[key], plain[key], atol=1e-5, rtol=1e-5, err_msg=key)
+    for key in ("mutual_mask", "pair_valid", "pair_i3d", "pair_i2d"):
+        np.testing.assert_array_equal(stepped[key], plain[key], err_msg=key)
+
+
+def test_match_shared_query_refuses_bad_steps(setup):
+    config, params = setup
+    rng = np.random.default_rng(7)
+    batch = pad_batch([make_sample(rng, 12, 12)] * 3, M_MAX, N_MAX)
+    shared = {**batch, **{key: batch[key][:1] for key in ("pts2d", "color2d", "mask2d")}}
+    net = model_lib.A2GNN(config)
+    with pytest.raises(ValueError, match="samples_per_step=2 must"):
+        model_lib.match_shared_query(net, {"params": params}, shared, 2)
+    with pytest.raises(ValueError, match="pts2d must have batch 1"):
+        model_lib.match_shared_query(net, {"params": params}, batch, 1)
+
+
 def test_check_batch_refuses_other_2d_batch_sizes():
     batch = pad_batch([make_sample(np.random.default_rng(0), 12, 12)] * 3, M_MAX, N_MAX)
     batch = {**batch, **{key: batch[key][:2] for key in ("pts2d", "color2d", "mask2d")}}
