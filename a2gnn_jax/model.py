@@ -28,6 +28,8 @@ from a2gnn_jax.config import ModelConfig
 
 # The reference builds k = min(k, n - 1) graphs and is only defined from here on.
 MIN_POINTS_PER_SIDE = 10
+# Euclidean distances between L2-normalised descriptors lie in [0, 2].
+UNIT_DESCRIPTOR_DISTANCE_RANGE = 2.0
 
 
 class A2GNN(nn.Module):
@@ -185,7 +187,8 @@ class A2GNN(nn.Module):
         _, _, mask2d, mask3d = _points_and_masks(batch, desc3d.shape[0])
         iters = cfg.sinkhorn_iters if iters is None else iters
         cost = sinkhorn.cost_with_dustbins(desc3d, desc2d, self.bin_score, mask3d, mask2d)
-        plan = sinkhorn.sinkhorn(cost, mask3d, mask2d, iters, cfg.sinkhorn_eps)
+        plan = sinkhorn.sinkhorn(cost, mask3d, mask2d, iters, cfg.sinkhorn_eps,
+                                 inner_cost_range=UNIT_DESCRIPTOR_DISTANCE_RANGE)
         return {"scores": plan.scores, "log_scores": plan.log_scores, "ot_cost": cost,
                 "u": plan.u, "v": plan.v}
 

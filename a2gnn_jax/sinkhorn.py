@@ -135,6 +135,70 @@ def _sinkhorn_step(kernel, kernel_t, log_mu, log_nu, rows, cols, u, v):
     return u, v
 
 
+# Largest exponent range of the inner block for the matrix-vector iterations: every
+# exp(kernel - max) stays above float32's smallest normal (about e^-87) with room.
+MATVEC_MAX_EXPONENT_RANGE = 60.0
+
+
+class _ScaledInner(NamedTuple):
+    """The inner (3D point x 2D point) block as `exp(kernel - kernel_max)`, for
+    logsumexps as matrix-vector products; the dustbin row and column stay logs."""
+    scaled: jax.Array       # (B, N, M), exp(kernel_ij - kernel_max), 0 at padded cells
+    kernel_max: jax.Array   # (B,) max of the kernel over the valid inner cells
+    bin_col: jax.Array      # (B, N) kernel of the dustbin column
+    bin_row: jax.Array      # (B, M+1) kernel of the dustbin row (corner last)
+
+
+def _scaled_inner(kernel: jax.Array, cells: jax.Array) -> _ScaledInner:
+    inner, inner_cells = kernel[:, :-1, :-1], cells[:, :-1, :-1]
+    masked = jnp.where(inner_cells, inner, -jnp.inf)
+    kernel_max = jnp.max(masked, axis=(1, 2))
+    kernel_max = jnp.where(jnp.isfinite(kernel_max), kernel_max, 0.0)   # no valid cell
+    scaled = jnp.where(inner_cells, jnp.exp(inner - kernel_max[:, None, None]), 0.0)
+    return _ScaledInner(scaled, kernel_max, kernel[:, :-1, -1], kernel[:, -1, :])
+
+
+def _masked_exp_shift(x: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(exp(x - max) at valid entries, 0 elsewhere; max) over the last axis of (B, K);
+    max = 0 where no entry is valid."""
+    top = jnp.max(jnp.where(valid, x, -jnp.inf), axis=-1)
+    top = jnp.where(jnp.isfinite(top), top, 0.0)
+    return jnp.where(valid, jnp.exp(x - top[:, None]), 0.0), top
+
+
+def _log_of_products(products: jax.Array, valid: jax.Array, shift: jax.Array) -> jax.Array:
+    """`log(products) + shift` at valid entries (products > 0 there), 0 elsewhere;
+    the guard keeps `log` and its gradient finite at padded entries."""
+    return jnp.where(valid, jnp.log(jnp.where(valid, products, 1.0)) + shift[:, None], 0.0)
+
+
+def _sinkhorn_step_matvec(inner: _ScaledInner, log_mu, log_nu, rows, cols, u, v):
+    """`_sinkhorn_step` with the inner block's logsumexps as matrix-vector products.
+
+    `lse_j(K_ij + v_j) = log(sum_j exp(K_ij - K_max) exp(v_j - v_max)) + K_max + v_max`
+    over the 2D points, combined with the dustbin column's term by `logaddexp`. With
+    the inner exponents in a range of at most `MATVEC_MAX_EXPONENT_RANGE`, the largest
+    product of a row is at least e^-60, so whatever underflows to 0 is below float32
+    round-off of the sum: the same iteration, with no exp per cell and iteration.
+    """
+    rows_in, cols_in = rows[:, :-1], cols[:, :-1]
+    exp_v, v_max = _masked_exp_shift(v[:, :-1], cols_in)
+    row_sums = jnp.einsum("bnm,bm->bn", inner.scaled, exp_v)
+    row_lse = jnp.logaddexp(_log_of_products(row_sums, rows_in, inner.kernel_max + v_max),
+                            inner.bin_col + v[:, -1:])
+    bin_row_lse = jax.nn.logsumexp(jnp.where(cols, inner.bin_row + v, -jnp.inf), axis=-1)
+    u = jnp.where(rows, log_mu - jnp.concatenate([row_lse, bin_row_lse[:, None]], 1), 0.0)
+
+    exp_u, u_max = _masked_exp_shift(u[:, :-1], rows_in)
+    col_sums = jnp.einsum("bnm,bn->bm", inner.scaled, exp_u)
+    col_lse = jnp.logaddexp(_log_of_products(col_sums, cols_in, inner.kernel_max + u_max),
+                            inner.bin_row[:, :-1] + u[:, -1:])
+    bin_col_with_corner = jnp.concatenate([inner.bin_col, inner.bin_row[:, -1:]], 1)
+    bin_col_lse = jax.nn.logsumexp(jnp.where(rows, bin_col_with_corner + u, -jnp.inf), axis=-1)
+    v = jnp.where(cols, log_nu - jnp.concatenate([col_lse, bin_col_lse[:, None]], 1), 0.0)
+    return u, v
+
+
 def _reference_step(masked_cost, masked_cost_t, log_mu, log_nu, rows, cols, u, v, eps):
     """One iteration in the reference's own arithmetic, unscaled potentials.
 
@@ -191,12 +255,19 @@ def _check_shapes(cost, mask3d, mask2d):
 
 
 def sinkhorn(cost: jax.Array, mask3d: jax.Array, mask2d: jax.Array, iters: int,
-             eps: float, sample_iters: jax.Array | None = None) -> SinkhornResult:
+             eps: float, sample_iters: jax.Array | None = None,
+             inner_cost_range: float | None = None) -> SinkhornResult:
     """Log-domain Sinkhorn with a fixed number of iterations (`lax.scan`).
 
     The training port (DESIGN.md): the reference's early stop is data dependent;
     a fixed count keeps the graph static and differentiable by `scan`. Run with the
     iteration count the reference took, it reproduces the reference's potentials.
+
+    With `inner_cost_range` (a bound on max - min of the cost over the valid
+    non-dustbin cells: 2 for distances of unit descriptors) and
+    `inner_cost_range / eps <= MATVEC_MAX_EXPONENT_RANGE`, the iterations run as
+    matrix-vector products on the exponentiated inner block (`_sinkhorn_step_matvec`),
+    equal up to float32 round-off; else one logsumexp per cell and iteration.
 
     Args:
       cost: (B, N+1, M+1) cost with dustbins (see `cost_with_dustbins`).
@@ -209,15 +280,21 @@ def sinkhorn(cost: jax.Array, mask3d: jax.Array, mask2d: jax.Array, iters: int,
       SinkhornResult.
     """
     problem = _problem(cost, mask3d, mask2d, eps)
+    if inner_cost_range is not None and inner_cost_range / eps <= MATVEC_MAX_EXPONENT_RANGE:
+        inner = _scaled_inner(problem.kernel, problem.cells)
+        update = lambda u, v: _sinkhorn_step_matvec(inner, problem.log_mu, problem.log_nu,
+                                                    problem.rows, problem.cols, u, v)
+    else:
+        update = lambda u, v: _sinkhorn_step(problem.kernel, problem.kernel_t, problem.log_mu,
+                                             problem.log_nu, problem.rows, problem.cols, u, v)
 
-    # Rematerialised: the backward pass recomputes each iteration's (B, N+1, M+1)
-    # intermediates instead of storing them for all iterations (at B = 16,
-    # N = M = 1024 the gradient's scratch memory drops from about 2.9 GB).
+    # Rematerialised: the backward pass recomputes each iteration's intermediates
+    # instead of storing them for all iterations (the logsumexp path's are
+    # (B, N+1, M+1): at B = 16, N = M = 1024 about 2.9 GB of gradient scratch).
     @jax.checkpoint
     def step(carry, count):
         u, v = carry
-        new_u, new_v = _sinkhorn_step(problem.kernel, problem.kernel_t, problem.log_mu,
-                                      problem.log_nu, problem.rows, problem.cols, u, v)
+        new_u, new_v = update(u, v)
         if sample_iters is not None:
             going = (count < sample_iters)[:, None]
             new_u, new_v = jnp.where(going, new_u, u), jnp.where(going, new_v, v)

@@ -19,7 +19,10 @@ from conftest import require_shared
 from helpers import pad_dustbin_matrix
 
 cost_with_dustbins = jax.jit(sk.cost_with_dustbins)
-sinkhorn = jax.jit(sk.sinkhorn, static_argnames=("iters", "eps"))
+sinkhorn = jax.jit(sk.sinkhorn, static_argnames=("iters", "eps", "inner_cost_range"))
+# The two iteration paths of `sk.sinkhorn`: a logsumexp per cell (None), and
+# matrix-vector products on the exponentiated inner block (costs in [0, 2]).
+PATHS = pytest.mark.parametrize("inner_cost_range", [None, 2.0], ids=["logsumexp", "matvec"])
 sinkhorn_until_converged = jax.jit(sk.sinkhorn_until_converged,
                                    static_argnames=("max_iters", "eps", "tol"))
 log_marginals = jax.jit(sk.log_marginals)
@@ -124,15 +127,17 @@ def test_cost_with_dustbins_matches_fixture(fixture, case):
     np.testing.assert_allclose(np.asarray(cost)[0], expected, rtol=0, atol=1e-5)
 
 
+@PATHS
 @pytest.mark.parametrize("fixture,case", ALL_CASES)
-def test_sinkhorn_reproduces_fixture(fixture, case):
+def test_sinkhorn_reproduces_fixture(fixture, case, inner_cost_range):
     data = load_case(fixture, case)
     n3d, n2d = data["ot_cost"].shape[0] - 1, data["ot_cost"].shape[1] - 1
     n3d_max, n2d_max = padded_size(n3d, n2d)
     cost = pad_dustbin_matrix(data["ot_cost"], n3d_max, n2d_max, 7.0)
     mask3d, mask2d = masks([n3d], [n2d], n3d_max, n2d_max)
     result = jax.device_get(sinkhorn(jnp.asarray(cost)[None], mask3d, mask2d,
-                                     iters=int(data["sinkhorn_iters"]), eps=0.1))
+                                     iters=int(data["sinkhorn_iters"]), eps=0.1,
+                                     inner_cost_range=inner_cost_range))
     assert rel_err(unpad_dustbin_vector(result.u[0], n3d), data["ot_u"]) <= 1e-4
     assert rel_err(unpad_dustbin_vector(result.v[0], n2d), data["ot_v"]) <= 1e-4
     scores = unpad_dustbin_matrix(result.scores[0], n3d, n2d)
@@ -194,8 +199,9 @@ def test_log_marginals_match_closed_form(sizes3d, sizes2d):
         np.testing.assert_allclose(np.asarray(log_nu)[b], expected_nu, rtol=1e-6)
 
 
+@PATHS
 @pytest.mark.parametrize("n3d,n2d,iters", [(4, 6, 3), (11, 9, 20), (30, 25, 7)])
-def test_sinkhorn_matches_numpy_float64(n3d, n2d, iters):
+def test_sinkhorn_matches_numpy_float64(n3d, n2d, iters, inner_cost_range):
     rng = np.random.default_rng(n3d * 100 + n2d)
     cost = random_cost(rng, n3d, n2d, bin_score=0.8)
     u, v, plan = numpy_sinkhorn(cost, iters, eps=0.1)
@@ -203,14 +209,15 @@ def test_sinkhorn_matches_numpy_float64(n3d, n2d, iters):
     padded = pad_dustbin_matrix(cost, SMALL_N3D, SMALL_N2D, -5.0)
     mask3d, mask2d = masks([n3d], [n2d], SMALL_N3D, SMALL_N2D)
     result = jax.device_get(sinkhorn(jnp.asarray(padded)[None], mask3d, mask2d,
-                                     iters=iters, eps=0.1))
+                                     iters=iters, eps=0.1, inner_cost_range=inner_cost_range))
     assert rel_err(unpad_dustbin_vector(result.u[0], n3d), u) <= 1e-4
     assert rel_err(unpad_dustbin_vector(result.v[0], n2d), v) <= 1e-4
     assert rel_err(unpad_dustbin_matrix(result.scores[0], n3d, n2d), plan) <= 1e-4
 
 
+@PATHS
 @pytest.mark.parametrize("sizes3d,sizes2d", [([5, 12], [7, 3]), ([12, 1], [9, 9])])
-def test_padded_batch_equals_unpadded_samples(sizes3d, sizes2d):
+def test_padded_batch_equals_unpadded_samples(sizes3d, sizes2d, inner_cost_range):
     n3d_max, n2d_max = 14, 10
     rng = np.random.default_rng(sum(sizes3d) + 7 * sum(sizes2d))
     singles = [random_cost(rng, n3d, n2d) for n3d, n2d in zip(sizes3d, sizes2d)]
@@ -220,14 +227,16 @@ def test_padded_batch_equals_unpadded_samples(sizes3d, sizes2d):
     cells = numpy_cells(mask3d, mask2d)
     padded = np.where(cells, padded, rng.uniform(-50, 50, padded.shape)).astype(np.float32)
 
-    batched = jax.device_get(sinkhorn(jnp.asarray(padded), mask3d, mask2d, iters=20, eps=0.1))
+    batched = jax.device_get(sinkhorn(jnp.asarray(padded), mask3d, mask2d, iters=20, eps=0.1,
+                                      inner_cost_range=inner_cost_range))
     chex.assert_shape(batched.scores, (2, n3d_max + 1, n2d_max + 1))
     assert np.all(batched.scores[~cells] == 0.0)
     assert np.all(batched.log_scores[~cells] <= -1e29)
     assert np.all(np.isfinite(batched.log_scores))
     for b, (n3d, n2d) in enumerate(zip(sizes3d, sizes2d)):
         single = jax.device_get(sinkhorn(jnp.asarray(singles[b])[None],
-                                         *masks([n3d], [n2d], n3d, n2d), iters=20, eps=0.1))
+                                         *masks([n3d], [n2d], n3d, n2d), iters=20, eps=0.1,
+                                         inner_cost_range=inner_cost_range))
         scores = unpad_dustbin_matrix(batched.scores[b], n3d, n2d)
         np.testing.assert_allclose(scores, single.scores[0], rtol=1e-5, atol=1e-9)
         u = unpad_dustbin_vector(batched.u[b], n3d)
@@ -251,7 +260,8 @@ def test_converged_plan_has_the_reference_marginals(n3d, n2d):
     np.testing.assert_allclose(plan.sum(axis=0), nu, rtol=1e-3)
 
 
-def test_gradients_are_finite_and_ignore_padding():
+@PATHS
+def test_gradients_are_finite_and_ignore_padding(inner_cost_range):
     rng = np.random.default_rng(3)
     n3d_max, n2d_max, dim = 8, 6, 16
     sizes3d, sizes2d = [5, 8, 0], [6, 2, 0]
@@ -266,7 +276,8 @@ def test_gradients_are_finite_and_ignore_padding():
 
     def objective(d3, d2, bin_score):
         cost = sk.cost_with_dustbins(d3, d2, bin_score, mask3d, mask2d)
-        result = sk.sinkhorn(cost, mask3d, mask2d, iters=20, eps=0.1)
+        result = sk.sinkhorn(cost, mask3d, mask2d, iters=20, eps=0.1,
+                             inner_cost_range=inner_cost_range)
         return jnp.sum(jnp.where(cells, weights * result.log_scores, 0.0)) + \
             jnp.sum(result.scores)
 
@@ -277,3 +288,54 @@ def test_gradients_are_finite_and_ignore_padding():
     assert np.all(grads[0][~np.asarray(mask3d)] == 0.0)
     assert np.all(grads[1][~np.asarray(mask2d)] == 0.0)
     assert float(grads[2]) != 0.0
+
+
+@pytest.mark.parametrize("eps", [0.1, 0.04])
+def test_matvec_path_equals_logsumexp_path_with_gradients(eps):
+    """Costs of unit descriptors (inner range 2) with padding and an empty filler: the
+    matrix-vector iterations give the logsumexp iterations' plan and gradients."""
+    rng = np.random.default_rng(11)
+    n3d_max, n2d_max, dim = 40, 33, 16
+    sizes3d, sizes2d = [40, 17, 0], [25, 33, 0]
+    mask3d, mask2d = masks(sizes3d, sizes2d, n3d_max, n2d_max)
+    desc3d = np.stack([unit_rows(rng, n3d_max, dim) for _ in sizes3d])
+    desc2d = np.stack([unit_rows(rng, n2d_max, dim) for _ in sizes2d])
+    desc2d[0, 3] = desc3d[0, 5]            # a zero distance
+    weights = jnp.asarray(rng.uniform(size=(3, n3d_max + 1, n2d_max + 1)), jnp.float32)
+    cells = jnp.asarray(numpy_cells(mask3d, mask2d))
+
+    def solve(d3, d2, bin_score, inner_cost_range):
+        cost = sk.cost_with_dustbins(d3, d2, bin_score, mask3d, mask2d)
+        return sk.sinkhorn(cost, mask3d, mask2d, iters=20, eps=eps,
+                           inner_cost_range=inner_cost_range)
+
+    def objective(d3, d2, bin_score, inner_cost_range):
+        result = solve(d3, d2, bin_score, inner_cost_range)
+        return jnp.sum(jnp.where(cells, weights * result.log_scores, 0.0)) + jnp.sum(result.scores)
+
+    args = (jnp.asarray(desc3d), jnp.asarray(desc2d), jnp.float32(0.7))
+    outputs, grads = {}, {}
+    for path in (None, 2.0):
+        outputs[path] = jax.device_get(jax.jit(solve, static_argnums=3)(*args, path))
+        grads[path] = jax.device_get(jax.jit(jax.grad(objective, argnums=(0, 1, 2)),
+                                             static_argnums=3)(*args, path))
+    logsumexp, matvec = outputs[None], outputs[2.0]
+    np.testing.assert_allclose(matvec.scores, logsumexp.scores, rtol=2e-5, atol=1e-9)
+    np.testing.assert_allclose(matvec.u, logsumexp.u, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(matvec.v, logsumexp.v, rtol=1e-5, atol=1e-6)
+    assert np.all(matvec.scores[~np.asarray(cells)] == 0.0)
+    for reference, value in zip(grads[None], grads[2.0]):
+        assert np.all(np.isfinite(value))
+        np.testing.assert_allclose(value, reference, rtol=1e-4, atol=1e-5 * np.abs(reference).max())
+
+
+def test_matvec_path_needs_the_range_bound():
+    """A bound too wide for float32 (range / eps > 60) falls back to the logsumexp path:
+    with costs far outside it the result stays the logsumexp one."""
+    rng = np.random.default_rng(12)
+    cost = random_cost(rng, 12, 9) * 20.0          # inner range 40, 400 at eps 0.1
+    mask3d, mask2d = masks([12], [9], 12, 9)
+    expected = jax.device_get(sinkhorn(jnp.asarray(cost)[None], mask3d, mask2d, iters=20, eps=0.1))
+    wide = jax.device_get(sinkhorn(jnp.asarray(cost)[None], mask3d, mask2d, iters=20, eps=0.1,
+                                   inner_cost_range=40.0))
+    np.testing.assert_array_equal(wide.scores, expected.scores)
