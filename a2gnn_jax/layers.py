@@ -86,6 +86,16 @@ def torch_uniform_init(fan_in: int):
     return init
 
 
+def _linear_params(module: nn.Module, fan_in: int, features: int, use_bias: bool,
+                   zero_bias_init: bool) -> tuple[jax.Array, jax.Array | None]:
+    """`kernel` (fan_in, features) and `bias` (features,) or None, in `module`'s scope."""
+    kernel = module.param("kernel", torch_uniform_init(fan_in), (fan_in, features))
+    if not use_bias:
+        return kernel, None
+    bias_init = nn.initializers.zeros if zero_bias_init else torch_uniform_init(fan_in)
+    return kernel, module.param("bias", bias_init, (features,))
+
+
 class PointConv(nn.Module):
     """Per-point linear layer on the last axis (the reference's kernel-1 convolution).
 
@@ -97,13 +107,21 @@ class PointConv(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        fan_in = x.shape[-1]
-        kernel = self.param("kernel", torch_uniform_init(fan_in), (fan_in, self.features))
+        kernel, bias = _linear_params(self, x.shape[-1], self.features, self.use_bias,
+                                      self.zero_bias_init)
         y = x @ kernel
-        if self.use_bias:
-            bias_init = nn.initializers.zeros if self.zero_bias_init else torch_uniform_init(fan_in)
-            y = y + self.param("bias", bias_init, (self.features,))
-        return y
+        return y if bias is None else y + bias
+
+
+class PointConvWeights(nn.Module):
+    """The parameters of a `PointConv` (same names, shapes and initialisation), returned
+    instead of applied, for callers that compose linear maps before applying them."""
+    features: int
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self, fan_in: int) -> tuple[jax.Array, jax.Array | None]:
+        return _linear_params(self, fan_in, self.features, self.use_bias, False)
 
 
 class EdgeConv(nn.Module):
@@ -152,14 +170,30 @@ class EdgeConv(nn.Module):
 
 
 class ResidualBlock(nn.Module):
-    """`x + ReLU(IN(conv2(IN(conv1(preconv(x))))))` (the block's input is added)."""
+    """`x + ReLU(IN(conv2(IN(conv1(preconv(x))))))` (the block's input is added).
+
+    `preconv` and `conv1` compose linearly, and a per-channel constant before an
+    instance norm cancels, so the block runs as `IN(x @ (W_pre W_conv1))` then
+    `IN(. @ W_conv2)`: two matmuls instead of three, biases dropped (exact up to
+    float32 round-off). With `raw_input` = (x0, W0), where `x = x0 @ W0 + b0` (a
+    point-wise input layer), the first product runs on the narrow x0 instead.
+    """
     features: int
 
     @nn.compact
-    def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
-        h = PointConv(self.features, name="preconv")(x)
-        h = masked_instance_norm(PointConv(self.features, name="conv1")(h), mask)
-        h = masked_instance_norm(PointConv(self.features, name="conv2")(h), mask)
+    def __call__(self, x: jax.Array, mask: jax.Array,
+                 raw_input: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+        w_pre, _ = PointConvWeights(self.features, name="preconv")(x.shape[-1])
+        w_conv1, _ = PointConvWeights(self.features, name="conv1")(self.features)
+        w_conv2, _ = PointConvWeights(self.features, name="conv2")(self.features)
+        first = w_pre @ w_conv1
+        if raw_input is None:
+            h = x @ first
+        else:
+            raw_x, raw_kernel = raw_input
+            h = raw_x @ (raw_kernel @ first)
+        h = masked_instance_norm(h, mask)
+        h = masked_instance_norm(h @ w_conv2, mask)
         return x + nn.relu(h)
 
 
@@ -170,9 +204,12 @@ class PointResNet(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
-        h = PointConv(self.features, name="conv_in")(x)
+        w_in, b_in = PointConvWeights(self.features, name="conv_in")(x.shape[-1])
+        h = x @ w_in + b_in
         for i in range(self.num_blocks):
-            h = ResidualBlock(self.features, name=f"block_{i}")(h, mask)
+            # conv_in is linear: the first block's first product runs on the raw input.
+            raw_input = (x, w_in) if i == 0 else None
+            h = ResidualBlock(self.features, name=f"block_{i}")(h, mask, raw_input)
         return jnp.where(mask[..., None], h, 0.0)
 
 

@@ -114,6 +114,35 @@ def test_residual_block_vs_numpy():
     np.testing.assert_allclose(ours[mask], expected[mask], atol=1e-5)
 
 
+@pytest.mark.parametrize("fan_in,blocks", [(2, 1), (3, 3), (4, 2)])
+def test_point_resnet_vs_numpy(fan_in, blocks):
+    """conv_in then the residual blocks, each conv applied in turn with its bias, in
+    float64 (the module composes conv_in, preconv and conv1 and drops the biases
+    before instance norms)."""
+    rng = np.random.default_rng(fan_in + 10 * blocks)
+    x = rng.normal(size=(2, 9, fan_in)).astype(np.float32)
+    mask = np.arange(9)[None, :] < np.array([[9], [5]])
+    net = layers.PointResNet(16, blocks)
+    params = net.init(jax.random.PRNGKey(2), jnp.asarray(x), jnp.asarray(mask))["params"]
+    assert sorted(params) == sorted(["conv_in"] + [f"block_{i}" for i in range(blocks)])
+    for i in range(blocks):
+        assert {name: sorted(params[f"block_{i}"][name]) for name in params[f"block_{i}"]} == {
+            name: ["bias", "kernel"] for name in ("preconv", "conv1", "conv2")}
+    ours = np.asarray(net.apply({"params": params}, jnp.asarray(x), jnp.asarray(mask)))
+
+    def conv(tree, h):
+        return h @ np.asarray(tree["kernel"], np.float64) + np.asarray(tree["bias"], np.float64)
+    h = conv(params["conv_in"], x.astype(np.float64))
+    for i in range(blocks):
+        block = params[f"block_{i}"]
+        r = conv(block["preconv"], h)
+        r = numpy_instance_norm(conv(block["conv1"], r), mask)
+        r = numpy_instance_norm(conv(block["conv2"], r), mask)
+        h = h + np.maximum(r, 0)
+    np.testing.assert_allclose(ours[mask], h[mask], atol=1e-5)
+    assert np.all(ours[~mask] == 0)
+
+
 def test_point_conv_init_is_torch_uniform():
     conv = layers.PointConv(300)
     params = conv.init(jax.random.PRNGKey(0), jnp.ones((1, 1, 64)))["params"]
