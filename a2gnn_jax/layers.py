@@ -35,6 +35,15 @@ def masked_instance_norm(x: jax.Array, mask: jax.Array, eps: float = INSTANCE_NO
     Returns:
       (B, *S, C), normalised at valid entries and 0 elsewhere.
     """
+    mean, scale = instance_norm_statistics(x, mask, eps)
+    return jnp.where(mask[..., None], x - mean, 0.0) * scale
+
+
+def instance_norm_statistics(x: jax.Array, mask: jax.Array,
+                             eps: float = INSTANCE_NORM_EPS) -> tuple[jax.Array, jax.Array]:
+    """(mean, rsqrt(var + eps)) of `masked_instance_norm`, each (B, 1.., C) with the
+    middle axes kept, so that `masked_instance_norm(x) = (x - mean) * scale` at valid
+    entries."""
     valid = mask[..., None]
     axes = tuple(range(1, x.ndim - 1))
     # max(., 1) keeps an all-padding filler sample finite (its outputs are all 0 anyway).
@@ -42,7 +51,22 @@ def masked_instance_norm(x: jax.Array, mask: jax.Array, eps: float = INSTANCE_NO
     mean = jnp.sum(jnp.where(valid, x, 0.0), axis=axes, keepdims=True) / count
     centred = jnp.where(valid, x - mean, 0.0)
     var = jnp.sum(centred * centred, axis=axes, keepdims=True) / count
-    return centred * jax.lax.rsqrt(var + eps)
+    return mean, jax.lax.rsqrt(var + eps)
+
+
+def normalized_leaky_max(h: jax.Array, valid: jax.Array) -> jax.Array:
+    """`masked_max(leaky_relu(masked_instance_norm(h, valid)), valid, axis=2)` for
+    h (B, N, k, C) per edge: (B, N, C).
+
+    The instance norm (a positive scale per channel) and the leaky ReLU are
+    non-decreasing, and so is their float32 rounding, so they commute with the max:
+    applying them to the (B, N, C) maximum gives the same numbers without
+    normalising the (B, N, k, C) tensor.
+    """
+    mean, scale = instance_norm_statistics(h, valid)
+    top = masked_max(h, valid, axis=2)
+    out = nn.leaky_relu((top - mean[:, 0]) * scale[:, 0], LEAKY_SLOPE)
+    return jnp.where(jnp.any(valid, axis=2)[..., None], out, 0.0)
 
 
 def masked_max(x: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
@@ -268,11 +292,9 @@ class SelfLayer(nn.Module):
             out = out + nn.leaky_relu(masked_instance_norm(h, mask), LEAKY_SLOPE)
         if cfg.use_maxpool_branch:
             h1 = EdgeConv(dim, use_bias=False, name="edge_conv1")(x, graph.idx)
-            h1 = nn.leaky_relu(masked_instance_norm(h1, graph.valid), LEAKY_SLOPE)
-            m1 = masked_max(h1, graph.valid, axis=2)
+            m1 = normalized_leaky_max(h1, graph.valid)
             h2 = EdgeConv(2 * dim, use_bias=False, name="edge_conv2")(m1, graph.idx)
-            h2 = nn.leaky_relu(masked_instance_norm(h2, graph.valid), LEAKY_SLOPE)
-            m2 = masked_max(h2, graph.valid, axis=2)
+            m2 = normalized_leaky_max(h2, graph.valid)
             h = PointConv(dim, use_bias=False, name="maxpool_merge")(jnp.concatenate([x, m1, m2], -1))
             out = out + nn.leaky_relu(masked_instance_norm(h, mask), LEAKY_SLOPE)
             aux = {"x1": m1, "x2": m2}

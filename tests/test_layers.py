@@ -151,3 +151,20 @@ def test_point_conv_init_is_torch_uniform():
         values = np.asarray(params[name])
         assert values.min() >= -bound and values.max() <= bound
         assert values.max() > 0.9 * bound and values.min() < -0.9 * bound
+
+
+@pytest.mark.parametrize("shape", [(2, 7, 4, 5), (1, 30, 9, 16)])
+def test_normalized_leaky_max_equals_norm_then_max(shape):
+    """Max first, then the (monotone) instance norm and leaky ReLU: the same float32
+    numbers as normalising every edge first, with padded edges and an isolated point."""
+    rng = np.random.default_rng(shape[1])
+    h = jnp.asarray(rng.normal(size=shape).astype(np.float32) * 3.0 + 1.0)
+    valid = rng.uniform(size=shape[:3]) < 0.7
+    valid[0, 0] = False                              # a point with no valid neighbour
+    valid = jnp.asarray(valid)
+    expected = layers.masked_max(
+        jax.nn.leaky_relu(layers.masked_instance_norm(h, valid), layers.LEAKY_SLOPE), valid, axis=2)
+    ours = layers.normalized_leaky_max(h, valid)
+    chex.assert_shape(ours, shape[:2] + shape[3:])
+    np.testing.assert_array_equal(np.asarray(ours), np.asarray(expected))
+    assert np.all(np.asarray(ours)[0, 0] == 0)
