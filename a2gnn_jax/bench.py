@@ -9,7 +9,8 @@ Every configuration runs in a fresh Python subprocess, so its peak RSS
 configuration is `n` 2D keypoints and `n` 3D points per sample and either a batch of
 `batch` independent queries (topk 1) or one query against `topk` database images
 (the evaluation's path, `model.apply_matcher`: the query's part once, the database
-images one after another in one program). For each it reports the
+images one after another in one program), computing the `match_probs` the evaluation
+consumes. For each it reports the
 median wall time per query over `--runs` timed runs after `--warmup` untimed ones
 (`block_until_ready`, inputs already on the device), the split into the four stages
 of `evaluation.stage_functions` (encoder / attention / OT / outlier rejection, each
@@ -17,8 +18,9 @@ jitted on its own and timed in the same rounds as the whole forward pass, so loa
 changes of a shared machine hit all alike), the compile time of the whole forward,
 peak RSS (taken before the stage functions compile), and GFLOP/s:
 the analytic count of `model_flops` (the reference's convention, see there) and the
-executed count XLA reports for the compiled program, both against a matmul roofline
-measured in the same process on the model's shapes.
+executed count XLA reports for the compiled program (topk 1 only: XLA counts the
+top-k program's loop body once), both against a matmul roofline measured in the same
+process on the model's shapes.
 
 `--train` times the training step instead: `training.make_train_step` (gradient of
 `losses.total_loss` over the model, Adam update), batch `--batch` (default 16), with
@@ -303,7 +305,9 @@ def measure_inference(spec: dict) -> dict:
     module = model_lib.A2GNN(config)
 
     start = time.perf_counter()
-    forward = jax.jit(lambda p, b: model_lib.apply_matcher(module, {"params": p}, b)
+    # What the evaluation consumes (`evaluation.NetworkMatcher`): `match_probs` only,
+    # so XLA drops the other outputs, as it does there.
+    forward = jax.jit(lambda p, b: model_lib.apply_matcher(module, {"params": p}, b)["match_probs"]
                       ).lower(params, inputs).compile()
     compile_s = time.perf_counter() - start
     calls = {"forward": lambda: forward(params, inputs)}
@@ -319,7 +323,9 @@ def measure_inference(spec: dict) -> dict:
 
     roofline = matmul_roofline(samples * max(n2d, n3d), config.feature_dim, spec["runs"])
     flops = model_flops(config, n2d, n3d)
-    xla_flops = _xla_flops(forward)
+    # XLA's cost analysis counts a loop body once: the top-k program's lax.map over
+    # the database images would be undercounted k-fold.
+    xla_flops = _xla_flops(forward) if topk == 1 else None
     seconds_per_batch = batch_ms / 1000.0
     return {
         "n2d": n2d, "n3d": n3d, "batch": batch_size, "topk": topk,
@@ -510,12 +516,16 @@ def _model_config_dict(args) -> dict:
     return to_dict(from_dict(ModelConfig, data, where=str(args.config or "ModelConfig")))
 
 
+def _optional(value: Optional[float]) -> str:
+    return "  n/a" if value is None else f"{value:5.1f}"
+
+
 def _format_inference(result: dict) -> str:
     stages = " ".join(f"{key}={value:.1f}" for key, value in result["stages_ms"].items())
     return (f"n={result['n2d']:>5} batch={result['batch']:>3} topk={result['topk']:>3}  "
             f"{result['ms_per_query']:9.1f} ms/query  compile {result['compile_s']:5.1f} s  "
             f"rss {result['peak_rss_mb']:6.0f} MB  {result['gflops_per_s']:6.1f} GFLOP/s "
-            f"(xla {result['xla_gflops_per_s'] or 0:5.1f}; matmul {result['roofline_gflops']:5.1f})"
+            f"(xla {_optional(result['xla_gflops_per_s'])}; matmul {result['roofline_gflops']:5.1f})"
             f"  load {result['load_avg_1min']:.1f}  [{stages}]")
 
 
@@ -523,7 +533,7 @@ def _format_training(result: dict) -> str:
     return (f"train n={result['n2d']:>5} batch={result['batch']:>3}  "
             f"{result['steps_per_s']:7.3f} steps/s ({result['ms_per_step']:.0f} ms)  "
             f"compile {result['compile_s']:5.1f} s  rss {result['peak_rss_mb']:6.0f} MB  "
-            f"{result['gflops_per_s']:6.1f} GFLOP/s (xla {result['xla_gflops_per_s'] or 0:5.1f}; "
+            f"{result['gflops_per_s']:6.1f} GFLOP/s (xla {_optional(result['xla_gflops_per_s'])}; "
             f"matmul {result['roofline_gflops']:5.1f})  load {result['load_avg_1min']:.1f}")
 
 

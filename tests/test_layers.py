@@ -31,9 +31,10 @@ def test_masked_instance_norm_vs_numpy(shape, counts):
     ours = np.asarray(layers.masked_instance_norm(jnp.asarray(x), jnp.asarray(mask)))
     np.testing.assert_allclose(ours, numpy_instance_norm(x, mask), atol=2e-5)
     # Padded entries do not reach the statistics.
-    x_changed = np.where(mask[..., None], x, 1e6).astype(np.float32)
-    changed = np.asarray(layers.masked_instance_norm(jnp.asarray(x_changed), jnp.asarray(mask)))
-    np.testing.assert_array_equal(changed, ours)
+    for filler in (1e6, np.inf, np.nan):
+        x_changed = np.where(mask[..., None], x, filler).astype(np.float32)
+        changed = np.asarray(layers.masked_instance_norm(jnp.asarray(x_changed), jnp.asarray(mask)))
+        np.testing.assert_array_equal(changed, ours)
 
 
 def test_masked_instance_norm_all_padding_is_finite():
