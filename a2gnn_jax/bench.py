@@ -23,7 +23,8 @@ top-k program's loop body once), both against a matmul roofline measured in the 
 process on the model's shapes.
 
 `--train` times the training step instead: `training.make_train_step` (gradient of
-`losses.total_loss` over the model, Adam update), batch `--batch` (default 16), with
+`losses.total_loss` over the model, Adam update), batch `--batch` (default 16) in
+`--microbatches` sequential chunks (default 1, `train.microbatches`), with
 the analytic count taken as `TRAIN_FLOPS_PER_FORWARD` x the forward pass.
 
 Timing does not depend on the parameter values (fixed Sinkhorn iterations, fixed
@@ -407,7 +408,8 @@ def measure_training(spec: dict) -> dict:
     # state needs every leaf in a buffer of its own.
     state = jax.tree.map(lambda leaf: jnp.array(leaf, copy=True),
                          training.create_train_state(params, optimizer))
-    step = jax.jit(training.make_train_step(config, optimizer, spec["rpthres"]),
+    step = jax.jit(training.make_train_step(config, optimizer, spec["rpthres"],
+                                            spec.get("microbatches", 1)),
                    donate_argnums=0)
 
     start = time.perf_counter()
@@ -431,7 +433,7 @@ def measure_training(spec: dict) -> dict:
     xla_flops = _xla_flops(compiled)
     roofline = matmul_roofline(batch_size * max(n2d, n3d), config.feature_dim, spec["runs"])
     return {
-        "n2d": n2d, "n3d": n3d, "batch": batch_size,
+        "n2d": n2d, "n3d": n3d, "batch": batch_size, "microbatches": spec.get("microbatches", 1),
         "steps_per_s": 1.0 / seconds,
         "ms_per_step": 1000.0 * seconds,
         "compile_s": compile_s,
@@ -487,7 +489,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--batch", type=positive_int, nargs="+", default=None,
                         help="queries per batch (default: 1 16; with --train: 16)")
     parser.add_argument("--topk", type=positive_int, nargs="+", default=[1, 10],
-                        help="database images per query, run as one batch (inference only)")
+                        help="database images per query: the query once, the images in sequence "
+                             "in one program (inference only)")
     parser.add_argument("--runs", type=positive_int, default=7, help="timed runs (median)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed runs after compiling")
     parser.add_argument("--train", action="store_true", help="time the training step instead")
@@ -500,6 +503,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="model config overrides, e.g. encoder_blocks=2")
     parser.add_argument("--rpthres", type=float, default=0.01, help="--train label threshold")
     parser.add_argument("--lr", type=float, default=1e-3, help="--train Adam learning rate")
+    parser.add_argument("--microbatches", type=positive_int, default=1,
+                        help="--train: chunks per batch run in sequence (train.microbatches)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=pathlib.Path, default=None, help="write the results here")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -530,7 +535,8 @@ def _format_inference(result: dict) -> str:
 
 
 def _format_training(result: dict) -> str:
-    return (f"train n={result['n2d']:>5} batch={result['batch']:>3}  "
+    return (f"train n={result['n2d']:>5} batch={result['batch']:>3} "
+            f"microbatches={result['microbatches']:>2}  "
             f"{result['steps_per_s']:7.3f} steps/s ({result['ms_per_step']:.0f} ms)  "
             f"compile {result['compile_s']:5.1f} s  rss {result['peak_rss_mb']:6.0f} MB  "
             f"{result['gflops_per_s']:6.1f} GFLOP/s (xla {_optional(result['xla_gflops_per_s'])}; "
@@ -559,7 +565,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         results = []
         for n in sorted(set(args.sizes)):
             for batch in sorted(set(batches)):
-                spec = {**common, "mode": "train", "n2d": n, "n3d": n, "batch": batch, "topk": 1}
+                spec = {**common, "mode": "train", "n2d": n, "n3d": n, "batch": batch, "topk": 1,
+                        "microbatches": args.microbatches}
                 results.append(run_worker(spec))
                 print(_format_training(results[-1]), flush=True)
         if args.json is not None:

@@ -79,6 +79,7 @@ class DataConfig:
 class TrainConfig:
     steps: int = 1000               # total steps; re-running with a larger value continues
     batch_size: int = 16
+    microbatches: int = 1           # chunks per batch run in sequence (same step, less memory)
     lr: float = 1e-3
     seed: int = 93                  # the reference's default seed
     rpthres: float = 0.01           # classifier label threshold (normalised reprojection)
@@ -93,8 +94,8 @@ class TrainConfig:
     pose_threads: int = 2           # host threads solving PnP during validation
 
     def __post_init__(self):
-        for name in ("steps", "batch_size", "log_every", "eval_every", "keep_checkpoints",
-                     "pose_threads"):
+        for name in ("steps", "batch_size", "microbatches", "log_every", "eval_every",
+                     "keep_checkpoints", "pose_threads"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"train.{name}={getattr(self, name)!r}: expected >= 1")
         if self.val_batch_size < 0:

@@ -43,25 +43,15 @@ def instance_norm_statistics(x: jax.Array, mask: jax.Array,
                              eps: float = INSTANCE_NORM_EPS) -> tuple[jax.Array, jax.Array]:
     """(mean, rsqrt(var + eps)) of `masked_instance_norm`, each (B, 1.., C) with the
     middle axes kept, so that `masked_instance_norm(x) = (x - mean) * scale` at valid
-    entries.
-
-    The masked means are weighted sums over the flattened middle axes, written as
-    `einsum`s: XLA:CPU runs them (and, in the backward pass, their transposes) as
-    matrix-vector products, about 1.4x faster than reductions over a non-minor axis
-    for the gradient of a 1024-point instance norm.
-    """
-    batch, channels = x.shape[0], x.shape[-1]
-    keep = (batch,) + (1,) * (x.ndim - 2) + (channels,)
-    valid = mask.reshape(batch, -1)
-    # Padded entries are zeroed, not just weighted 0: a non-finite one must not leak.
-    flat_x = jnp.where(valid[..., None], x.reshape(batch, -1, channels), 0.0)
-    weights = valid.astype(x.dtype)
+    entries."""
+    valid = mask[..., None]
+    axes = tuple(range(1, x.ndim - 1))
     # max(., 1) keeps an all-padding filler sample finite (its outputs are all 0 anyway).
-    weights = weights / jnp.maximum(jnp.sum(weights, axis=1, keepdims=True), 1.0)
-    mean = jnp.einsum("bs,bsc->bc", weights, flat_x)
-    centred = jnp.where(valid[..., None], flat_x - mean[:, None, :], 0.0)
-    var = jnp.einsum("bs,bsc->bc", weights, centred * centred)
-    return mean.reshape(keep), jax.lax.rsqrt(var + eps).reshape(keep)
+    count = jnp.maximum(jnp.sum(valid, axis=axes, keepdims=True), 1).astype(x.dtype)
+    mean = jnp.sum(jnp.where(valid, x, 0.0), axis=axes, keepdims=True) / count
+    centred = jnp.where(valid, x - mean, 0.0)
+    var = jnp.sum(centred * centred, axis=axes, keepdims=True) / count
+    return mean, jax.lax.rsqrt(var + eps)
 
 
 def normalized_leaky_max(h: jax.Array, valid: jax.Array) -> jax.Array:

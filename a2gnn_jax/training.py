@@ -116,7 +116,8 @@ def _device_view(batch: Mapping[str, Any]) -> dict:
 
 
 def make_train_step(model_config: ModelConfig, optimizer: optax.GradientTransformation,
-                    rpthres: float) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
+                    rpthres: float, microbatches: int = 1
+                    ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
     """The pure `train_step(state, batch) -> (state, metrics)` (jit it yourself or with
     `compile_train_step`).
 
@@ -124,19 +125,49 @@ def make_train_step(model_config: ModelConfig, optimizer: optax.GradientTransfor
     Samples whose loss is not finite are left out of the mean (and counted); when the
     gradient is not finite, or no sample is usable, parameters and Adam state stay as
     they were (the step is counted in `skipped_steps`).
+    microbatches: the batch's gradient is accumulated over this many chunks run one
+    after another (`lax.scan`), so only one chunk's activations are alive at a time:
+    the same update (up to float32 summation order), a fraction of the memory, and
+    on a CPU faster, as a chunk's working set stays in cache. It must divide the
+    batch size (per device under data parallelism).
     metrics: scalars loss, loss_m, loss_or, cls_precision, cls_recall (means over the
     usable samples), n_usable, n_nonfinite, grad_norm, skipped (0 / 1).
     """
+    if microbatches < 1:
+        raise ValueError(f"make_train_step: microbatches={microbatches}: expected >= 1")
     model = A2GNN(model_config)
     log_eps = model_config.loss_log_eps
 
-    def loss_fn(params, batch):
-        outputs = model.apply({"params": params}, batch)
-        return losses.total_loss(outputs, batch, rpthres, log_eps)
+    def summed_loss(params, chunk):
+        """Sum of the usable samples' losses of a chunk, and its (b,) loss pieces."""
+        outputs = model.apply({"params": params}, chunk)
+        _, pieces = losses.total_loss(outputs, chunk, rpthres, log_eps)
+        return jnp.sum(jnp.where(pieces["finite"], pieces["loss"], 0.0)), pieces
+
+    def loss_gradient(params, batch):
+        """(gradient of the mean loss over the usable samples, (B,) loss pieces)."""
+        size = batch["sample_valid"].shape[0]
+        if size % microbatches:
+            raise ValueError(f"train step: batch of {size} samples does not split into "
+                             f"microbatches={microbatches} chunks")
+        # Chunk c holds samples c, c + m, c + 2m, ...: the leading (sharded) axis stays
+        # the batch's own, so each device's shard splits the same way.
+        chunks = jax.tree.map(lambda x: jnp.swapaxes(
+            x.reshape((size // microbatches, microbatches) + x.shape[1:]), 0, 1), batch)
+
+        def add_chunk(grad_sum, chunk):
+            (_, pieces), grads = jax.value_and_grad(summed_loss, has_aux=True)(params, chunk)
+            return jax.tree.map(jnp.add, grad_sum, grads), pieces
+
+        grad_sum, pieces = jax.lax.scan(add_chunk, jax.tree.map(jnp.zeros_like, params), chunks)
+        pieces = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1).reshape((size,) + x.shape[2:]),
+                              pieces)
+        n_usable = jnp.maximum(jnp.sum(pieces["finite"]), 1).astype(jnp.float32)
+        return jax.tree.map(lambda g: g / n_usable, grad_sum), pieces
 
     def train_step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
         batch = _device_view(batch)
-        (_, pieces), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch)
+        grads, pieces = loss_gradient(state.params, batch)
         metrics = _batch_metrics(pieces, jnp.asarray(batch["sample_valid"], bool))
         grad_norm = optax.tree.norm(grads)
         apply = jnp.isfinite(grad_norm) & (metrics["n_usable"] > 0)
@@ -233,13 +264,15 @@ def compile_eval_step(eval_step: Callable, mesh: Mesh) -> Callable:
 
 
 @functools.lru_cache(maxsize=8)
-def compiled_steps(model_config: ModelConfig, lr: float, rpthres: float, mesh: Mesh
+def compiled_steps(model_config: ModelConfig, lr: float, rpthres: float, mesh: Mesh,
+                   microbatches: int = 1
                    ) -> tuple[optax.GradientTransformation, Callable, Callable]:
     """(optimizer, jitted train step, jitted eval step), shared by the `train` calls of
     one process (compiling the network takes tens of seconds on a CPU)."""
     optimizer = make_optimizer(lr)
     return (optimizer,
-            compile_train_step(make_train_step(model_config, optimizer, rpthres), mesh),
+            compile_train_step(make_train_step(model_config, optimizer, rpthres, microbatches),
+                               mesh),
             compile_eval_step(make_eval_step(model_config, rpthres), mesh))
 
 
@@ -416,6 +449,11 @@ def make_loaders(config: ExperimentConfig, mesh_size: int) -> tuple[SampleLoader
                        ("train.val_batch_size", train_config.val_batch_size)):
         if size % mesh_size:
             raise ConfigError(f"{name}={size} is not divisible by the {mesh_size} devices")
+    per_device = train_config.batch_size // mesh_size
+    if per_device % train_config.microbatches:
+        raise ConfigError(f"train.microbatches={train_config.microbatches} does not divide the "
+                          f"{per_device} samples per device (train.batch_size="
+                          f"{train_config.batch_size} over {mesh_size} devices)")
     train_source = build_source(data.train, data, "train", seed=train_config.seed,
                                 num_samples=data.train_samples or None, where="data.train")
     val_source = build_source(data.val, data, "eval", seed=train_config.seed, where="data.val")
@@ -457,7 +495,8 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
     mesh = data_mesh(devices)
     train_loader, val_loader = make_loaders(config, mesh.size)
     optimizer, train_step, eval_step = compiled_steps(config.model, train_config.lr,
-                                                      train_config.rpthres, mesh)
+                                                      train_config.rpthres, mesh,
+                                                      train_config.microbatches)
 
     state = replicate(create_train_state(initial_params(config), optimizer), mesh)
     manager = orbax_io.make_checkpoint_manager(

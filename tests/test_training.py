@@ -26,11 +26,12 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from a2gnn_jax import losses, training
 from a2gnn_jax.checkpoints import orbax_io
-from a2gnn_jax.config import ModelConfig, load_model_config
+from a2gnn_jax.config import ConfigError, ModelConfig, load_model_config
 from a2gnn_jax.data.synthetic import SyntheticConfig
 from a2gnn_jax.experiment import DataConfig, ExperimentConfig, SourceConfig, TrainConfig
 from a2gnn_jax.model import A2GNN
@@ -187,6 +188,66 @@ def test_step_without_usable_sample_is_skipped(fixed_batch, steps_1dev):
     for got, before in zip(leaves((new_state.params, new_state.opt_state)),
                            leaves((state.params, state.opt_state))):
         np.testing.assert_array_equal(got, before)
+
+
+@pytest.fixture(scope="module")
+def sgd_steps_by_microbatches():
+    """SGD(1.0) train steps (new params = params - gradient), one per chunk count."""
+    mesh = training.data_mesh(jax.devices()[:1])
+    optimizer = optax.sgd(1.0)
+    return mesh, optimizer, {m: training.compile_train_step(
+        training.make_train_step(TINY, optimizer, RPTHRES, microbatches=m), mesh) for m in (1, 2)}
+
+
+@pytest.mark.parametrize("microbatches", [1, 2])
+def test_microbatched_step_is_the_mean_of_chunk_gradients(fixed_batch, reference,
+                                                          sgd_steps_by_microbatches, microbatches):
+    """One SGD(1.0) step with the batch in 1 or 2 sequential chunks: params move by the
+    mean over the chunks of the reference gradient of each chunk's mean loss (written
+    out above; each chunk run as a batch of its own, as the step runs it: programs of
+    another batch size round differently, and a near-tie of a max or an assignment can
+    then tip a gradient entry by 1e-3)."""
+    params, loss, _, _ = reference
+    mesh, optimizer, steps = sgd_steps_by_microbatches
+    chunk_grads = [reference_gradient(TINY, {key: value[c::microbatches]
+                                             for key, value in fixed_batch.items()}, params)[2]
+                   for c in range(microbatches)]
+    grads = jax.tree.map(lambda *g: sum(g) / microbatches, *chunk_grads)
+    state = training.replicate(training.create_train_state(params, optimizer), mesh)
+    new_state, metrics = steps[microbatches](state, training.shard_batch(fixed_batch, mesh))
+    metrics = jax.device_get(metrics)
+    np.testing.assert_allclose(metrics["loss"], loss, rtol=1e-5)
+    assert int(metrics["n_usable"]) == 2 and int(metrics["skipped"]) == 0
+    grad_leaves = leaves(grads)
+    scale = max(float(np.max(np.abs(g))) for g in grad_leaves)
+    for i, (p, got, g) in enumerate(zip(leaves(params), leaves(new_state.params), grad_leaves)):
+        # Half the gradient (one chunk) or the sum of both would be off by its own size.
+        np.testing.assert_allclose(p - got, g, rtol=1e-3, atol=1e-4 * scale,
+                                   err_msg=f"parameter leaf {i}")
+
+
+def test_microbatched_step_leaves_out_a_nonfinite_sample(fixed_batch, reference,
+                                                         sgd_steps_by_microbatches):
+    _, _, per_sample, _ = reference
+    mesh, optimizer, steps = sgd_steps_by_microbatches
+    state = fresh_state(optimizer, mesh)
+    new_state, metrics = steps[2](state, training.shard_batch(_with_nan_sample(fixed_batch, 1),
+                                                              mesh))
+    metrics = jax.device_get(metrics)
+    assert int(metrics["n_nonfinite"]) == 1 and int(metrics["n_usable"]) == 1
+    np.testing.assert_allclose(metrics["loss"], per_sample[0], rtol=1e-5)
+    assert all(np.all(np.isfinite(leaf)) for leaf in leaves(new_state.params))
+
+
+def test_microbatches_must_divide_the_batch(fixed_batch):
+    config = tiny_experiment(1, 1)
+    config = dataclasses.replace(config, train=dataclasses.replace(config.train, microbatches=3))
+    with pytest.raises(ConfigError, match="train.microbatches=3 does not divide the 2 samples"):
+        training.make_loaders(config, 1)
+    step = training.make_train_step(TINY, optax.sgd(1.0), RPTHRES, microbatches=3)
+    state = training.create_train_state(jax.device_get(training.fresh_params(TINY, 0)), optax.sgd(1.0))
+    with pytest.raises(ValueError, match="does not split into microbatches=3"):
+        step(state, {key: fixed_batch[key] for key in training.DEVICE_KEYS})
 
 
 def test_a_few_dozen_steps_lower_the_loss_on_a_fixed_batch(fixed_batch, steps_1dev):
