@@ -430,7 +430,8 @@ def measure_training(spec: dict) -> dict:
                                  "the synthetic batch; the timing would not be of real steps")
     seconds = statistics.median(step_seconds)
     flops = TRAIN_FLOPS_PER_FORWARD * model_flops(config, n2d, n3d)["total"] * batch_size
-    xla_flops = _xla_flops(compiled)
+    # A scan over chunks: XLA would count its body once.
+    xla_flops = _xla_flops(compiled) if spec.get("microbatches", 1) == 1 else None
     roofline = matmul_roofline(batch_size * max(n2d, n3d), config.feature_dim, spec["runs"])
     return {
         "n2d": n2d, "n3d": n3d, "batch": batch_size, "microbatches": spec.get("microbatches", 1),
