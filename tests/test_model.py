@@ -172,28 +172,38 @@ def test_gradients_finite_with_padding(padded_run):
     assert any(np.any(g != 0) for _, g in leaves)
 
 
-def test_shared_query_layout_equals_repeated_query(setup):
-    """One query against three database sides (and a filler with no 3D point): the 2D
-    keys with batch 1 give the outputs of the plain batch that repeats the query."""
-    config, params = setup
-    rng = np.random.default_rng(5)
-    query = make_sample(rng, 14, 10)
+def one_query_against_three(seed: int, n2d: int) -> tuple[dict, dict]:
+    """(plain batch repeating one query over three database sides and a filler with no
+    3D point, the same in the shared-query layout: 2D keys with batch 1)."""
+    rng = np.random.default_rng(seed)
+    query = make_sample(rng, n2d, 10)
     databases = [make_sample(rng, 14, n3d) for n3d in (15, 11, 18)]
     samples = [{**db, "pts2d": query["pts2d"], "color2d": query["color2d"]} for db in databases]
     repeated = pad_batch(samples, M_MAX, N_MAX, filler=True)
-    repeated["pts2d"][-1], repeated["color2d"][-1] = repeated["pts2d"][0], repeated["color2d"][0]
-    repeated["mask2d"][-1] = repeated["mask2d"][0]
+    for key in ("pts2d", "color2d", "mask2d"):
+        repeated[key][-1] = repeated[key][0]
     shared = {**repeated, **{key: repeated[key][:1] for key in ("pts2d", "color2d", "mask2d")}}
+    return repeated, shared
+
+
+def assert_same_outputs(got: dict, expected: dict) -> None:
+    assert got.keys() == expected.keys()
+    for key in expected:
+        chex.assert_shape(got[key], expected[key].shape)
+        np.testing.assert_allclose(got[key], expected[key], atol=1e-5, rtol=1e-5, err_msg=key)
+    for key in ("mutual_mask", "pair_valid", "pair_i3d", "pair_i2d"):
+        np.testing.assert_array_equal(got[key], expected[key], err_msg=key)
+
+
+def test_shared_query_layout_equals_repeated_query(setup):
+    """The 2D keys with batch 1 give the outputs of the plain batch that repeats the query."""
+    config, params = setup
+    repeated, shared = one_query_against_three(5, 14)
     model_lib.check_batch(shared, config)
     net = model_lib.A2GNN(config)
     run = jax.jit(lambda p, b: net.apply({"params": p}, b))
     plain, sharing = jax.device_get((run(params, repeated), run(params, shared)))
-    assert sharing.keys() == plain.keys()
-    for key in plain:
-        chex.assert_shape(sharing[key], plain[key].shape)
-        np.testing.assert_allclose(sharing[key], plain[key], atol=1e-5, rtol=1e-5, err_msg=key)
-    for key in ("mutual_mask", "pair_valid", "pair_i3d", "pair_i2d"):
-        np.testing.assert_array_equal(sharing[key], plain[key], err_msg=key)
+    assert_same_outputs(sharing, plain)
 
 
 @pytest.mark.parametrize("samples_per_step", [1, 2, 4])
@@ -201,25 +211,13 @@ def test_match_shared_query_in_steps_equals_repeated_query(setup, samples_per_st
     """The query's part once, the database images `samples_per_step` at a time
     (`lax.map`): the plain batch's outputs that repeat the query, filler included."""
     config, params = setup
-    rng = np.random.default_rng(6)
-    query = make_sample(rng, 13, 10)
-    databases = [make_sample(rng, 12, n3d) for n3d in (15, 11, 18)]
-    samples = [{**db, "pts2d": query["pts2d"], "color2d": query["color2d"]} for db in databases]
-    repeated = pad_batch(samples, M_MAX, N_MAX, filler=True)
-    for key in ("pts2d", "color2d", "mask2d"):
-        repeated[key][-1] = repeated[key][0]
-    shared = {**repeated, **{key: repeated[key][:1] for key in ("pts2d", "color2d", "mask2d")}}
+    repeated, shared = one_query_against_three(6, 13)
     net = model_lib.A2GNN(config)
     plain = jax.device_get(jax.jit(lambda p, b: net.apply({"params": p}, b))(params, repeated))
     stepped = jax.device_get(jax.jit(
         lambda p, b: model_lib.match_shared_query(net, {"params": p}, b, samples_per_step)
     )(params, shared))
-    assert stepped.keys() == plain.keys()
-    for key in plain:
-        chex.assert_shape(stepped[key], plain[key].shape)
-        np.testing.assert_allclose(stepped[key], plain[key], atol=1e-5, rtol=1e-5, err_msg=key)
-    for key in ("mutual_mask", "pair_valid", "pair_i3d", "pair_i2d"):
-        np.testing.assert_array_equal(stepped[key], plain[key], err_msg=key)
+    assert_same_outputs(stepped, plain)
 
 
 def test_match_shared_query_refuses_bad_steps(setup):
