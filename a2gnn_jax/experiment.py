@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
-from typing import Sequence
+from typing import Optional, Sequence
 
 from a2gnn_jax import config as config_lib
 from a2gnn_jax.config import ConfigError, ModelConfig
@@ -38,6 +38,13 @@ class SourceConfig:
     exclude_names: tuple[str, ...] = ()  # released: drop these queries
     only_query_every: int = 0       # released: keep only the queries `--query-every N` picks
     exclude_query_every: int = 0    # released: drop them (held-out evaluation images)
+    # Per-source sampling, overriding data.topk / data.random_topk / data.outlier_rate
+    # (training) for this source only: e.g. a share of samples whose 3D side is one
+    # database image drawn from the query's top 10 at a higher outlier rate, as the
+    # weaker retrievals of top-k evaluation bring.
+    topk: int = 0                   # 0: data.topk
+    random_topk: Optional[bool] = None   # None: data.random_topk
+    outlier_rate: tuple[float, ...] = ()  # (): data.outlier_rate (training only)
 
     def __post_init__(self):
         if self.kind not in ("synthetic", "released"):
@@ -48,9 +55,13 @@ class SourceConfig:
             raise ConfigError(f"data source weight={self.weight!r}: expected > 0")
         if self.cache_scenes < 1:
             raise ConfigError(f"data source cache_scenes={self.cache_scenes!r}: expected >= 1")
-        for name in ("only_query_every", "exclude_query_every"):
+        for name in ("only_query_every", "exclude_query_every", "topk"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"data source {name}={getattr(self, name)!r}: expected >= 0")
+        if self.outlier_rate and not (len(self.outlier_rate) == 2
+                                      and 0 <= self.outlier_rate[0] <= self.outlier_rate[1] <= 1):
+            raise ConfigError(f"data source outlier_rate={list(self.outlier_rate)!r}: expected "
+                              "[min, max] with 0 <= min <= max <= 1, or empty")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,7 +91,12 @@ class TrainConfig:
     steps: int = 1000               # total steps; re-running with a larger value continues
     batch_size: int = 16
     microbatches: int = 1           # chunks per batch run in sequence (same step, less memory)
-    lr: float = 1e-3
+    lr: float = 1e-3                # peak learning rate (Adam)
+    lr_schedule: str = "constant"   # "constant" (the reference) or "warmup_cosine"
+    warmup_steps: int = 0           # linear warm-up from 0 to lr (both schedules)
+    decay_steps: int = 0            # warmup_cosine: steps from 0 to the end of the decay
+    final_lr_fraction: float = 0.0  # warmup_cosine: lr after the decay, as a fraction of lr
+    clip_grad_norm: float = 0.0     # > 0: clip the gradient to this global norm before Adam
     seed: int = 93                  # the reference's default seed
     rpthres: float = 0.01           # classifier label threshold (normalised reprojection)
     val_batch_size: int = 0         # 0: batch_size
@@ -102,6 +118,20 @@ class TrainConfig:
             raise ConfigError(f"train.val_batch_size={self.val_batch_size!r}: expected >= 0")
         if not self.lr > 0:
             raise ConfigError(f"train.lr={self.lr!r}: expected > 0")
+        if self.lr_schedule not in ("constant", "warmup_cosine"):
+            raise ConfigError(f"train.lr_schedule={self.lr_schedule!r}: expected 'constant' or "
+                              "'warmup_cosine'")
+        for name in ("warmup_steps", "decay_steps"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"train.{name}={getattr(self, name)!r}: expected >= 0")
+        if self.lr_schedule == "warmup_cosine" and not self.decay_steps > self.warmup_steps:
+            raise ConfigError(f"train.decay_steps={self.decay_steps!r} must exceed "
+                              f"train.warmup_steps={self.warmup_steps!r} for warmup_cosine")
+        if not 0 <= self.final_lr_fraction <= 1:
+            raise ConfigError(f"train.final_lr_fraction={self.final_lr_fraction!r}: expected "
+                              "0..1")
+        if not self.clip_grad_norm >= 0:
+            raise ConfigError(f"train.clip_grad_norm={self.clip_grad_norm!r}: expected >= 0")
         if self.best_mode not in ("min", "max"):
             raise ConfigError(f"train.best_mode={self.best_mode!r}: expected 'min' or 'max'")
         if not self.best_metric.startswith("val_"):

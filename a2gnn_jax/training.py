@@ -76,9 +76,52 @@ class TrainState:
     skipped_steps: jax.Array       # () int32, steps not applied (non-finite gradient)
 
 
-def make_optimizer(lr: float) -> optax.GradientTransformation:
-    """Adam, as the reference (torch defaults: b1 0.9, b2 0.999, eps 1e-8)."""
-    return optax.adam(lr)
+@dataclasses.dataclass(frozen=True)
+class OptimizerSettings:
+    """The optimizer part of `TrainConfig` (hashable: it keys the compiled steps)."""
+
+    lr: float = 1e-3
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    decay_steps: int = 0
+    final_lr_fraction: float = 0.0
+    clip_grad_norm: float = 0.0
+
+    @classmethod
+    def of(cls, train_config) -> "OptimizerSettings":
+        return cls(**{field.name: getattr(train_config, field.name)
+                      for field in dataclasses.fields(cls)})
+
+
+def learning_rate_schedule(settings: OptimizerSettings) -> optax.Schedule:
+    """Step -> learning rate: optional linear warm-up, then constant or cosine decay."""
+    if settings.lr_schedule == "warmup_cosine":
+        return optax.warmup_cosine_decay_schedule(
+            init_value=0.0, peak_value=settings.lr, warmup_steps=settings.warmup_steps,
+            decay_steps=settings.decay_steps,
+            end_value=settings.lr * settings.final_lr_fraction)
+    if settings.warmup_steps:
+        return optax.join_schedules(
+            [optax.linear_schedule(0.0, settings.lr, settings.warmup_steps),
+             optax.constant_schedule(settings.lr)], [settings.warmup_steps])
+    return optax.constant_schedule(settings.lr)
+
+
+def make_optimizer(settings: float | OptimizerSettings) -> optax.GradientTransformation:
+    """Adam as the reference (torch defaults: b1 0.9, b2 0.999, eps 1e-8), on the
+    schedule of `settings`, after global-norm clipping when `clip_grad_norm` > 0.
+
+    A bare float is a constant learning rate (the reference's optimizer exactly).
+    """
+    if not isinstance(settings, OptimizerSettings):
+        return optax.adam(float(settings))
+    if settings.lr_schedule == "constant" and not settings.warmup_steps:
+        adam = optax.adam(settings.lr)
+    else:
+        adam = optax.adam(learning_rate_schedule(settings))
+    if settings.clip_grad_norm > 0:
+        return optax.chain(optax.clip_by_global_norm(settings.clip_grad_norm), adam)
+    return adam
 
 
 def create_train_state(params: Any, optimizer: optax.GradientTransformation) -> TrainState:
@@ -264,12 +307,14 @@ def compile_eval_step(eval_step: Callable, mesh: Mesh) -> Callable:
 
 
 @functools.lru_cache(maxsize=8)
-def compiled_steps(model_config: ModelConfig, lr: float, rpthres: float, mesh: Mesh,
-                   microbatches: int = 1
+def compiled_steps(model_config: ModelConfig, optimizer_settings: float | OptimizerSettings,
+                   rpthres: float, mesh: Mesh, microbatches: int = 1
                    ) -> tuple[optax.GradientTransformation, Callable, Callable]:
     """(optimizer, jitted train step, jitted eval step), shared by the `train` calls of
-    one process (compiling the network takes tens of seconds on a CPU)."""
-    optimizer = make_optimizer(lr)
+    one process (compiling the network takes tens of seconds on a CPU).
+
+    optimizer_settings: `OptimizerSettings`, or a float: constant-rate Adam."""
+    optimizer = make_optimizer(optimizer_settings)
     return (optimizer,
             compile_train_step(make_train_step(model_config, optimizer, rpthres, microbatches),
                                mesh),
@@ -494,9 +539,11 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
         prepare_workdir(workdir, config)
     mesh = data_mesh(devices)
     train_loader, val_loader = make_loaders(config, mesh.size)
-    optimizer, train_step, eval_step = compiled_steps(config.model, train_config.lr,
+    optimizer_settings = OptimizerSettings.of(train_config)
+    optimizer, train_step, eval_step = compiled_steps(config.model, optimizer_settings,
                                                       train_config.rpthres, mesh,
                                                       train_config.microbatches)
+    schedule = learning_rate_schedule(optimizer_settings)
 
     state = replicate(create_train_state(initial_params(config), optimizer), mesh)
     manager = orbax_io.make_checkpoint_manager(
@@ -538,7 +585,7 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
                     values = {key: _json_number(value)
                               for key, value in jax.device_get(step_metrics).items()}
                     now = time.perf_counter()
-                    row = {"step": step, **values,
+                    row = {"step": step, **values, "lr": float(schedule(step - 1)),
                            "steps_per_s": window_steps / max(now - window_start, 1e-9),
                            "nonfinite_samples": int(jax.device_get(state.nonfinite_samples)),
                            "skipped_steps": int(jax.device_get(state.skipped_steps)),

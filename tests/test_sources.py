@@ -160,3 +160,45 @@ def test_source_roots_resolve_against_data_root(fox_root, fox_scene):
     unmoved = load_experiment(SHIP_CONFIG, [f"data.root={fox_root.parent}"])
     with pytest.raises(FileNotFoundError, match=r"datasets\.yml .*fox_heldout"):
         sources.build_one_source(unmoved.data.val[1], unmoved.data, "eval", where="data.val[1]")
+
+
+def test_per_source_sampling_overrides(fox_root, fox_scene):
+    """A source's own topk / random_topk / outlier_rate replace data's, in training only:
+    one database image drawn from the query's retrieved list (not always the first), and
+    the outlier rate kept within the source's range."""
+    weak = SourceConfig(kind="released", root=str(fox_root), dataset="fox", split="test",
+                        topk=1, random_topk=True, outlier_rate=(0.6, 0.9))
+    data = DataConfig(npts=(10, 1024), outlier_rate=(0.5, 0.5))
+    train = sources.build_one_source(weak, data, "train")
+    assert (train.topk, train.random_topk, train.outlier_rate) == (1, True, (0.6, 0.9))
+    evaluation = sources.build_one_source(weak, data, "eval")
+    assert evaluation.outlier_rate == tuple(data.val_outlier_rate)
+    owner_sets = set()
+    for seed in range(20):
+        sample = train.get(0, np.random.default_rng(seed))
+        n_in = int(sample.matches_bin[:-1, :-1].sum())
+        rate_3d = 1 - n_in / sample.num_3d
+        assert 0.6 - 1e-9 <= rate_3d <= 0.9 + 0.02, rate_3d   # int truncation of the counts
+        query = fox_scene.images[train.items[0][1]]
+        # The sample's 3D points are the points of one retrieved image.
+        owners = [image_id for image_id in query.topk.tolist()
+                  if set(sample.point_ids) <= set(fox_scene.images[image_id].point_ids)]
+        assert owners
+        owner_sets.add(frozenset(owners))
+    assert len(owner_sets) >= 3          # drawn from the list, not always the same image
+
+
+@pytest.mark.parametrize("fields, message", [
+    (dict(outlier_rate=(0.9, 0.5)), "outlier_rate"),
+    (dict(outlier_rate=(0.5,)), "outlier_rate"),
+    (dict(topk=-1), "topk"),
+])
+def test_source_override_values_are_checked(fields, message):
+    with pytest.raises(ConfigError, match=message):
+        SourceConfig(kind="released", root="r", dataset="d", **fields)
+
+
+def test_random_topk_is_refused_for_synthetic_sources():
+    with pytest.raises(ConfigError, match="random_topk"):
+        sources.build_one_source(SourceConfig(kind="synthetic", random_topk=True), DataConfig(),
+                                 "train")

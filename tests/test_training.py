@@ -427,3 +427,78 @@ def test_synthetic_quick_lowers_val_loss_and_raises_precision(tmp_path):
     assert result.step == final["step"] == config.train.steps
     assert final["val_loss_m"] < untrained["val_loss_m"]
     assert final["val_cls_precision"] > untrained["val_cls_precision"]
+
+
+# ------------------------------------------------------------ optimizer settings
+def numpy_schedule(step: int, lr: float, warmup: int, decay: int, final: float,
+                   cosine: bool) -> float:
+    if step < warmup:
+        return lr * step / warmup
+    if not cosine:
+        return lr
+    if step >= decay:
+        return lr * final
+    progress = (step - warmup) / (decay - warmup)
+    return lr * final + (lr - lr * final) * 0.5 * (1 + np.cos(np.pi * progress))
+
+
+@pytest.mark.parametrize("schedule, warmup", [("warmup_cosine", 10), ("warmup_cosine", 0),
+                                              ("constant", 10), ("constant", 0)])
+def test_learning_rate_schedule_is_the_closed_form(schedule, warmup):
+    settings = training.OptimizerSettings(lr=2e-3, lr_schedule=schedule, warmup_steps=warmup,
+                                          decay_steps=110, final_lr_fraction=0.05)
+    rate = training.learning_rate_schedule(settings)
+    for step in (0, 1, 5, 9, 10, 11, 60, 109, 110, 500):
+        want = numpy_schedule(step, 2e-3, warmup, 110, 0.05, schedule == "warmup_cosine")
+        np.testing.assert_allclose(float(rate(step)), want, rtol=1e-5, atol=1e-12)
+
+
+def test_clipped_scheduled_adam_is_numpy_adam_on_clipped_gradients():
+    """Three updates of a two-leaf tree: global-norm clipping at 1.0 (the first gradient
+    is 10x over it), Adam on the linear warm-up, against numpy."""
+    settings = training.OptimizerSettings(lr=1e-2, warmup_steps=4, clip_grad_norm=1.0)
+    optimizer = training.make_optimizer(settings)
+    params = {"a": np.array([1.0, -2.0, 0.5], np.float32), "b": np.array([[0.3]], np.float32)}
+    grads = [{"a": np.array([6.0, -8.0, 0.0]), "b": np.array([[0.0]])},
+             {"a": np.array([0.1, 0.2, -0.1]), "b": np.array([[0.05]])},
+             {"a": np.array([-0.3, 0.0, 0.4]), "b": np.array([[-2.0]])}]
+    state = optimizer.init(params)
+    got = params
+    m = {k: np.zeros_like(v, np.float64) for k, v in params.items()}
+    v = {k: np.zeros_like(x, np.float64) for k, x in params.items()}
+    want = {k: x.astype(np.float64) for k, x in params.items()}
+    for t, g in enumerate(grads, start=1):
+        updates, state = optimizer.update(jax.tree.map(jnp.float32, g), state, got)
+        got = optax.apply_updates(got, updates)
+        norm = np.sqrt(sum(np.sum(x ** 2) for x in g.values()))
+        scale = min(1.0, 1.0 / norm)
+        lr = 1e-2 * min((t - 1) / 4, 1.0)
+        for k in want:
+            gk = g[k] * scale
+            m[k] = 0.9 * m[k] + 0.1 * gk
+            v[k] = 0.999 * v[k] + 0.001 * gk * gk
+            m_hat, v_hat = m[k] / (1 - 0.9 ** t), v[k] / (1 - 0.999 ** t)
+            want[k] = want[k] - lr * m_hat / (np.sqrt(v_hat) + 1e-8)
+    for k in want:
+        np.testing.assert_allclose(np.asarray(got[k]), want[k], rtol=1e-5, atol=1e-7)
+
+
+def test_plain_settings_are_the_reference_adam():
+    """No schedule, no clipping: the optimizer is optax.adam(lr) itself (same state tree
+    as checkpoints written before the settings existed)."""
+    params = {"w": jnp.ones((3,))}
+    plain = training.make_optimizer(training.OptimizerSettings(lr=LR))
+    assert jax.tree.structure(plain.init(params)) == \
+        jax.tree.structure(optax.adam(LR).init(params))
+
+
+@pytest.mark.parametrize("fields, message", [
+    (dict(lr_schedule="linear"), "lr_schedule"),
+    (dict(lr_schedule="warmup_cosine", warmup_steps=10, decay_steps=10), "decay_steps"),
+    (dict(final_lr_fraction=1.5), "final_lr_fraction"),
+    (dict(clip_grad_norm=-1.0), "clip_grad_norm"),
+    (dict(warmup_steps=-1), "warmup_steps"),
+])
+def test_optimizer_fields_are_checked(fields, message):
+    with pytest.raises(ConfigError, match=message):
+        TrainConfig(**fields)

@@ -225,10 +225,18 @@ def build_one_source(source_config, data_config, mode: str, where: str = "data")
     training = mode == "train"
     npts = data_config.npts if training else data_config.val_npts
     outlier_rate = data_config.outlier_rate if training else data_config.val_outlier_rate
+    if training and source_config.outlier_rate:
+        outlier_rate = source_config.outlier_rate
+    topk = source_config.topk or data_config.topk
+    random_topk = (data_config.random_topk if source_config.random_topk is None
+                   else source_config.random_topk)
     if source_config.kind == "synthetic":
         from a2gnn_jax.data.synthetic import SyntheticSource
+        if source_config.random_topk:
+            raise ConfigError(f"{where}: random_topk is not built for synthetic sources (they "
+                              "always take the first topk database images)")
         return SyntheticSource(source_config.scene, source_config.num_samples,
-                               source_config.seed, mode=mode, topk=data_config.topk,
+                               source_config.seed, mode=mode, topk=topk,
                                npts=tuple(npts), outlier_rate=tuple(outlier_rate),
                                inls2d_thres=data_config.inls2d_thres,
                                cache_size=source_config.cache_scenes)
@@ -238,9 +246,9 @@ def build_one_source(source_config, data_config, mode: str, where: str = "data")
                                           source_config.only_query_every,
                                           source_config.exclude_query_every)
                for scene in scenes}
-    source = ReleasedSource(scenes, mode, topk=data_config.topk, npts=npts,
+    source = ReleasedSource(scenes, mode, topk=topk, npts=npts,
                             outlier_rate=outlier_rate, inls2d_thres=data_config.inls2d_thres,
-                            random_topk=data_config.random_topk, queries=queries)
+                            random_topk=random_topk, queries=queries)
     if len(source) == 0:
         raise ValueError(f"{where}: dataset {source_config.dataset!r} under "
                          f"{source_config.root}: no query left after the query filters")

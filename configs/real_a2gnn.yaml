@@ -1,0 +1,64 @@
+# python train.py --config configs/real_a2gnn.yaml --workdir runs/real_a2gnn
+# python train.py --config configs/real_a2gnn.yaml --workdir runs/real_gomatch --set model=gomatch --set train.init_from=weights/gomatch
+# The recipe of the shipped weights since session 3: synthetic MegaDepth-like scenes mixed
+# with real scenes (COLMAP models of ../shared/data), warm-started from the previous
+# shipped weights (parameters only: a fresh Adam state and schedule). First prepare the
+# scenes (from the repo root):
+#   for s in statue kitchen monstree kermit s06; do python -m a2gnn_jax.prepare colmap --model ../shared/data/$s/sparse/0 --images ../shared/data/$s/images --out data/${s}_train --query-every 1 --split train; done
+#   for s in sceaux_castle british_museum; do python -m a2gnn_jax.prepare colmap --model ../shared/data/$s/sparse/0 --images ../shared/data/$s/images --out data/${s}_val --query-every 1 --split test; done
+#   python -m a2gnn_jax.prepare colmap --model ../shared/data/fox/sparse/0 --images ../shared/data/fox/images --out data/fox_all --query-every 1 --split train
+#   python -m a2gnn_jax.prepare colmap --model ../shared/data/fox/sparse/0 --images ../shared/data/fox/images --out data/fox_heldout --query-every 8 --split test
+# Validation scenes no training sample comes from: sceaux_castle (façade) and
+# british_museum (internet photos, one camera each), plus fox's held-out queries (fox's
+# other images are training samples). Checkpoints are ranked by their AUC@5px (top-1).
+# Training samples: 40 % synthetic; 60 % real, of which a third draw their database
+# image at random from the query's top 10 at outlier rates 0.5..0.9 (the weaker
+# retrievals a top-10 evaluation matches too, where the classifier must reject most
+# pairs), the rest the top-1 image at the paper's outlier rate 0.5. Real sources are
+# weighted by their query counts.
+model: a2gnn
+data:
+  root: data
+  train:
+    - {kind: synthetic, weight: 40, num_samples: 7200, seed: 0, cache_scenes: 240}
+    - {kind: released, weight: 5, root: statue_train, dataset: statue}
+    - {kind: released, weight: 8, root: kitchen_train, dataset: kitchen}
+    - {kind: released, weight: 8, root: monstree_train, dataset: monstree}
+    - {kind: released, weight: 5, root: kermit_train, dataset: kermit}
+    - {kind: released, weight: 5, root: s06_train, dataset: s06}
+    - {kind: released, weight: 9, root: fox_all, dataset: fox, exclude_query_every: 8}
+    - {kind: released, weight: 3, root: statue_train, dataset: statue, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9]}
+    - {kind: released, weight: 4, root: kitchen_train, dataset: kitchen, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9]}
+    - {kind: released, weight: 4, root: monstree_train, dataset: monstree, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9]}
+    - {kind: released, weight: 2, root: kermit_train, dataset: kermit, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9]}
+    - {kind: released, weight: 2, root: s06_train, dataset: s06, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9]}
+    - {kind: released, weight: 5, root: fox_all, dataset: fox, exclude_query_every: 8, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9]}
+  val:
+    - {kind: released, root: sceaux_castle_val, dataset: sceaux_castle, split: test}
+    - {kind: released, root: british_museum_val, dataset: british_museum, split: test}
+    - {kind: released, root: fox_heldout, dataset: fox, split: test}
+  train_samples: 4000
+  topk: 1
+  npts: [100, 256]
+  outlier_rate: [0.5, 0.5]
+  val_npts: [10, 1024]
+  val_outlier_rate: [0.0, 1.0]
+  inls2d_thres: 0.001
+  buckets: [256]
+  val_buckets: [256, 512, 1024]
+train:
+  steps: 4000
+  batch_size: 4
+  lr: 1.0e-3
+  lr_schedule: warmup_cosine
+  warmup_steps: 100
+  decay_steps: 4000
+  final_lr_fraction: 0.05
+  clip_grad_norm: 5.0
+  seed: 93
+  rpthres: 0.01
+  log_every: 10
+  eval_every: 250
+  best_metric: val_auc_5px
+  best_mode: max
+  init_from: weights/a2gnn
