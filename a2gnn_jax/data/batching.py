@@ -33,10 +33,16 @@ def bucket_size(count: int, buckets: Sequence[int]) -> Optional[int]:
     return None
 
 
-def pad_batch(samples: Sequence[Sample], buckets: Sequence[int] = DEFAULT_BUCKETS,
+def pad_batch(samples: Sequence[Optional[Sample]], buckets: Sequence[int] = DEFAULT_BUCKETS,
               batch_size: Optional[int] = None,
-              indices: Optional[Sequence[int]] = None) -> dict[str, np.ndarray]:
+              indices: Optional[Sequence[int]] = None,
+              sizes: Optional[tuple[int, int]] = None) -> dict[str, np.ndarray]:
     """Stacks samples into padded numpy arrays (B = batch_size or len(samples)).
+
+    A `None` entry is a filler slot (as are the slots past the samples up to
+    `batch_size`). `sizes` (2D, 3D counts): pad to at least the buckets of these (the
+    largest sample of a global batch split over processes), so that every process's
+    block has the same shape.
 
     Returns, with M / N the 2D / 3D bucket:
       pts2d (B, M, 2), pts2d_pix (B, M, 2), color2d (B, M, 3) float32; mask2d (B, M) bool;
@@ -48,21 +54,25 @@ def pad_batch(samples: Sequence[Sample], buckets: Sequence[int] = DEFAULT_BUCKET
     Padded entries are zero (masks and matches false).
     """
     samples = list(samples)
-    if not samples:
+    present = [sample for sample in samples if sample is not None]
+    if not present and sizes is None:
         raise ValueError("pad_batch: no samples")
     if batch_size is not None and len(samples) > batch_size:
         raise ValueError(f"pad_batch: {len(samples)} samples, more than "
                          f"batch_size={batch_size}")
-    sizes = {}
-    for side, count_of in (("2D keypoints", lambda s: s.num_2d),
-                           ("3D points", lambda s: s.num_3d)):
-        largest = max(samples, key=count_of)
-        size = bucket_size(count_of(largest), buckets)
+    padded = []
+    for side, count_of, at_least in (("2D keypoints", lambda s: s.num_2d, sizes and sizes[0]),
+                                     ("3D points", lambda s: s.num_3d, sizes and sizes[1])):
+        largest = max(present, key=count_of, default=None)
+        count = max(count_of(largest) if largest is not None else 0, at_least or 0)
+        size = bucket_size(count, buckets)
         if size is None:
-            raise ValueError(f"pad_batch: sample {largest.name!r} has {count_of(largest)} "
-                             f"{side}, more than the largest bucket {max(buckets)}")
-        sizes[side] = size
-    M, N = sizes["2D keypoints"], sizes["3D points"]
+            what = f"sample {largest.name!r}" if largest is not None and \
+                count_of(largest) == count else "the global batch's largest sample"
+            raise ValueError(f"pad_batch: {what} has {count} {side}, more than the largest "
+                             f"bucket {max(buckets)}")
+        padded.append(size)
+    M, N = padded
     B = batch_size or len(samples)
 
     batch = dict(
@@ -77,6 +87,8 @@ def pad_batch(samples: Sequence[Sample], buckets: Sequence[int] = DEFAULT_BUCKET
         sample_valid=np.zeros((B,), bool),
     )
     for b, sample in enumerate(samples):
+        if sample is None:
+            continue
         m, n = sample.num_2d, sample.num_3d
         if sample.matches_bin.shape != (n + 1, m + 1):
             raise ValueError(f"pad_batch: sample {sample.name!r}: matches_bin has shape "
@@ -96,7 +108,8 @@ def pad_batch(samples: Sequence[Sample], buckets: Sequence[int] = DEFAULT_BUCKET
         batch["db_index"][b, :n] = sample.db_index
         batch["sample_valid"][b] = True
     if indices is not None:
-        batch["index"][:len(samples)] = np.asarray(indices, np.int32)
+        batch["index"][:len(samples)] = np.where(batch["sample_valid"][:len(samples)],
+                                                 np.asarray(indices, np.int32), -1)
     return batch
 
 
