@@ -7,10 +7,11 @@ offset, size, stride, ...)` whose storage is a persistent id `('storage', <dtype
 key, location, numel)`.
 
 Unpickling a file runs whatever callables its pickle names, so a checkpoint downloaded
-from the web could run code. The unpickler here resolves only a fixed allow-list of
-names, each to a function or class of ours that builds numpy arrays or plain
-containers; any other global is refused before anything is called, and instance state
-(the BUILD opcode) may only be set on those plain containers.
+from the web could run code. The unpickler here (`safe_pickle.RestrictedUnpickler`, the
+one the data files are read with too) resolves only a fixed allow-list of names, each
+to a function or class of ours that builds numpy arrays or plain containers; any other
+global is refused before anything is called, instance state (the BUILD opcode) may only
+be set on those plain containers, and nesting is bounded (`safe_pickle.MAX_DEPTH`).
 
 Every returned array is an independent, C-contiguous, native-byte-order copy (tensors
 that share a storage in the file, like A2-GNN's `kp2d_enc` / `kp3d_enc`, come back as
@@ -20,7 +21,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import io
 import math
 import pathlib
 import pickle
@@ -30,6 +30,8 @@ from typing import Any
 
 import ml_dtypes
 import numpy as np
+
+from a2gnn_jax import safe_pickle
 
 __all__ = [
     "CheckpointError",
@@ -48,7 +50,7 @@ class CheckpointError(ValueError):
     """A checkpoint file cannot be read: missing, corrupt, or of an unsupported kind."""
 
 
-class UnsafeCheckpointError(CheckpointError, pickle.UnpicklingError):
+class UnsafeCheckpointError(CheckpointError, safe_pickle.UnsafePickleError):
     """The checkpoint's pickle names a global outside the allow-list (it could run code)."""
 
 
@@ -213,13 +215,6 @@ def _device(kind, index=None) -> str:
     return kind if index is None else f"{kind}:{index}"
 
 
-def _codecs_encode(text, encoding="utf-8"):
-    # Protocol-2 pickles store `bytes` as `_codecs.encode(str, "latin1")`.
-    if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
-        raise CheckpointError(f"_codecs.encode({text!r}, {encoding!r}): only latin1 text")
-    return text.encode("latin1")
-
-
 class _LoadedDict(dict):
     """Stands for a dict subclass of a training framework (Lightning's AttributeDict)."""
 
@@ -256,7 +251,7 @@ _ATTRIBUTE_DICT_MODULES = (
 _OPAQUE_CLASS_MODULE_PREFIXES = ("pytorch_lightning.callbacks.", "lightning.pytorch.callbacks.")
 
 _ALLOWED_GLOBALS: dict[tuple[str, str], Any] = {
-    ("collections", "OrderedDict"): collections.OrderedDict,
+    **safe_pickle.PLAIN_GLOBALS,
     ("torch._utils", "_rebuild_tensor"): _rebuild_tensor,
     ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor_v2,
     ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
@@ -267,73 +262,50 @@ _ALLOWED_GLOBALS: dict[tuple[str, str], Any] = {
     ("torch", "Size"): tuple,
     ("torch", "device"): _device,
     ("argparse", "Namespace"): _LoadedNamespace,
-    ("_codecs", "encode"): _codecs_encode,
-    ("builtins", "set"): set,
-    ("builtins", "frozenset"): frozenset,
-    ("builtins", "complex"): complex,
     **{("torch", name): storage_type for name, storage_type in _STORAGE_TYPES.items()},
     **{(module, "AttributeDict"): _LoadedDict for module in _ATTRIBUTE_DICT_MODULES},
 }
-# Protocol-2 pickles written with fix_imports name Python 3's builtins by their Python 2 name.
-_MODULE_ALIASES = {"__builtin__": "builtins"}
+def _opaque_class(module: str, name: str):
+    if module.startswith(_OPAQUE_CLASS_MODULE_PREFIXES):
+        return _OpaqueName(f"{module}.{name}")
+    return None
 
 
-class _RestrictedUnpickler(pickle._Unpickler):  # the pure-Python unpickler, to restrict BUILD
-    """Unpickles only tensors, storages and plain containers; refuses every other global."""
+def _drop_dict_state(instance: dict, state) -> None:
+    # Attributes of a dict (a state dict's `_metadata` of module versions) are dropped.
+    if state is not None and not isinstance(state, dict):
+        raise TypeError(f"a {type(state).__name__} state")
 
-    dispatch = dict(pickle._Unpickler.dispatch)
+
+def _namespace_state(instance: _LoadedNamespace, state) -> None:
+    _drop_dict_state(instance, state)
+    instance.update(state or {})
+
+
+_BUILD_RULES = {collections.OrderedDict: _drop_dict_state, _LoadedDict: _drop_dict_state,
+                _LoadedNamespace: _namespace_state}
+
+
+class _TorchUnpickler(safe_pickle.RestrictedUnpickler):
+    """The allow-list unpickler with torch's globals; storages come from the archive."""
 
     def __init__(self, data: bytes, where: str, read_storage):
-        super().__init__(io.BytesIO(data))
-        self._where = where
+        super().__init__(data, where, _ALLOWED_GLOBALS, _BUILD_RULES,
+                         describe="tensors, storages and plain containers",
+                         unsafe_error=UnsafeCheckpointError, resolve_other=_opaque_class)
         self._read_storage = read_storage
-
-    def find_class(self, module: str, name: str):
-        module = _MODULE_ALIASES.get(module, module)
-        allowed = _ALLOWED_GLOBALS.get((module, name))
-        if allowed is not None:
-            return allowed
-        if module.startswith(_OPAQUE_CLASS_MODULE_PREFIXES):
-            return _OpaqueName(f"{module}.{name}")
-        raise UnsafeCheckpointError(
-            f"{self._where}: refusing to load global '{module}.{name}' named by the "
-            "checkpoint's pickle: only tensors, storages and plain containers are allowed "
-            "(loading it could run code)")
 
     def persistent_load(self, saved_id):
         if not (isinstance(saved_id, tuple) and len(saved_id) == 5 and saved_id[0] == "storage"):
-            raise CheckpointError(f"{self._where}: unsupported persistent id {saved_id!r}")
+            raise CheckpointError(f"{self.where}: unsupported persistent id {saved_id!r}")
         _, storage_type, key, _location, numel = saved_id
         if not isinstance(storage_type, _StorageType):
             raise CheckpointError(
-                f"{self._where}: storage {key!r} has type {storage_type!r}; supported: "
+                f"{self.where}: storage {key!r} has type {storage_type!r}; supported: "
                 f"{sorted(_STORAGE_TYPES)}")
         if not isinstance(key, str) or not isinstance(numel, int) or numel < 0:
-            raise CheckpointError(f"{self._where}: malformed storage id {saved_id!r}")
+            raise CheckpointError(f"{self.where}: malformed storage id {saved_id!r}")
         return self._read_storage(key, storage_type, numel)
-
-    def load_build(self):
-        state = self.stack.pop()
-        instance = self.stack[-1]
-        if isinstance(state, tuple) and len(state) == 2:
-            state, slot_state = state
-            if slot_state:
-                raise UnsafeCheckpointError(
-                    f"{self._where}: the pickle sets slot attributes on a "
-                    f"{type(instance).__name__}; refused")
-        if state is not None and not isinstance(state, dict):
-            raise UnsafeCheckpointError(
-                f"{self._where}: the pickle sets a {type(state).__name__} state on a "
-                f"{type(instance).__name__}; refused")
-        if isinstance(instance, _LoadedNamespace):
-            instance.update(state or {})
-        elif type(instance) not in (collections.OrderedDict, _LoadedDict):
-            raise UnsafeCheckpointError(
-                f"{self._where}: the pickle sets attributes on a {type(instance).__name__}; "
-                "only plain containers may receive state")
-        # Attributes of a dict (a state dict's `_metadata` of module versions) are dropped.
-
-    dispatch[pickle.BUILD[0]] = load_build
 
 
 # --------------------------------------------------------------------------- the archive
@@ -404,9 +376,11 @@ def _unpickle(path: pathlib.Path) -> Any:
             return storage
 
         data = _read_record(archive, prefix + "data.pkl", where)
-        unpickler = _RestrictedUnpickler(data, where, read_storage)
+        unpickler = _TorchUnpickler(data, where, read_storage)
         try:
-            return unpickler.load()
+            loaded = unpickler.load()
+            safe_pickle.check_depth(loaded, where, CheckpointError)
+            return loaded
         except CheckpointError as err:
             if str(err).startswith(where):
                 raise

@@ -24,12 +24,12 @@ import argparse
 import collections
 import dataclasses
 import pathlib
-import pickle
 from typing import Iterable, Iterator, Optional, Sequence
 
 import numpy as np
 import yaml
 
+from a2gnn_jax import safe_pickle
 from a2gnn_jax.data.records import BadSampleError, ImageRecord, Scene
 from a2gnn_jax.data.samples import align_database_points
 
@@ -94,6 +94,10 @@ def read_dataset_config(datasets_yml, name: str) -> DatasetConfig:
                          data_file=str(entry["data_file"]), splits=splits, source=str(path))
 
 
+class UnsafeDataError(BadSampleError, safe_pickle.UnsafePickleError):
+    """A data file's pickle names a global outside the allow-list (it could run code)."""
+
+
 class SkipCounter:
     """What a lenient read left out: counts per reason and the first messages of each."""
 
@@ -137,20 +141,73 @@ class _Problems:
         self.counter.add(reason, message)
 
 
+def _namespace_state(namespace: argparse.Namespace, state) -> None:
+    if not isinstance(state, dict) or not all(isinstance(key, str) for key in state):
+        raise TypeError(f"a Namespace needs a dict of str -> value, got {type(state).__name__}")
+    vars(namespace).update(state)
+
+
+# What the released files hold: plain containers, numpy arrays and argparse Namespaces.
+_DATA_GLOBALS = {**safe_pickle.PLAIN_GLOBALS, **safe_pickle.NUMPY_GLOBALS,
+                 ("argparse", "Namespace"): argparse.Namespace}
+_DATA_BUILD_RULES = {**safe_pickle.NUMPY_BUILD_RULES, argparse.Namespace: _namespace_state}
+
+
+def _npy_pickle(path: pathlib.Path, handle) -> Optional[int]:
+    """The offset of the pickle inside a `.npy` file of one object array (None: a plain array)."""
+    try:
+        version = np.lib.format.read_magic(handle)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f"unsupported .npy format version {version}")
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
+        shape, _, dtype = read_header(handle)
+    except (ValueError, SyntaxError) as err:
+        raise BadSampleError(f"{path}: unreadable or truncated .npy file ({err})") from err
+    if dtype != object:
+        return None
+    if shape != ():
+        raise BadSampleError(f"{path}: holds an object array of shape {shape}, expected one "
+                             "pickled object (shape ())")
+    return handle.tell()
+
+
 def load_pickle(path) -> object:
-    """A `.npy` pickle (`np.load(allow_pickle=True).item()`) or a `.pkl`, with clear errors."""
+    """The object of a `.npy` pickle (as `np.load(allow_pickle=True).item()`) or a `.pkl`.
+
+    Read with the allow-list unpickler (`safe_pickle`): a data file cannot run code. It
+    may hold dicts, lists, tuples, sets, str, bytes, numbers, None, argparse Namespaces
+    and numpy arrays / scalars of plain dtypes; anything else is refused by name.
+    """
     path = pathlib.Path(path)
-    if not path.exists():
+    if not path.is_file():
         raise BadSampleError(f"{path}: file not found")
     try:
-        if path.suffix == ".pkl":
-            with path.open("rb") as handle:
-                return pickle.load(handle)
-        loaded = np.load(path, allow_pickle=True)
-        return loaded.item() if isinstance(loaded, np.ndarray) and loaded.shape == () else loaded
+        with path.open("rb") as handle:
+            offset = 0 if path.suffix == ".pkl" else _npy_pickle(path, handle)
+            if offset is None:
+                return np.load(path, allow_pickle=False)
+            handle.seek(offset)
+            data = handle.read()
+    except OSError as err:
+        raise BadSampleError(f"{path}: cannot read ({err})") from err
+    unpickler = safe_pickle.RestrictedUnpickler(
+        data, str(path), _DATA_GLOBALS, _DATA_BUILD_RULES, unsafe_error=UnsafeDataError,
+        describe="containers, numbers, strings, Namespaces and numpy arrays of plain dtypes")
+    try:
+        loaded = unpickler.load()
+    except UnsafeDataError:
+        raise
     except Exception as err:  # noqa: BLE001 - any unpickling failure means a bad file
         raise BadSampleError(f"{path}: unreadable or truncated pickle "
                              f"({type(err).__name__}: {err})") from err
+    safe_pickle.check_depth(loaded, str(path), BadSampleError)
+    if offset:       # a .npy file: the pickled object array of shape ()
+        if not isinstance(loaded, np.ndarray) or loaded.shape != () or loaded.dtype != object:
+            raise BadSampleError(f"{path}: the .npy header announces one object, the pickle "
+                                 f"holds a {type(loaded).__name__}")
+        loaded = loaded.item()
+    return loaded
 
 
 def _as_dict(value, path, what: str) -> dict:
