@@ -20,6 +20,15 @@ class ConfigError(ValueError):
     """A config file or override names an unknown field or holds a bad value."""
 
 
+COMPUTE_DTYPES = ("float32", "bfloat16")
+
+
+# The smallest value each integer field of ModelConfig may take.
+_MODEL_MINIMA = {"feature_dim": 1, "encoder_blocks": 0, "classifier_blocks": 0,
+                 "num_neighbors": 1, "num_groups": 1, "num_heads": 1, "sinkhorn_iters": 1,
+                 "mutual_fallback_max": 0}
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """The network. Defaults are the released A2-GNN model (configs/a2gnn.yaml)."""
@@ -44,8 +53,27 @@ class ModelConfig:
     mutual_fallback_max: int = 12     # <= this many mutual matches: keep the union instead
     match_threshold: float = 0.5      # classifier probability above which a match is kept
     loss_log_eps: float = 1e-6        # the reference adds it to -log P (GoMatch: 0)
+    # Execution, not architecture: the dtype of the network's matmul inputs ("float32",
+    # the parity path, or "bfloat16"; parameters, accumulation, norms, softmax, Sinkhorn
+    # and losses stay float32). Checkpoints of either run in either (`architecture()`).
+    compute_dtype: str = "float32"
+
+    def architecture(self) -> "ModelConfig":
+        """This config without its execution settings: what two checkpoints must share
+        for one's parameters to serve the other."""
+        return dataclasses.replace(self, compute_dtype="float32")
 
     def __post_init__(self):
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ConfigError(f"model.compute_dtype={self.compute_dtype!r}: expected one of "
+                              f"{list(COMPUTE_DTYPES)}")
+        # Ranges first: the divisibility checks below divide by these.
+        for name, low in _MODEL_MINIMA.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ConfigError(f"model.{name}={value!r}: expected an integer >= {low}")
+        if not self.sinkhorn_eps > 0:
+            raise ConfigError(f"model.sinkhorn_eps={self.sinkhorn_eps!r}: expected > 0")
         if self.num_neighbors % self.num_groups:
             raise ConfigError(
                 f"model.num_neighbors={self.num_neighbors} must be divisible by "

@@ -44,3 +44,15 @@ def test_every_experiment_config_loads_and_opens_with_its_command(name):
     assert path.read_text().startswith("# python train.py --config"), path
     config = load_experiment(path, ["train.steps=3"])
     assert config.train.steps == 3
+
+
+@pytest.mark.parametrize("override,named", [
+    ("num_groups=0", "model.num_groups=0"), ("num_heads=0", "model.num_heads=0"),
+    ("feature_dim=0", "model.feature_dim=0"), ("num_neighbors=-9", "model.num_neighbors=-9"),
+    ("sinkhorn_iters=0", "model.sinkhorn_iters=0"), ("sinkhorn_eps=0", "model.sinkhorn_eps=0")])
+def test_zero_or_negative_sizes_are_config_errors_not_crashes(tmp_path, override, named):
+    # As a checkpoint's model.yaml, a train --set or a bench --set gives them.
+    path = tmp_path / "model.yaml"
+    path.write_text("num_neighbors: 9\nnum_groups: 3\nnum_heads: 4\n")
+    with pytest.raises(ConfigError, match=named.replace(".", r"\.")):
+        config_lib.load_model_config(path, [override])
