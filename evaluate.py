@@ -22,6 +22,8 @@ import dataclasses
 import pathlib
 import sys
 
+from a2gnn_jax import cli
+
 # The shipped weights live in the repository, wherever the command is run from.
 REPO_ROOT = pathlib.Path(__file__).resolve().parent
 SHIPPED_WEIGHTS = (REPO_ROOT / "weights" / "a2gnn", REPO_ROOT / "weights" / "gomatch")
@@ -52,6 +54,12 @@ def parse_args(argv):
     parser.add_argument("--out", type=pathlib.Path, default=None)
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
+                        help="dtype of the network's matmul inputs (model.compute_dtype; "
+                             "default float32, the parity path)")
+    parser.add_argument("--database-cache", type=pathlib.Path, default=None, metavar="DIR",
+                        help="keep the database images' part of the network (per checkpoint, "
+                             "precision and image data) in DIR and reuse it (default: none)")
     return parser.parse_args(argv)
 
 
@@ -68,6 +76,7 @@ def shipped_args() -> list[str]:
     return argv + ["--data", "synthetic", "--topk", "1", "--no-baselines", "--oracle"]
 
 
+@cli.tool
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv if argv else shipped_args())
@@ -92,9 +101,19 @@ def main(argv=None) -> int:
         dataset = evaluation.load_released_dataset(args.data, args.split, args.dataset_entry)
 
     matchers = []
+    caches = []
     for checkpoint in args.checkpoint:
-        params, config = evaluation.load_checkpoint(checkpoint)
-        matchers.append(evaluation.NetworkMatcher(params, config, label=str(checkpoint),
+        params, config = evaluation.load_checkpoint(checkpoint, args.precision)
+        cache = None
+        if args.database_cache is not None:
+            from a2gnn_jax import database_cache
+            cache, cache_path, status = database_cache.open_in_folder(
+                args.database_cache, params, config)
+            caches.append((cache, cache_path))
+            print(status)
+        label = str(checkpoint) if args.precision == "float32" else f"{checkpoint} [{args.precision}]"
+        matchers.append(evaluation.NetworkMatcher(params, config, label=label,
+                                                  database_cache=cache,
                                                   threshold=args.or_threshold))
     baselines = bool(args.checkpoint) and not args.no_baselines
     if args.oracle or baselines:
@@ -113,6 +132,10 @@ def main(argv=None) -> int:
                                        outlier_rates=args.outlier_rates, settings=settings,
                                        progress=not args.no_progress)
     paths = evaluation.write_results(results, out_dir, overwrite=args.overwrite)
+    for cache, cache_path in caches:
+        cache.save(cache_path)
+        print(f"database cache {cache_path}: {len(cache.used)} images, {cache.nbytes / 1e6:.1f} MB "
+              f"({cache.computed} computed in this run)")
     print(f"dataset {dataset.name}: {dataset.num_queries} queries")
     print(evaluation.results_table(results))
     print(f"\n{evaluation.TIMING_METHOD}")

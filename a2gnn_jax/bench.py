@@ -2,6 +2,7 @@
 
     python -m a2gnn_jax.bench [--sizes 256 512 1024] [--batch 1 16] [--topk 1 10]
                               [--runs 7] [--warmup 2] [--json OUT] [--train]
+                              [--precision float32 bfloat16] [--database-cache]
                               [--config MODEL.yaml | --checkpoint PATH] [--set key=value ...]
 
 Every configuration runs in a fresh Python subprocess, so its peak RSS
@@ -21,6 +22,14 @@ the analytic count of `model_flops` (the reference's convention, see there) and 
 executed count XLA reports for the compiled program (topk 1 only: XLA counts the
 top-k program's loop body once), both against a matmul roofline measured in the same
 process on the model's shapes.
+
+`--precision` runs every configuration in each listed precision (`model.compute_dtype`),
+one after the other in the same run; each result records its `precision`.
+`--database-cache` times the inference with the database images' part of the network
+taken from a warm per-map cache (`database_cache`: `encode_database` computed once before
+the timed runs, not timed), as localisation against a prepared map runs; the per-stage
+split is then skipped (the stages are those of the uncached network), and the result
+records the cache's size per database image (`cache_bytes_per_image`).
 
 `--train` times the training step instead: `training.make_train_step` (gradient of
 `losses.total_loss` over the model, Adam update), batch `--batch` (default 16) in
@@ -47,7 +56,9 @@ import sys
 import time
 from typing import Any, Callable, Optional, Sequence
 
-from a2gnn_jax.config import ConfigError, ModelConfig, apply_override, from_dict, load_yaml, to_dict
+from a2gnn_jax.config import (COMPUTE_DTYPES, ConfigError, ModelConfig, apply_override,
+                              from_dict, load_yaml, to_dict)
+from a2gnn_jax import cli
 from a2gnn_jax.cli import positive_int
 
 # Worker subprocesses print their result as one line with this prefix on stdout.
@@ -242,18 +253,21 @@ def _xla_flops(compiled) -> Optional[float]:
     return float(flops) if flops is not None and flops > 0 else None
 
 
-def matmul_roofline(rows: int, dim: int, runs: int, seed: int = 0) -> dict:
-    """GFLOP/s of jitted float32 matmuls of the network's point-wise shapes.
+def matmul_roofline(rows: int, dim: int, runs: int, seed: int = 0,
+                    precision: str = "float32") -> dict:
+    """GFLOP/s of jitted matmuls of the network's point-wise shapes, in `precision`
+    as the network runs them (`layers.dense`: inputs in that dtype, float32 out).
 
     Shapes (rows, dim) @ (dim, dim) and (rows, 2 dim) @ (2 dim, 2 dim), with rows =
     samples x points; the roofline is the faster of the two.
     """
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
+    from a2gnn_jax.layers import dense
+
     rng = np.random.default_rng(seed)
-    matmul = jax.jit(jnp.matmul)
+    matmul = jax.jit(lambda a, b: dense(a, b, precision))
     shapes = {}
     for width in (dim, 2 * dim):
         a = jax.device_put(rng.standard_normal((rows, width), np.float32))
@@ -278,6 +292,7 @@ def _load_model(spec: dict):
     else:
         config = from_dict(ModelConfig, spec["config"], where="bench config")
         params = random_params(config, spec["seed"])
+    config = dataclasses.replace(config, compute_dtype=spec.get("precision", "float32"))
     return jax.device_put(params), config
 
 
@@ -304,25 +319,35 @@ def measure_inference(spec: dict) -> dict:
     model_lib.check_batch(host_batch, config)
     inputs = jax.device_put(host_batch)
     module = model_lib.A2GNN(config)
+    use_cache = spec.get("database_cache", False)
+    database_state, cache_bytes = None, None
+    if use_cache:
+        # A warm cache: the database side computed once, outside the timing.
+        keys3d = {key: value for key, value in inputs.items() if key.endswith("3d")}
+        database_state = jax.block_until_ready(jax.jit(lambda p, b: module.apply(
+            {"params": p}, b, method="encode_database"))(params, keys3d))
+        # What `database_cache.Entry` keeps per image: desc3d and knn_idx at n points.
+        cache_bytes = n3d * (config.feature_dim + config.num_neighbors) * 4
 
     start = time.perf_counter()
     # What the evaluation consumes (`evaluation.NetworkMatcher`): `match_probs` only,
     # so XLA drops the other outputs, as it does there.
-    forward = jax.jit(lambda p, b: model_lib.apply_matcher(module, {"params": p}, b)["match_probs"]
-                      ).lower(params, inputs).compile()
+    forward = jax.jit(lambda p, b, s: model_lib.apply_matcher(module, {"params": p}, b, s)[
+        "match_probs"]).lower(params, inputs, database_state).compile()
     compile_s = time.perf_counter() - start
-    calls = {"forward": lambda: forward(params, inputs)}
+    calls = {"forward": lambda: forward(params, inputs, database_state)}
     _timed_runs(calls["forward"], 0, max(spec["warmup"], 1))
     # Before the stage functions compile: the forward pass's own peak.
     peak_rss_mb = _peak_rss_mb()
-    if spec["stages"]:
+    if spec["stages"] and not use_cache:
         calls.update(_stage_calls(config, params, inputs))
     seconds = _interleaved_runs(calls, spec["runs"], spec["warmup"])
     batch_ms = 1000.0 * statistics.median(seconds["forward"])
     stages_ms = {stage: 1000.0 * statistics.median(seconds[stage]) / batch_size
                  for stage in STAGES if stage in seconds}
 
-    roofline = matmul_roofline(samples * max(n2d, n3d), config.feature_dim, spec["runs"])
+    roofline = matmul_roofline(samples * max(n2d, n3d), config.feature_dim, spec["runs"],
+                               precision=config.compute_dtype)
     flops = model_flops(config, n2d, n3d)
     # XLA's cost analysis counts a loop body once: the top-k program's lax.map over
     # the database images would be undercounted k-fold.
@@ -330,6 +355,8 @@ def measure_inference(spec: dict) -> dict:
     seconds_per_batch = batch_ms / 1000.0
     return {
         "n2d": n2d, "n3d": n3d, "batch": batch_size, "topk": topk,
+        "precision": config.compute_dtype, "database_cache": use_cache,
+        "cache_bytes_per_image": cache_bytes,
         "ms_per_query": batch_ms / batch_size,
         "stages_ms": stages_ms,
         "compile_s": compile_s,
@@ -432,9 +459,11 @@ def measure_training(spec: dict) -> dict:
     flops = TRAIN_FLOPS_PER_FORWARD * model_flops(config, n2d, n3d)["total"] * batch_size
     # A scan over chunks: XLA would count its body once.
     xla_flops = _xla_flops(compiled) if spec.get("microbatches", 1) == 1 else None
-    roofline = matmul_roofline(batch_size * max(n2d, n3d), config.feature_dim, spec["runs"])
+    roofline = matmul_roofline(batch_size * max(n2d, n3d), config.feature_dim, spec["runs"],
+                               precision=config.compute_dtype)
     return {
         "n2d": n2d, "n3d": n3d, "batch": batch_size, "microbatches": spec.get("microbatches", 1),
+        "precision": config.compute_dtype,
         "steps_per_s": 1.0 / seconds,
         "ms_per_step": 1000.0 * seconds,
         "compile_s": compile_s,
@@ -496,6 +525,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--warmup", type=int, default=2, help="untimed runs after compiling")
     parser.add_argument("--train", action="store_true", help="time the training step instead")
     parser.add_argument("--no-stages", action="store_true", help="skip the per-stage split")
+    parser.add_argument("--precision", nargs="+", choices=COMPUTE_DTYPES, default=["float32"],
+                        help="model.compute_dtype(s) to time, each configuration in each")
+    parser.add_argument("--database-cache", action="store_true",
+                        help="inference with the database side from a warm per-map cache")
     parser.add_argument("--config", type=pathlib.Path, default=None,
                         help="model YAML (default: the released A2-GNN, ModelConfig())")
     parser.add_argument("--checkpoint", type=pathlib.Path, default=None,
@@ -528,7 +561,9 @@ def _optional(value: Optional[float]) -> str:
 
 def _format_inference(result: dict) -> str:
     stages = " ".join(f"{key}={value:.1f}" for key, value in result["stages_ms"].items())
-    return (f"n={result['n2d']:>5} batch={result['batch']:>3} topk={result['topk']:>3}  "
+    cache = " cached" if result["database_cache"] else ""
+    return (f"{result['precision']}{cache} n={result['n2d']:>5} batch={result['batch']:>3} "
+            f"topk={result['topk']:>3}  "
             f"{result['ms_per_query']:9.1f} ms/query  compile {result['compile_s']:5.1f} s  "
             f"rss {result['peak_rss_mb']:6.0f} MB  {result['gflops_per_s']:6.1f} GFLOP/s "
             f"(xla {_optional(result['xla_gflops_per_s'])}; matmul {result['roofline_gflops']:5.1f})"
@@ -536,7 +571,7 @@ def _format_inference(result: dict) -> str:
 
 
 def _format_training(result: dict) -> str:
-    return (f"train n={result['n2d']:>5} batch={result['batch']:>3} "
+    return (f"{result['precision']} train n={result['n2d']:>5} batch={result['batch']:>3} "
             f"microbatches={result['microbatches']:>2}  "
             f"{result['steps_per_s']:7.3f} steps/s ({result['ms_per_step']:.0f} ms)  "
             f"compile {result['compile_s']:5.1f} s  rss {result['peak_rss_mb']:6.0f} MB  "
@@ -544,6 +579,7 @@ def _format_training(result: dict) -> str:
             f"matmul {result['roofline_gflops']:5.1f})  load {result['load_avg_1min']:.1f}")
 
 
+@cli.tool
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     if args.worker is not None:
@@ -559,17 +595,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         raise SystemExit(str(err)) from err
     common = {"runs": args.runs, "warmup": args.warmup, "seed": args.seed, "config": config,
               "checkpoint": None if args.checkpoint is None else str(args.checkpoint),
-              "stages": not args.no_stages, "rpthres": args.rpthres, "lr": args.lr}
+              "stages": not args.no_stages, "rpthres": args.rpthres, "lr": args.lr,
+              "database_cache": args.database_cache}
+    precisions = list(dict.fromkeys(args.precision))
     largest = max(args.sizes)
     if args.train:
         batches = args.batch or [DEFAULT_TRAIN_BATCH]
         results = []
         for n in sorted(set(args.sizes)):
             for batch in sorted(set(batches)):
-                spec = {**common, "mode": "train", "n2d": n, "n3d": n, "batch": batch, "topk": 1,
-                        "microbatches": args.microbatches}
-                results.append(run_worker(spec))
-                print(_format_training(results[-1]), flush=True)
+                for precision in precisions:
+                    spec = {**common, "mode": "train", "n2d": n, "n3d": n, "batch": batch,
+                            "topk": 1, "microbatches": args.microbatches, "precision": precision}
+                    results.append(run_worker(spec))
+                    print(_format_training(results[-1]), flush=True)
         if args.json is not None:
             args.json.write_text(json.dumps({"train_results": results}, indent=1))
         last = [r for r in results if r["n2d"] == largest][-1]
@@ -579,9 +618,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     results = []
     for n, batch, topk in inference_grid(args.sizes, args.batch or [1, 16], args.topk):
-        spec = {**common, "mode": "infer", "n2d": n, "n3d": n, "batch": batch, "topk": topk}
-        results.append(run_worker(spec))
-        print(_format_inference(results[-1]), flush=True)
+        for precision in precisions:
+            spec = {**common, "mode": "infer", "n2d": n, "n3d": n, "batch": batch, "topk": topk,
+                    "precision": precision}
+            results.append(run_worker(spec))
+            print(_format_inference(results[-1]), flush=True)
     if args.json is not None:
         args.json.write_text(json.dumps({"results": results}, indent=1))
     headline = next(r for r in results if r["n2d"] == largest and r["batch"] == 1

@@ -1,5 +1,29 @@
-"""Argument types shared by the command-line tools."""
+"""What every command-line tool shares: argument types and the one top-level error handler.
+
+`@tool` wraps a tool's `main(argv) -> int`: a bad input (a missing or unreadable file, a
+bad value, a config, sample or checkpoint error, a corrupt archive) ends the run with one
+line `error: <message>` naming the file, and exit status 2; `--debug` on the command line
+or the environment variable `A2GNN_DEBUG=1` lets the exception through with its
+traceback. Anything else (a bug) always shows its traceback.
+"""
+from __future__ import annotations
+
 import argparse
+import functools
+import math
+import os
+import sys
+import zipfile
+from typing import Callable, Optional, Sequence
+
+import yaml
+
+DEBUG_FLAG = "--debug"
+DEBUG_ENV = "A2GNN_DEBUG"
+BAD_INPUT_EXIT = 2
+# What bad input raises: our own errors are ValueErrors (ConfigError, BadSampleError,
+# CheckpointError, ...); files give OSError; archives and YAML their own kinds.
+BAD_INPUT_ERRORS = (ValueError, OSError, zipfile.BadZipFile, yaml.YAMLError)
 
 
 def positive_int(text: str) -> int:
@@ -8,3 +32,51 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite number (no nan / inf)."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
+
+
+def unit_interval(text: str) -> float:
+    """argparse type: a number in [0, 1]."""
+    value = finite_float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
+
+def debug_requested(argv: Sequence[str]) -> bool:
+    return DEBUG_FLAG in argv or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+
+
+def error_line(error: BaseException) -> str:
+    """The one line shown for a bad input: the message, plus the file where it lacks it."""
+    message = str(error) or type(error).__name__
+    filename = getattr(error, "filename", None)
+    if isinstance(error, OSError) and filename and str(filename) not in message:
+        message = f"{filename}: {message}"
+    return f"error: {message}"
+
+
+def tool(main: Callable[[Optional[Sequence[str]]], int]) -> Callable[[Optional[Sequence[str]]], int]:
+    """Decorates a tool's `main(argv)` with the one top-level handler (see the module doc)."""
+
+    @functools.wraps(main)
+    def run(argv: Optional[Sequence[str]] = None) -> int:
+        argv = list(sys.argv[1:] if argv is None else argv)
+        debug = debug_requested(argv)
+        argv = [arg for arg in argv if arg != DEBUG_FLAG]
+        try:
+            return main(argv)
+        except BAD_INPUT_ERRORS as error:
+            if debug:
+                raise
+            print(error_line(error), file=sys.stderr)
+            return BAD_INPUT_EXIT
+
+    return run

@@ -21,8 +21,9 @@ from typing import Any, Sequence
 import jax
 import numpy as np
 
+from a2gnn_jax import cli
 from a2gnn_jax.checkpoints import orbax_io
-from a2gnn_jax.checkpoints.torch_reader import CheckpointError, TorchCheckpoint, read_checkpoint
+from a2gnn_jax.checkpoints.torch_reader import TorchCheckpoint, read_checkpoint
 from a2gnn_jax.config import ConfigError, ModelConfig, load_model_config
 
 ARCHITECTURES = ("a2gnn", "gomatch")
@@ -58,6 +59,48 @@ def convert_checkpoint(checkpoint: TorchCheckpoint, architecture: str = "auto",
     return architecture, params, model_config
 
 
+def _leaf_shapes(tree) -> dict[str, tuple[int, ...]]:
+    """'a/b/kernel' -> shape of each leaf (an array, or a shape tuple as `param_shapes` gives)."""
+    flat = jax.tree_util.tree_flatten_with_path(tree, is_leaf=lambda x: isinstance(x, tuple))[0]
+    return {"/".join(str(getattr(k, "key", k)) for k in key_path):
+            leaf if isinstance(leaf, tuple) else tuple(np.shape(leaf)) for key_path, leaf in flat}
+
+
+def check_params_fit(params: Any, model_config: ModelConfig, directory) -> None:
+    """Refuses an orbax checkpoint whose model.yaml does not describe its parameters.
+
+    A config that leaves stored parameters unused (e.g. `use_color_encoder: false` on
+    A2-GNN weights) or needs ones the checkpoint lacks would silently run another
+    network; every such parameter is named.
+    """
+    from a2gnn_jax.checkpoints import torch_mapping   # deferred: it imports the network
+
+    expected = _leaf_shapes(torch_mapping.param_shapes(model_config))
+    stored = _leaf_shapes(params)
+    missing = sorted(set(expected) - set(stored))
+    unused = sorted(set(stored) - set(expected))
+    misshaped = [f"{name} {stored[name]} (the config needs {expected[name]})"
+                 for name in sorted(set(expected) & set(stored)) if stored[name] != expected[name]]
+    problems = []
+    if unused:
+        problems.append(f"stored parameters the config does not use ({len(unused)}): "
+                        f"{_listed(unused)}")
+    if missing:
+        problems.append(f"parameters the config needs that are not stored ({len(missing)}): "
+                        f"{_listed(missing)}")
+    if misshaped:
+        problems.append(f"mis-shaped parameters ({len(misshaped)}): {_listed(misshaped)}")
+    if problems:
+        raise torch_mapping.CheckpointMappingError(
+            f"{pathlib.Path(directory) / orbax_io.MODEL_FILE} does not match the parameters in "
+            f"{orbax_io.PARAMS_DIR}/: " + "; ".join(problems))
+
+
+def _listed(names: Sequence[str], shown: int = 8) -> str:
+    return ", ".join(names[:shown]) + (f", ... ({len(names) - shown} more)"
+                                       if len(names) > shown else "")
+
+
 def load_any_checkpoint(path: str | pathlib.Path, architecture: str = "auto",
                         config_path: str | pathlib.Path | None = None) -> tuple[Any, ModelConfig]:
     """(params, ModelConfig) from our orbax directory or a reference `.ckpt` / `.pth` file.
@@ -68,6 +111,7 @@ def load_any_checkpoint(path: str | pathlib.Path, architecture: str = "auto",
     path = pathlib.Path(path)
     if path.is_dir():
         params, model_config, _ = orbax_io.restore_params(path)
+        check_params_fit(params, model_config, path)
         return params, model_config
     if path.is_file():
         _, params, model_config = convert_checkpoint(read_checkpoint(path), architecture,
@@ -142,6 +186,7 @@ def _print_summary(summary: dict) -> None:
     print(f"destination:      {summary['destination']}")
 
 
+@cli.tool
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m a2gnn_jax.convert",
@@ -156,15 +201,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing non-empty destination")
     args = parser.parse_args(argv)
-    from a2gnn_jax.checkpoints.torch_mapping import CheckpointMappingError
-
-    try:
-        summary = convert_file(args.source, args.destination, args.arch, args.config,
-                               args.overwrite)
-    except (CheckpointError, CheckpointMappingError, ConfigError, FileExistsError,
-            FileNotFoundError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    summary = convert_file(args.source, args.destination, args.arch, args.config,
+                           args.overwrite)
     _print_summary(summary)
     return 0
 

@@ -38,6 +38,7 @@ from typing import Sequence
 import jax
 import numpy as np
 
+from a2gnn_jax import cli
 from a2gnn_jax import losses
 from a2gnn_jax import model as model_lib
 from a2gnn_jax.checkpoints import torch_mapping, torch_reader
@@ -270,6 +271,7 @@ def format_report(report: dict) -> str:
     return "\n".join(lines)
 
 
+@cli.tool
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m a2gnn_jax.parity", description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", required=True, type=pathlib.Path, help="reference .ckpt")
@@ -281,12 +283,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--cases", help="comma-separated subset, e.g. 10x12,37x45")
     args = parser.parse_args(argv)
     cases = [c.strip() for c in args.cases.split(",")] if args.cases else None
-    try:
-        config = load_model_config(args.config) if args.config else None
-        report = run_parity(args.checkpoint, args.fixtures, config, cases)
-    except (OSError, ValueError) as err:   # unreadable files, bad checkpoint / config / keys
-        print(f"parity: error: {err}", file=sys.stderr)
-        return 2
+    config = load_model_config(args.config) if args.config else None
+    report = run_parity(args.checkpoint, args.fixtures, config, cases)
     if args.json:
         args.json.write_text(json.dumps(report, indent=1, default=float))
     print(format_report(report))

@@ -13,6 +13,8 @@ import math
 import pathlib
 import sys
 
+from a2gnn_jax import cli
+
 
 def read_metrics(path: pathlib.Path) -> list[dict]:
     """Rows of a metrics.jsonl file, de-duplicated by step (last row wins per key)."""
@@ -76,6 +78,7 @@ def plot_curves(workdir: pathlib.Path, out: pathlib.Path | None = None) -> pathl
     return out
 
 
+@cli.tool
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("workdir", type=pathlib.Path)

@@ -17,6 +17,7 @@ import numpy as np
 import tqdm
 
 from a2gnn_jax.data import colmap
+from a2gnn_jax import cli
 from a2gnn_jax.cli import positive_int
 
 PIXEL_CONVENTION_HELP = (
@@ -190,6 +191,7 @@ def tied_points_lines(loaded_scenes, skipped) -> list[str]:
     return lines
 
 
+@cli.tool
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "colmap":

@@ -11,6 +11,7 @@ import ast
 import contextlib
 import io
 import math
+import re
 
 import jax
 import numpy as np
@@ -92,7 +93,7 @@ def test_cli_refuses_to_overwrite_then_overwrites(converted, capsys):
     _, folder, destination, _, _ = converted
     before = (destination / orbax_io.EXTRA_FILE).read_text()
 
-    assert convert.main([str(folder / "reference.ckpt"), str(destination)]) == 1
+    assert convert.main([str(folder / "reference.ckpt"), str(destination)]) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert (destination / orbax_io.EXTRA_FILE).read_text() == before
 
@@ -103,7 +104,7 @@ def test_cli_wrong_architecture_is_a_clear_error(tmp_path, capsys):
     folder = require_shared("parity")
     code = convert.main([str(folder / "reference.ckpt"), str(tmp_path / "out"), "--arch", "gomatch"])
 
-    assert code == 1
+    assert code == 2
     err = capsys.readouterr().err
     assert "unexpected keys" in err and "color_enc" in err
     assert not (tmp_path / "out").exists()
@@ -126,7 +127,7 @@ def test_cli_bad_source_names_the_file(tmp_path, capsys):
     source = tmp_path / "not_a_checkpoint.ckpt"
     source.write_bytes(b"hello")
 
-    assert convert.main([str(source), str(tmp_path / "out")]) == 1
+    assert convert.main([str(source), str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert str(source) in err and "not a torch checkpoint" in err
 
@@ -141,3 +142,39 @@ def test_packaged_model_configs_are_found(architecture):
 def test_load_any_checkpoint_missing_path(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such checkpoint"):
         convert.load_any_checkpoint(tmp_path / "absent")
+
+
+@pytest.fixture(scope="module")
+def small_checkpoint(tmp_path_factory):
+    """A saved parameter checkpoint of a small A2-GNN (zero weights: only shapes matter)."""
+    from a2gnn_jax.checkpoints.torch_mapping import param_shapes
+    from a2gnn_jax.config import ModelConfig
+    config = ModelConfig(feature_dim=16, encoder_blocks=1, classifier_blocks=1)
+    params = jax.tree_util.tree_map(np.zeros, param_shapes(config),
+                                    is_leaf=lambda x: isinstance(x, tuple))
+    return orbax_io.save_params(tmp_path_factory.mktemp("small") / "ckpt", params, config)
+
+
+@pytest.mark.parametrize("edit,named", [
+    ("use_color_encoder=false", "the config does not use (8): color_encoder/"),
+    ("layers=[self, cross, self, cross]", "needs that are not stored (12): layer_3/"),
+    ("feature_dim=32", "mis-shaped parameters"),
+])
+def test_model_yaml_that_does_not_fit_the_parameters_is_refused(tmp_path, small_checkpoint,
+                                                                 edit, named):
+    import shutil
+    import yaml
+    from a2gnn_jax.config import apply_override
+    from a2gnn_jax.checkpoints.torch_mapping import CheckpointMappingError
+    copy = tmp_path / "copy"
+    shutil.copytree(small_checkpoint, copy)
+    model_yaml = copy / orbax_io.MODEL_FILE
+    fields = yaml.safe_load(model_yaml.read_text())
+    apply_override(fields, edit)
+    model_yaml.write_text(yaml.safe_dump(fields))
+
+    with pytest.raises(CheckpointMappingError, match=re.escape(str(model_yaml)) + ".*"
+                       + re.escape(named)):
+        convert.load_any_checkpoint(copy)
+    params, config = convert.load_any_checkpoint(small_checkpoint)   # the original still loads
+    assert config.use_color_encoder and "color_encoder" in params

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import re
 from typing import Iterable, Mapping
 
@@ -71,7 +72,10 @@ def detect_architecture(keys: Iterable[str]) -> str:
         f"'raw_matcher.kp2d_enc.' (first keys: {keys[:5]})")
 
 
-def _flax_shapes(config: ModelConfig) -> dict:
+@functools.lru_cache(maxsize=8)
+def param_shapes(config: ModelConfig) -> dict:
+    """The Flax parameter tree of the configured network, each leaf its shape tuple
+    (traced once per config: no arrays are created)."""
     from a2gnn_jax import model as model_lib   # deferred: model imports the whole network
     net = model_lib.A2GNN(config)
     batch = model_lib.dummy_batch(config)
@@ -124,7 +128,7 @@ def _torch_module(path: tuple[str, ...], config: ModelConfig) -> tuple[str, int 
 def parameter_spec(config: ModelConfig) -> list[ParamSpec]:
     """Every reference tensor the configured network needs (aliases excluded), in tree order."""
     specs = []
-    flat = jax.tree_util.tree_flatten_with_path(_flax_shapes(config),
+    flat = jax.tree_util.tree_flatten_with_path(param_shapes(config),
                                                 is_leaf=lambda x: isinstance(x, tuple))[0]
     for key_path, shape in flat:
         path = tuple(k.key for k in key_path)
