@@ -1,0 +1,7 @@
+"""Maps made from plain photos and kept without descriptors.
+
+- `build`: SfM with pycolmap (SIFT, matching, incremental mapping) from a folder of photos;
+- `mapfile`: the descriptor-free map file (`map.npz`) and its reader;
+- `topview`: the picture of a map seen from above;
+- `python -m a2gnn_jax.map build | export | view`: the commands (`__main__`).
+"""
