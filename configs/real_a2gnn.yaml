@@ -11,7 +11,8 @@
 # Validation scenes no training sample comes from: sceaux_castle (façade) and
 # british_museum (internet photos, one camera each), plus fox's held-out queries (fox's
 # other images are training samples). Checkpoints are ranked by their AUC@5px (top-1).
-# Training samples: 40 % synthetic; 60 % real, of which a third draw their database
+# Training samples: 33 % synthetic (100 scenes of 16 queries, all kept in memory: a new
+# scene costs seconds to generate, so a larger set makes the loader the bottleneck); 67 % real, of which a third draw their database
 # image at random from the query's top 10 at outlier rates 0.5..0.9 (the weaker
 # retrievals a top-10 evaluation matches too, where the classifier must reject most
 # pairs), the rest the top-1 image at the paper's outlier rate 0.5. Real sources are
@@ -20,7 +21,7 @@ model: a2gnn
 data:
   root: data
   train:
-    - {kind: synthetic, weight: 40, num_samples: 7200, seed: 0, cache_scenes: 240}
+    - {kind: synthetic, weight: 30, num_samples: 1600, seed: 0, cache_scenes: 100}
     - {kind: released, weight: 5, root: statue_train, dataset: statue}
     - {kind: released, weight: 8, root: kitchen_train, dataset: kitchen}
     - {kind: released, weight: 8, root: monstree_train, dataset: monstree}
@@ -47,12 +48,12 @@ data:
   buckets: [256]
   val_buckets: [256, 512, 1024]
 train:
-  steps: 4000
+  steps: 2000
   batch_size: 4
   lr: 1.0e-3
   lr_schedule: warmup_cosine
   warmup_steps: 100
-  decay_steps: 4000
+  decay_steps: 2000
   final_lr_fraction: 0.05
   clip_grad_norm: 5.0
   seed: 93
