@@ -17,14 +17,22 @@ from a2gnn_jax import cli
 
 
 def read_metrics(path: pathlib.Path) -> list[dict]:
-    """Rows of a metrics.jsonl file, de-duplicated by step (last row wins per key)."""
+    """Rows of a metrics.jsonl file, de-duplicated by step (last row wins per key).
+
+    An unterminated last line (a run appending right now, or killed during an append)
+    is left out.
+    """
     by_step: dict[int, dict] = {}
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    text = path.read_text()
+    lines = text.splitlines()
+    for number, line in enumerate(lines, 1):
         if not line.strip():
             continue
         try:
             row = json.loads(line)
         except json.JSONDecodeError as err:
+            if number == len(lines) and not text.endswith("\n"):
+                break
             raise ValueError(f"{path}:{number}: not a JSON object: {err}") from err
         if "step" not in row:
             raise ValueError(f"{path}:{number}: row has no 'step'")

@@ -415,11 +415,20 @@ def config_differences(saved: dict, current: dict, ignore: Iterable[str] = ("tra
 
 
 def prepare_workdir(workdir: pathlib.Path, config: ExperimentConfig) -> None:
-    """Checks DIR/config.yaml against `config` (only train.steps may differ) and writes it."""
+    """Readies DIR for `config`: a resumed run, or a fresh one; writes DIR/config.yaml.
+
+    A directory with a training checkpoint resumes: its config.yaml must match `config`
+    (only train.steps may differ), and a partial last line of metrics.jsonl (what a kill
+    during an append leaves) is trimmed. A directory without one is fresh, whatever an
+    earlier start that failed before its first checkpoint left there: its config.yaml is
+    replaced and its metrics.jsonl kept aside as metrics.jsonl.stale.
+    """
     workdir.mkdir(parents=True, exist_ok=True)
     path = workdir / CONFIG_FILE
     current = to_dict(config)
-    if path.exists():
+    metrics_path = workdir / METRICS_FILE
+    resuming = _has_checkpoint(workdir / CHECKPOINT_DIR)
+    if resuming and path.exists():
         # Through the dataclasses, so a file from an older field set compares by value.
         saved = to_dict(load_experiment(path))
         differences = config_differences(saved, current)
@@ -428,14 +437,50 @@ def prepare_workdir(workdir: pathlib.Path, config: ExperimentConfig) -> None:
                 f"{path}: the work directory holds a run with another configuration; only "
                 f"train.steps may change when continuing it. Differences: "
                 + "; ".join(differences) + ". Use a new --workdir, or the saved settings.")
+    if resuming:
+        _trim_partial_last_line(metrics_path)
+    elif metrics_path.exists():
+        os.replace(metrics_path, metrics_path.with_name(METRICS_FILE + ".stale"))
     staging = path.with_name(f".{CONFIG_FILE}.tmp")
     staging.write_text(yaml.safe_dump(current, sort_keys=False))
     os.replace(staging, path)
 
 
+def _has_checkpoint(checkpoint_dir: pathlib.Path) -> bool:
+    """Whether orbax finished a step there (a step's folder is named by its number)."""
+    return checkpoint_dir.is_dir() and any(
+        entry.is_dir() and entry.name.isdigit() for entry in checkpoint_dir.iterdir())
+
+
+def _trim_partial_last_line(path: pathlib.Path) -> None:
+    """Cuts an unterminated last line off a metrics.jsonl; refuses a corrupt complete one
+    now, before training, rather than at the end of the run."""
+    if not path.exists():
+        return
+    data = path.read_bytes()
+    complete = data[:data.rfind(b"\n") + 1]
+    for number, line in enumerate(complete.decode("utf-8", "replace").splitlines(), 1):
+        try:
+            json.loads(line) if line.strip() else None
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path}:{number}: not a JSON object ({err}); remove or fix "
+                             "the line to resume") from err
+    if len(complete) < len(data):
+        with path.open("r+b") as handle:
+            handle.truncate(len(complete))
+
+
 def append_metrics(path: pathlib.Path, row: dict) -> None:
-    with path.open("a") as handle:
-        handle.write(json.dumps(row, allow_nan=True) + "\n")
+    """Appends one JSON line with a single write (O_APPEND): a kill leaves whole lines, or
+    at worst an unterminated last one, which a resume trims."""
+    line = (json.dumps(row, allow_nan=True) + "\n").encode()
+    descriptor = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        written = 0
+        while written < len(line):
+            written += os.write(descriptor, line[written:])
+    finally:
+        os.close(descriptor)
 
 
 def _json_number(value):

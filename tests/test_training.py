@@ -33,7 +33,9 @@ from a2gnn_jax import losses, training
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ConfigError, ModelConfig, load_model_config
 from a2gnn_jax.data.synthetic import SyntheticConfig
-from a2gnn_jax.experiment import DataConfig, ExperimentConfig, SourceConfig, TrainConfig
+from a2gnn_jax.experiment import (DataConfig, ExperimentConfig, SourceConfig, TrainConfig,
+                                  load_experiment)
+from a2gnn_jax.plot import read_metrics
 from a2gnn_jax.model import A2GNN
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -268,6 +270,7 @@ def test_a_few_dozen_steps_lower_the_loss_on_a_fixed_batch(fixed_batch, steps_1d
 def test_workdir_refuses_another_config_but_accepts_more_steps(tmp_path):
     config = tiny_experiment(4, 2)
     training.prepare_workdir(tmp_path, config)
+    (tmp_path / training.CHECKPOINT_DIR / "2").mkdir(parents=True)   # a checkpointed run
     more_steps = dataclasses.replace(config, train=dataclasses.replace(config.train, steps=9))
     training.prepare_workdir(tmp_path, more_steps)
     saved = (tmp_path / training.CONFIG_FILE).read_text()
@@ -278,6 +281,42 @@ def test_workdir_refuses_another_config_but_accepts_more_steps(tmp_path):
     other_model = dataclasses.replace(config, model=dataclasses.replace(TINY, num_neighbors=12))
     with pytest.raises(training.ConfigMismatchError, match=r"model\.num_neighbors"):
         training.prepare_workdir(tmp_path, other_model)
+
+
+def test_a_start_that_failed_before_its_first_checkpoint_leaves_the_workdir_fresh(tmp_path):
+    missing = str(tmp_path / "missing")
+    config = tiny_experiment(4, 2)
+    failing = dataclasses.replace(config, train=dataclasses.replace(config.train,
+                                                                    init_from=missing))
+    with pytest.raises(FileNotFoundError, match="missing"):
+        training.train(failing, tmp_path / "run", progress=False)
+    training.append_metrics(tmp_path / "run" / training.METRICS_FILE, {"step": 1, "loss": 2.0})
+
+    training.prepare_workdir(tmp_path / "run", config)      # the corrected start is accepted
+
+    assert load_experiment(tmp_path / "run" / training.CONFIG_FILE) == config
+    assert (tmp_path / "run" / "metrics.jsonl.stale").read_text() == '{"step": 1, "loss": 2.0}\n'
+    assert not (tmp_path / "run" / training.METRICS_FILE).exists()
+
+
+def test_resume_trims_a_partial_last_metrics_line(tmp_path):
+    config = tiny_experiment(4, 2)
+    training.prepare_workdir(tmp_path, config)
+    (tmp_path / training.CHECKPOINT_DIR / "2").mkdir(parents=True)
+    path = tmp_path / training.METRICS_FILE
+    for step in (1, 2):
+        training.append_metrics(path, {"step": step, "loss": float("nan")})
+    whole = path.read_bytes()
+    path.write_bytes(whole + b'{"step": 3, "lo')        # killed during the third append
+
+    training.prepare_workdir(tmp_path, config)
+
+    assert path.read_bytes() == whole
+    assert [row["step"] for row in read_metrics(path)] == [1, 2]
+    # A corrupt complete line is refused at the start, naming the file and line.
+    path.write_bytes(b'{"step": 1}\n{"step": 2,,}\n')
+    with pytest.raises(ValueError, match=r"metrics\.jsonl:2: not a JSON object"):
+        training.prepare_workdir(tmp_path, config)
 
 
 def test_config_differences_lists_every_changed_key():
