@@ -213,6 +213,16 @@ CORRUPTIONS = {
                       ["image 101", "pts3d", "-7"]),
     "empty topk": (_edit_data, lambda d: _set(d, 100, "topk", np.zeros(0, np.int64)),
                    ["query 100", "topk"]),
+    "scaled R": (_edit_data, lambda d: _set(d, 101, "R", 1000 * d["ims"][101].R),
+                 ["image 101", "field R is not a rotation"]),
+    "reflected R": (_edit_data, lambda d: _set(d, 101, "R", d["ims"][101].R * [[1], [1], [-1]]),
+                    ["image 101", "field R is not a rotation", "det = -1"]),
+    "fractional width": (_edit_data, lambda d: _set(d, 101, "w", 640.5),
+                         ["image 101", "field w must be a positive integer", "640.5"]),
+    "text height": (_edit_data, lambda d: _set(d, 101, "h", "tall"),
+                    ["image 101", "field h must be a positive integer", "'tall'"]),
+    "text point ids": (_edit_data, lambda d: _set(d, 101, "pts3d", np.array(["a", "b"])),
+                       ["image 101", "field pts3d must hold integer point ids"]),
 }
 
 

@@ -42,6 +42,7 @@ KEYPOINT_DIRS = {"SIFT1024": "SIFT1024", "sift": "SIFT1024",
 MIN_KEYPOINTS = 10
 _IMAGE_FIELDS = ("name", "K", "R", "t", "w", "h", "pts3d")
 _SINGULAR_CONDITION = 1e12
+ROTATION_TOLERANCE = 1e-4       # max |R^T R - I| and |det R - 1| of a stored rotation
 
 
 @dataclasses.dataclass(frozen=True)
@@ -304,6 +305,27 @@ def _matrix(value, shape, where: str, field: str) -> np.ndarray:
     return array
 
 
+def _rotation(R: np.ndarray, where: str) -> np.ndarray:
+    """R itself when it is a rotation (orthonormal, det +1) within ROTATION_TOLERANCE."""
+    off_orthonormal = float(np.abs(R.T @ R - np.eye(3)).max())
+    determinant = float(np.linalg.det(R))
+    if off_orthonormal > ROTATION_TOLERANCE or abs(determinant - 1.0) > ROTATION_TOLERANCE:
+        raise BadSampleError(
+            f"{where}: field R is not a rotation (max |R^T R - I| = {off_orthonormal:.3g}, "
+            f"det = {determinant:.6g}; tolerance {ROTATION_TOLERANCE:g}): {R.tolist()}")
+    return R
+
+
+def _image_size(value, where: str, field: str) -> int:
+    """A width / height: a positive integer (an integral float is accepted)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(
+            value, (int, float, np.integer, np.floating)) or not float(value).is_integer() \
+            or value < 1:
+        raise BadSampleError(f"{where}: field {field} must be a positive integer (pixels), "
+                             f"got {value!r}")
+    return int(value)
+
+
 def _read_image(image_id, info, features: dict, lookup: _PointLookup, xyz: np.ndarray,
                 where: str, feature_path, load_descriptors: bool,
                 problems: _Problems) -> Optional[ImageRecord]:
@@ -320,8 +342,9 @@ def _read_image(image_id, info, features: dict, lookup: _PointLookup, xyz: np.nd
     if not np.isfinite(condition) or condition > _SINGULAR_CONDITION:
         raise BadSampleError(f"{where}: field K is singular (condition {condition:.3g}): "
                              f"{K.tolist()}")
-    R = _matrix(fields["R"], (3, 3), where, "R")
+    R = _rotation(_matrix(fields["R"], (3, 3), where, "R"), where)
     t = _matrix(fields["t"], (3,), where, "t")
+    width, height = _image_size(fields["w"], where, "w"), _image_size(fields["h"], where, "h")
 
     feature_where = f"{feature_path}: image {image_id!r}"
     if image_id not in features:
@@ -352,7 +375,11 @@ def _read_image(image_id, info, features: dict, lookup: _PointLookup, xyz: np.nd
     observed = fields["pts3d"]
     point_ids = point_keypoint_index = None
     if observed is not None:
-        observed = np.asarray(observed).astype(np.int64).reshape(-1)
+        observed = np.asarray(observed)
+        if observed.size and observed.dtype.kind not in "iu":
+            raise BadSampleError(f"{where}: field pts3d must hold integer point ids, got "
+                                 f"dtype {observed.dtype}: {observed.reshape(-1)[:5].tolist()}")
+        observed = observed.astype(np.int64).reshape(-1)
         rows, found = lookup.rows(observed)
         if not np.all(found):
             problems.report("unknown 3D point id", f"{where}: field pts3d names "
@@ -370,7 +397,7 @@ def _read_image(image_id, info, features: dict, lookup: _PointLookup, xyz: np.nd
             topk = topk.astype(np.int64)
     return ImageRecord(
         image_id=image_id, name=str(fields["name"]), K=K, R=R, t=t,
-        width=int(fields["w"]), height=int(fields["h"]), keypoints=keypoints,
+        width=width, height=height, keypoints=keypoints,
         colors=_colors(raw_colors[first]), point_ids=point_ids,
         point_keypoint_index=point_keypoint_index, topk=topk, descriptors=descriptors,
         observed_point_ids=observed)
