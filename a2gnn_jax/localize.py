@@ -3,11 +3,12 @@
     python -m a2gnn_jax.localize --map MAP --queries IMG [IMG ...] --checkpoint CKPT
                                  --out poses.txt [--pairs FILE] [options]
 
-The map is a COLMAP model directory, prepared in memory as `prepare colmap` would (images
-from --map-images, or an `images` folder found beside the model), or a prepared dataset
-(a folder holding datasets.yml + data_processed: written by `prepare colmap`, or the
-released GoMatch files). Each database image keeps the map's 3D points tied to its own
-keypoints, as the evaluation's samples do.
+The map is a descriptor-free map file (`map.npz`, or the map folder holding it, written
+by `python -m a2gnn_jax.map build | export`), a COLMAP model directory, prepared in memory
+as `prepare colmap` would (images from --map-images, or an `images` folder found beside
+the model), or a prepared dataset (a folder holding datasets.yml + data_processed:
+written by `prepare colmap`, or the released GoMatch files). Each database image keeps
+the map's 3D points tied to its own keypoints, as the evaluation's samples do.
 
 Per query:
 1. keypoints detected as the map's were (detector, pixel convention, undistortion; a
@@ -17,9 +18,11 @@ Per query:
    pose; the image is then also left out of its own database), else a pinhole camera with
    `--focal` or COLMAP's prior 1.2 * max(width, height) and the principal point at the
    image centre;
-3. database images from an hloc pairs file (`query db` per line, best first), or, without
-   one, every database image matched and the `--topk` with the most accepted matches
-   kept;
+3. database images from an hloc pairs file (`query db` per line, best first), by
+   co-visibility with a pose prior (`--prior-poses`: the database images with the most
+   tied points seen from the prior pose, `map.retrieval`), or, without either, every
+   database image matched and the `--topk` with the most accepted matches kept (the
+   matcher's own score ranks them: no descriptor, no global feature);
 4. each database image matched on its own, accepted matches (classifier probability above
    the model's `match_threshold`) merged by 3D point id over the kept images (the
    reference's evaluation, merge after matching), then PnP-RANSAC on the merged matches
@@ -30,6 +33,8 @@ image (world-to-camera, `x_cam = R X + t`, quaternion w first as in COLMAP) and 
 else, so hloc's readers parse it. Beside it, `<out stem>_status.tsv` lists every query,
 localised or not, with its number of RANSAC inliers and matches, the database images used,
 where its intrinsics came from, and, for a query that could not be localised, why.
+`--viz DIR` draws each query's matches and the map from above with the localised queries
+(`viz`).
 """
 from __future__ import annotations
 
@@ -58,6 +63,8 @@ from a2gnn_jax.data.batching import DEFAULT_BUCKETS, bucket_size
 from a2gnn_jax.data.records import BadSampleError, Scene
 from a2gnn_jax.data.samples import EVAL_NPTS, pixels_to_bearing, project_normalized
 from a2gnn_jax.cli import positive_int
+from a2gnn_jax.map import mapfile
+from a2gnn_jax.map.retrieval import rank_by_prior_pose
 
 MIN_POINTS = model_lib.MIN_POINTS_PER_SIDE
 DEFAULT_TOPK = 10
@@ -105,6 +112,8 @@ class LocalizationMap:
       detection: how the map's keypoints were detected.
       image_root: the folder the map's image names are relative to, when known.
       left_out: database image name -> why it is not usable.
+      poses: image name -> (R (3, 3), t (3,)) world-to-camera pose of every map image
+        (for pictures of the map; never used to localise).
     """
 
     name: str
@@ -113,6 +122,7 @@ class LocalizationMap:
     detection: colmap.PrepareOptions
     image_root: Optional[pathlib.Path] = None
     left_out: dict[str, str] = dataclasses.field(default_factory=dict)
+    poses: dict[str, tuple[np.ndarray, np.ndarray]] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         self._by_name = {image.name: image for image in self.database}
@@ -231,7 +241,33 @@ def load_colmap_map(model_dir: str | pathlib.Path, image_dir: str | pathlib.Path
     cameras = {image.name: reconstruction.cameras[image.camera_id]
                for image in reconstruction.images.values() if image.has_pose}
     return LocalizationMap(name=str(model_dir), database=database, cameras=cameras,
-                           detection=detection, image_root=image_dir, left_out=left_out)
+                           detection=detection, image_root=image_dir, left_out=left_out,
+                           poses=scene_poses(scene))
+
+
+def scene_poses(scene: Scene) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Image name -> (R, t) of every image of a scene."""
+    return {record.name: (record.R, record.t) for record in scene.images.values()}
+
+
+def load_map_file(path: str | pathlib.Path, detection_overrides: dict,
+                  image_root: Optional[pathlib.Path] = None, max_points: int = EVAL_NPTS[1],
+                  seed: int = 0) -> LocalizationMap:
+    """A map from a descriptor-free map file (`map.npz`, or the folder holding it).
+
+    The file's tied points are the database images' points, as `load_colmap_map` would tie
+    them from the model and its images; queries are detected as the file records.
+    `image_root`: the map's photo folder, when known (names queries that lie in it).
+    """
+    path = mapfile.resolve_path(path)
+    map_file = mapfile.read(path)
+    scene = mapfile.to_scene(map_file)
+    detection = resolve_detection(map_file.detection, detection_overrides, f"map file {path}")
+    database, left_out = _database_of_scene(scene, max_points, seed)
+    cameras = {name: map_file.camera(index) for index, name in enumerate(map_file.image_names)}
+    return LocalizationMap(name=str(path), database=database, cameras=cameras,
+                           detection=detection, image_root=image_root, left_out=left_out,
+                           poses=scene_poses(scene))
 
 
 def _only(choices: Sequence[str], what: str, flag: str, where: str) -> str:
@@ -292,7 +328,8 @@ def load_dataset_map(dataset_root: str | pathlib.Path, detection_overrides: dict
                for record in scene.images.values()}
     return LocalizationMap(name=f"{dataset_root} ({dataset}/{split}/{scene_name})",
                            database=database, cameras=cameras, detection=detection,
-                           image_root=dataset_root / config.data_dir, left_out=left_out)
+                           image_root=dataset_root / config.data_dir, left_out=left_out,
+                           poses=scene_poses(scene))
 
 
 # ---------------------------------------------------------------------------- the query
@@ -307,6 +344,7 @@ class QueryImage:
       K: (3, 3) float64 pinhole intrinsics of the keypoints.
       intrinsics: where K came from ("map", "--focal", "prior 1.2*max(w,h)").
       pts2d: (M, 2) float32 bearing vectors; color2d: (M, 3) float32 in [-1, 1].
+      image_size: (width, height) in pixels.
     """
 
     name: str
@@ -315,6 +353,7 @@ class QueryImage:
     intrinsics: str
     pts2d: np.ndarray
     color2d: np.ndarray
+    image_size: tuple[int, int] = (0, 0)
 
     @property
     def num_keypoints(self) -> int:
@@ -378,7 +417,8 @@ def prepare_query(path: str | pathlib.Path, localization_map: LocalizationMap,
     K = np.asarray(camera.calibration_matrix(), np.float64)
     return QueryImage(name=name, map_name=map_name, K=K, intrinsics=intrinsics,
                       pts2d=pixels_to_bearing(keypoints, K).astype(np.float32),
-                      color2d=_colors_to_unit_range(colors))
+                      color2d=_colors_to_unit_range(colors),
+                      image_size=(int(camera.width), int(camera.height)))
 
 
 # ---------------------------------------------------------------------------- matching
@@ -494,6 +534,9 @@ class Localization:
       database: names of the database images the matches came from.
       intrinsics: where the query's K came from ("" when it failed before).
       reason: why it failed (empty on success).
+      K: (3, 3) the query's intrinsics; match_pixels: (P, 2) its matched keypoints in
+        pixels of K (undistorted); match_xyz: (P, 3) their 3D points; inlier_mask: (P,)
+        RANSAC inliers. None when it failed before matching (for `--viz`).
     """
 
     name: str
@@ -505,6 +548,10 @@ class Localization:
     database: tuple[str, ...] = ()
     intrinsics: str = ""
     reason: str = ""
+    K: Optional[np.ndarray] = None
+    match_pixels: Optional[np.ndarray] = None
+    match_xyz: Optional[np.ndarray] = None
+    inlier_mask: Optional[np.ndarray] = None
 
 
 def _pairs_of(query: QueryImage, pairs: dict[str, list[str]]) -> Optional[list[str]]:
@@ -515,16 +562,31 @@ def _pairs_of(query: QueryImage, pairs: dict[str, list[str]]) -> Optional[list[s
 
 
 def retrieve(query: QueryImage, localization_map: LocalizationMap,
-             pairs: Optional[dict[str, list[str]]], topk: int, matcher: Matcher
+             pairs: Optional[dict[str, list[str]]], topk: int, matcher: Matcher,
+             prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None
              ) -> tuple[list[DatabaseImage], list[np.ndarray]]:
     """The query's database images (at most `topk`) and their accepted matches.
 
-    With `pairs`: its listed images in order; without: every database image matched, the
-    `topk` with the most accepted matches kept (ties by name). The query's own map image
-    is never among them.
+    With `pairs`: its listed images in order; with `prior_poses` (name -> (R, t)): the
+    images with the most tied points seen from the query's prior pose
+    (`map.retrieval.rank_by_prior_pose`); without either: every database image matched,
+    the `topk` with the most accepted matches kept (ties by name). The query's own map
+    image is never among them.
     """
     def is_query(image: DatabaseImage) -> bool:
         return query.map_name is not None and image.name == query.map_name
+
+    if prior_poses is not None:
+        prior = _pairs_of(query, prior_poses)
+        if prior is None:
+            raise QueryFailure("no line for this query in the prior pose file")
+        candidates = [image for image in localization_map.database if not is_query(image)]
+        ranked = rank_by_prior_pose([image.name for image in candidates],
+                                    [image.xyz for image in candidates], query.K, *prior,
+                                    *query.image_size, topk)
+        if not ranked:
+            raise QueryFailure("no database point is in view from the prior pose")
+        pairs = {query.name: ranked}
 
     if pairs is not None:
         listed = _pairs_of(query, pairs)
@@ -557,10 +619,13 @@ def retrieve(query: QueryImage, localization_map: LocalizationMap,
 def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                    matcher: Matcher, pairs: Optional[dict[str, list[str]]] = None,
                    topk: int = DEFAULT_TOPK, focal: Optional[float] = None,
-                   max_points: int = EVAL_NPTS[1], seed: int = 0) -> Localization:
+                   max_points: int = EVAL_NPTS[1], seed: int = 0,
+                   prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None
+                   ) -> Localization:
     """Localises one image file against the map (steps in the module docstring).
 
-    `matcher(query, databases)` gives the accepted matches per database image (`Matcher`).
+    `matcher(query, databases)` gives the accepted matches per database image (`Matcher`);
+    `pairs` or `prior_poses` choose the database images (`retrieve`).
     """
     path = pathlib.Path(path)
     try:
@@ -569,7 +634,8 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
         return Localization(name=query_name(path, localization_map.image_root),
                             success=False, reason=str(failure))
     try:
-        databases, accepted = retrieve(query, localization_map, pairs, topk, matcher)
+        databases, accepted = retrieve(query, localization_map, pairs, topk, matcher,
+                                       prior_poses)
     except QueryFailure as failure:
         return Localization(name=query.name, success=False, intrinsics=query.intrinsics,
                             reason=str(failure))
@@ -578,7 +644,10 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
     result = Localization(name=query.name, success=estimate.success,
                           num_matches=len(keypoint_index),
                           database=tuple(image.name for image in databases),
-                          intrinsics=query.intrinsics, reason=estimate.reason)
+                          intrinsics=query.intrinsics, reason=estimate.reason, K=query.K,
+                          match_pixels=(query.pts2d[keypoint_index].astype(np.float64)
+                                        @ query.K[:2, :2].T + query.K[:2, 2]),
+                          match_xyz=xyz, inlier_mask=estimate.inliers)
     if estimate.success:
         result.R, result.t = estimate.R, estimate.t
         result.num_inliers = int(estimate.inliers.sum())
@@ -699,9 +768,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "trained A2-GNN / GoMatch matcher; writes hloc-style poses.",
         epilog=__doc__.split("\n\n", 2)[2])
     parser.add_argument("--map", required=True, type=pathlib.Path,
-                        help="COLMAP model directory (cameras, images, points3D), or a "
-                             "prepared dataset folder holding datasets.yml (which keeps no "
-                             "lens distortion: for distorted cameras prefer the model)")
+                        help="map file (map.npz) or the map folder holding it (`python -m "
+                             "a2gnn_jax.map build`), COLMAP model directory (cameras, images, "
+                             "points3D), or a prepared dataset folder holding datasets.yml "
+                             "(which keeps no lens distortion: for distorted cameras prefer "
+                             "the model or map file)")
     parser.add_argument("--queries", required=True, nargs="+", type=pathlib.Path,
                         metavar="IMG",
                         help="query image files; named in the outputs (and looked up in "
@@ -711,11 +782,17 @@ def build_parser() -> argparse.ArgumentParser:
                         help="our orbax parameter directory or a reference .ckpt file")
     parser.add_argument("--out", required=True, type=pathlib.Path,
                         help="hloc pose file to write; <stem>_status.tsv is written beside it")
-    parser.add_argument("--pairs", type=pathlib.Path, default=None,
-                        help="hloc pairs file, 'query_name db_name' per line, best first. "
-                             "Without it every database image is matched (in batches) and "
-                             "the --topk with the most accepted matches are kept: fine for "
-                             "maps of a few hundred images")
+    retrieval = parser.add_mutually_exclusive_group()
+    retrieval.add_argument("--pairs", type=pathlib.Path, default=None,
+                           help="hloc pairs file, 'query_name db_name' per line, best first. "
+                                "Without it (or --prior-poses) every database image is "
+                                "matched (in batches) and the --topk with the most accepted "
+                                "matches are kept: fine for maps of a few hundred images")
+    retrieval.add_argument("--prior-poses", type=pathlib.Path, default=None,
+                           help="hloc pose file of prior poses (`name qw qx qy qz tx ty tz`, "
+                                "world-to-camera; e.g. an earlier run's --out): the --topk "
+                                "database images with the most tied points in view from the "
+                                "prior pose are matched")
     parser.add_argument("--topk", type=positive_int, default=DEFAULT_TOPK,
                         help="database images whose matches are merged (default: "
                              "%(default)s)")
@@ -756,14 +833,22 @@ def build_parser() -> argparse.ArgumentParser:
                              "bucket)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of that subsampling (default: %(default)s)")
+    parser.add_argument("--viz", type=pathlib.Path, default=None, metavar="DIR",
+                        help="write pictures there: per query its matches (inliers, outliers, "
+                             "reprojected 3D points), and top_view.png, the map from above "
+                             "with the localised queries")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing --out (and its status table)")
+                        help="replace an existing --out (and its status table, and --viz "
+                             "pictures)")
+
     return parser
 
 
 def load_map(args: argparse.Namespace) -> LocalizationMap:
     overrides = dict(features=args.features, max_keypoints=args.max_keypoints,
                      pixel_convention=args.pixel_convention, undistort=args.undistort)
+    if mapfile.is_map(args.map):
+        return load_map_file(args.map, overrides, args.map_images, args.max_points, args.seed)
     if (args.map / "datasets.yml").is_file():
         return load_dataset_map(args.map, overrides, args.dataset, args.split, args.scene,
                                 args.max_points, args.seed)
@@ -775,8 +860,55 @@ def load_map(args: argparse.Namespace) -> LocalizationMap:
         return load_colmap_map(
             args.map, image_dir, detection, args.max_points, args.seed,
             progress=lambda items: tqdm.tqdm(items, desc="map: detecting", unit="image"))
-    raise ValueError(f"--map {args.map}: neither a COLMAP model directory (cameras, images, "
-                     f"points3D .bin or .txt) nor a prepared dataset (datasets.yml)")
+    raise ValueError(f"--map {args.map}: neither a map file ({mapfile.FILE_NAME}, or a folder "
+                     f"holding one), a COLMAP model directory (cameras, images, points3D .bin "
+                     f"or .txt) nor a prepared dataset (datasets.yml)")
+
+
+def viz_name(name: str) -> str:
+    """A query name as a file name: its file name when absolute (outside the map's image
+    folder), else its path with folders joined by '__'."""
+    path = pathlib.PurePosixPath(name)
+    return path.name if path.is_absolute() else "__".join(path.parts)
+
+
+def write_pictures(viz_dir: pathlib.Path, paths: Sequence[pathlib.Path],
+                   results: Sequence[Localization], localization_map: LocalizationMap
+                   ) -> list[pathlib.Path]:
+    """`<name>.matches.png` per query that got matches, and `top_view.png` (the map's
+    database points and cameras from above, with the localised queries)."""
+    from a2gnn_jax import viz     # deferred: matplotlib
+    written = []
+    for path, result in zip(paths, results):
+        if result.match_pixels is None:
+            continue
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            continue
+        written.append(viz.plot_query_matches(
+            viz_dir / f"{viz_name(result.name)}.matches.png", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+            result.match_pixels, result.match_xyz, result.inlier_mask, result.K, result.R,
+            result.t, title=f"{result.name}: {result.num_inliers} inliers / "
+                            f"{result.num_matches} matches" + ("" if result.success else
+                                                               f" ({result.reason})")))
+    points = {}
+    for image in localization_map.database:
+        for point_id, xyz, color in zip(image.point_ids, image.xyz, image.color3d):
+            points[int(point_id)] = (xyz, color)
+    xyz = np.asarray([value[0] for value in points.values()]).reshape(-1, 3)
+    rgb = np.round((np.asarray([value[1] for value in points.values()]).reshape(-1, 3) + 1)
+                   * 127.5).astype(np.uint8)
+    names = sorted(localization_map.poses)
+    localized = [result for result in results if result.success]
+    written.append(viz.plot_top_view(
+        viz_dir / "top_view.png", xyz, rgb,
+        np.asarray([localization_map.poses[name][0] for name in names]).reshape(-1, 3, 3),
+        np.asarray([localization_map.poses[name][1] for name in names]).reshape(-1, 3),
+        [result.name for result in localized],
+        np.asarray([result.R for result in localized]).reshape(-1, 3, 3),
+        np.asarray([result.t for result in localized]).reshape(-1, 3),
+        title=f"{localization_map.name}: {len(localized)} / {len(results)} queries localised"))
+    return written
 
 
 def run(args: argparse.Namespace) -> int:
@@ -785,6 +917,11 @@ def run(args: argparse.Namespace) -> int:
     if existing and not args.overwrite:
         print(f"error: {', '.join(map(str, existing))} exist(s); pass --overwrite to replace",
               file=sys.stderr)
+        return 2
+    if args.viz is not None and args.viz.exists() and not args.overwrite and (
+            not args.viz.is_dir() or any(args.viz.iterdir())):
+        print(f"error: --viz {args.viz} exists and is not an empty folder; pass --overwrite "
+              f"to write into it", file=sys.stderr)
         return 2
     if args.max_points > max(DEFAULT_BUCKETS):
         print(f"error: --max-points {args.max_points} is above the largest padding bucket "
@@ -796,6 +933,7 @@ def run(args: argparse.Namespace) -> int:
         params, config = load_any_checkpoint(args.checkpoint)
         localization_map = load_map(args)
         pairs = colmap.read_pairs(args.pairs) if args.pairs else None
+        prior_poses = read_poses(args.prior_poses) if args.prior_poses else None
     except (OSError, ValueError, BadSampleError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -810,8 +948,11 @@ def run(args: argparse.Namespace) -> int:
     results = []
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
         results.append(localize_query(path, localization_map, matcher, pairs, args.topk,
-                                      args.focal, args.max_points, args.seed))
+                                      args.focal, args.max_points, args.seed, prior_poses))
     status = write_results(out, results)
+    if args.viz is not None:
+        pictures = write_pictures(args.viz, args.queries, results, localization_map)
+        print(f"{len(pictures)} picture(s) in {args.viz}")
     localized = sum(result.success for result in results)
     print(f"localized {localized} / {len(results)} queries; poses in {out}, per-query "
           f"status in {status}")

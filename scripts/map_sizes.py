@@ -5,7 +5,8 @@ SIFT descriptors and against the model's binary files, per scene.
 
 Per scene (a folder holding `images/` and `sparse/0`):
 - `map build` on its photos (--keep-work): the SIFT database it made (keypoints,
-  descriptors, matches, two-view geometries), its model's .bin files and its map.npz;
+  descriptors, matches, two-view geometries), its model's .bin files and its map.npz
+  (a build already in WORK/<scene>/built, with its database in built-work, is reused);
 - `map export` of the scene's own model: that model's .bin files and its map.npz.
 Prints one markdown row per scene (sizes in kB).
 """
@@ -27,10 +28,11 @@ def kilobytes(path: pathlib.Path) -> float:
 def scene_row(scene_dir: pathlib.Path, work: pathlib.Path) -> str:
     name = scene_dir.name
     built, exported = work / name / "built", work / name / "exported"
-    code = map_cli.main(["build", "--images", str(scene_dir / "images"), "--out", str(built),
-                         "--keep-work", "--overwrite", "--no-progress"])
-    if code != 0:
-        return f"| {name} | build failed (exit {code}) | | | | | | |"
+    if not (built / mapfile.FILE_NAME).is_file():
+        code = map_cli.main(["build", "--images", str(scene_dir / "images"), "--out",
+                             str(built), "--keep-work", "--overwrite", "--no-progress"])
+        if code != 0:
+            return f"| {name} | build failed (exit {code}) | | | | | | | |"
     assert map_cli.main(["export", "--model", str(scene_dir / "sparse/0"), "--images",
                          str(scene_dir / "images"), "--out", str(exported), "--overwrite",
                          "--no-progress"]) == 0

@@ -361,3 +361,17 @@ def test_top_view_up_is_against_the_cameras_down_axis():
     np.testing.assert_allclose(axes @ axes.T, np.eye(2), atol=1e-12)
     np.testing.assert_allclose(np.abs(axes[0]), [1, 0, 0], atol=0.05)   # the main spread
     np.testing.assert_allclose(np.cross(axes[0], axes[1]), up, atol=1e-12)   # from above
+
+
+@pytest.mark.parametrize("num_images, matching", [(3, "exhaustive"), (100, "exhaustive"),
+                                                  (101, "sequential")])
+def test_auto_matching_switches_above_the_exhaustive_limit(num_images, matching):
+    assert build.BuildOptions().matching_for(num_images) == matching
+    assert build.BuildOptions(matching="sequential").matching_for(3) == "sequential"
+
+
+@pytest.mark.parametrize("field, value", [("camera_model", "PINHOL"), ("camera_mode", "rig"),
+                                          ("matching", "vocab_tree"), ("sequential_overlap", 0)])
+def test_build_options_name_the_bad_field(field, value):
+    with pytest.raises(ValueError, match=f"BuildOptions.{field}"):
+        build.BuildOptions(**{field: value})

@@ -453,6 +453,13 @@ COVERED_ELSEWHERE = {
         "tests/test_colmap_prepare.py::test_prepare_then_load_gives_sound_ground_truth",
     "python -m a2gnn_jax.localize --map MAP/sparse/0 *":
         "tests/test_localize.py::test_cli_poses_give_the_errors_evaluate_reports",
+    # Build, localise (with --viz) and view on downscaled fox photos.
+    "python -m a2gnn_jax.map build --images *":
+        "tests/test_map.py::test_build_registers_the_photos_and_writes_the_map",
+    "python -m a2gnn_jax.localize --map mymap *":
+        "tests/test_map.py::test_localize_cli_against_the_map_with_pictures",
+    "python -m a2gnn_jax.map view *":
+        "tests/test_map.py::test_localize_cli_against_the_map_with_pictures",
 }
 
 NOT_RUN = {

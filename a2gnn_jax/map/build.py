@@ -87,6 +87,7 @@ class SfmReport:
         of photos in each other (smaller) model COLMAP made.
       matching: "exhaustive" or "sequential"; seconds: stage -> wall time.
       num_points, mean_reprojection_error (px), mean_track_length: of the kept model.
+      cameras: its cameras, one line each (model, size, parameters).
     """
 
     images: list[str]
@@ -98,6 +99,7 @@ class SfmReport:
     num_points: int = 0
     mean_reprojection_error: float = float("nan")
     mean_track_length: float = float("nan")
+    cameras: list[str] = dataclasses.field(default_factory=list)
 
     @property
     def unregistered(self) -> list[str]:
@@ -115,23 +117,15 @@ def readable_images(image_dir: pathlib.Path) -> tuple[list[str], list[str]]:
     return readable, unreadable
 
 
-def check_photos(image_dir: pathlib.Path, names: Optional[Sequence[str]] = None
-                 ) -> tuple[list[str], list[str]]:
-    """The photos to reconstruct (all readable ones, or those of `names`) and the unreadable.
+def check_photos(image_dir: pathlib.Path) -> tuple[list[str], list[str]]:
+    """The readable photos of `image_dir` and the unreadable files.
 
     Raises:
-      FileNotFoundError: no such folder; ValueError: fewer than `MIN_IMAGES` readable
-        photos, or a name of `names` that is not a readable photo there.
+      FileNotFoundError: no such folder; ValueError: fewer than `MIN_IMAGES` readable.
     """
     if not image_dir.is_dir():
         raise FileNotFoundError(f"--images {image_dir}: no such folder")
     readable, unreadable = readable_images(image_dir)
-    if names is not None:
-        unknown = [name for name in names if name not in set(readable)]
-        if unknown:
-            raise ValueError(f"--images {image_dir}: {len(unknown)} of the photos asked for are "
-                             f"not readable images there: {', '.join(unknown[:5])}")
-        readable = sorted(names)
     if len(readable) < MIN_IMAGES:
         detail = f" ({len(unreadable)} unreadable: {', '.join(unreadable[:5])})" \
             if unreadable else ""
@@ -245,6 +239,10 @@ def run_sfm(image_dir: pathlib.Path, names: Sequence[str], unreadable: Sequence[
     report.num_points = best.num_points3D()
     report.mean_reprojection_error = float(best.compute_mean_reprojection_error())
     report.mean_track_length = float(best.compute_mean_track_length())
+    report.cameras = [f"{camera.model.name} {camera.width}x{camera.height} "
+                      f"{camera.params_info}: "
+                      + ", ".join(f"{value:.6g}" for value in camera.params)
+                      for camera in best.cameras.values()]
     return best, report
 
 
@@ -259,6 +257,10 @@ def summary_lines(report: SfmReport) -> list[str]:
         "time: " + ", ".join(f"{stage} {seconds:.1f} s"
                              for stage, seconds in report.seconds.items()),
     ]
+    shown = report.cameras[:3]
+    lines += [f"camera: {line}" for line in shown]
+    if len(report.cameras) > len(shown):
+        lines.append(f"... {len(report.cameras) - len(shown)} more cameras")
     if report.unreadable:
         lines.append(f"skipped {len(report.unreadable)} unreadable file(s): "
                      f"{', '.join(report.unreadable[:10])}")
