@@ -37,20 +37,21 @@ def parse_args(argv):
     parser.add_argument("--data", help="released-format folder with datasets.yml, or 'synthetic'")
     parser.add_argument("--dataset-entry", help="datasets.yml entry (when it has several)")
     parser.add_argument("--split", default="test")
-    parser.add_argument("--topk", type=int, nargs="+", default=[1])
+    parser.add_argument("--topk", type=cli.positive_int, nargs="+", default=[1])
     parser.add_argument("--merge", choices=("after", "before"), default="after")
-    parser.add_argument("--outlier-rates", type=float, nargs="*", default=[])
-    parser.add_argument("--or-threshold", type=float, default=None,
+    parser.add_argument("--outlier-rates", type=cli.unit_interval, nargs="*", default=[])
+    parser.add_argument("--or-threshold", type=cli.unit_interval, default=None,
                         help="outlier-classifier threshold (default: the model config's, 0.5)")
     parser.add_argument("--oracle", action="store_true", help="evaluate ground-truth matches")
     parser.add_argument("--sift", action="store_true", help="evaluate SIFT mutual nearest neighbours")
     parser.add_argument("--no-baselines", action="store_true",
                         help="with checkpoints, do not add the oracle / SIFT rows")
-    parser.add_argument("--synthetic-queries", type=int, default=SHIPPED_SYNTHETIC_QUERIES)
-    parser.add_argument("--seed", type=int, default=None,
+    parser.add_argument("--synthetic-queries", type=cli.positive_int,
+                        default=SHIPPED_SYNTHETIC_QUERIES)
+    parser.add_argument("--seed", type=cli.seed, default=None,
                         help="sampling seed (default 933 as the reference evaluator)")
-    parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--threads", type=int, default=2, help="PnP-RANSAC threads")
+    parser.add_argument("--batch-size", type=cli.positive_int, default=4)
+    parser.add_argument("--threads", type=cli.positive_int, default=2, help="PnP-RANSAC threads")
     parser.add_argument("--out", type=pathlib.Path, default=None)
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
@@ -89,12 +90,10 @@ def main(argv=None) -> int:
 
     from a2gnn_jax import evaluation
 
-    out_dir = args.out or evaluation.default_out_dir()
-    try:
-        evaluation.check_output_dir(out_dir, args.overwrite)
-    except FileExistsError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    # Every argument and the output folder are checked before the first query runs.
+    out_dir = evaluation.check_output_dir(args.out or evaluation.default_out_dir(),
+                                          args.overwrite)
+    out_dir.mkdir(parents=True, exist_ok=True)
     if args.data == "synthetic":
         dataset = evaluation.synthetic_dataset(args.synthetic_queries, seed=0)
     else:
@@ -128,10 +127,13 @@ def main(argv=None) -> int:
     settings = evaluation.RunSettings(batch_size=args.batch_size, num_threads=args.threads)
     if args.seed is not None:
         settings = dataclasses.replace(settings, seed=args.seed)
-    results = evaluation.run_benchmark(matchers, dataset, topks=args.topk, merge=args.merge,
-                                       outlier_rates=args.outlier_rates, settings=settings,
-                                       progress=not args.no_progress)
-    paths = evaluation.write_results(results, out_dir, overwrite=args.overwrite)
+    # Each finished run is written at once (a later failure keeps it); plots at the end.
+    results = evaluation.run_benchmark(
+        matchers, dataset, topks=args.topk, merge=args.merge,
+        outlier_rates=args.outlier_rates, settings=settings, progress=not args.no_progress,
+        on_run=lambda so_far: evaluation.write_results(so_far, out_dir, overwrite=True,
+                                                       plots=False))
+    paths = evaluation.write_results(results, out_dir, overwrite=True)
     for cache, cache_path in caches:
         cache.save(cache_path)
         print(f"database cache {cache_path}: {len(cache.used)} images, {cache.nbytes / 1e6:.1f} MB "

@@ -34,6 +34,14 @@ def positive_int(text: str) -> int:
     return value
 
 
+def seed(text: str) -> int:
+    """argparse type: a random seed, an integer in [0, 2**32) (numpy's legacy generator)."""
+    value = int(text)
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2**32), got {value}")
+    return value
+
+
 def finite_float(text: str) -> float:
     """argparse type: a finite number (no nan / inf)."""
     value = float(text)

@@ -170,6 +170,11 @@ def load_released_dataset(folder, split: str = "test", entry: Optional[str] = No
             raise
         scenes = gomatch_format.load_scenes(folder, config, split)
         has_descriptors = False
+    if not any(scene.query_ids for scene in scenes):
+        raise BadSampleError(
+            f"{folder / config.data_processed_dir / config.data_file}: dataset {entry!r} split "
+            f"{split!r} has no queries (field qids of scene(s) "
+            f"{[scene.name for scene in scenes]} is empty): nothing to evaluate")
     return Dataset(name=f"{folder.name}:{entry}/{split}", scenes=scenes,
                    has_descriptors=has_descriptors)
 
@@ -668,6 +673,8 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
 def check_output_dir(out_dir, overwrite: bool) -> pathlib.Path:
     """Refuses an output folder that already holds results, unless `overwrite`."""
     out_dir = pathlib.Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FileExistsError(f"{out_dir}: exists and is not a directory; choose another --out")
     existing = [name for name in OUTPUT_FILES if (out_dir / name).exists()]
     if existing and not overwrite:
         raise FileExistsError(f"{out_dir}: already holds {existing}; choose another --out or "
@@ -677,22 +684,27 @@ def check_output_dir(out_dir, overwrite: bool) -> pathlib.Path:
 
 def run_benchmark(matchers: Sequence, dataset: Dataset, topks: Sequence[int] = (1,),
                   merge: str = "after", outlier_rates: Sequence[float] = (),
-                  settings: RunSettings = RunSettings(), progress: bool = True) -> dict:
+                  settings: RunSettings = RunSettings(), progress: bool = True,
+                  on_run: Optional[Callable[[dict], None]] = None) -> dict:
     """Every matcher x top-k run, then the outlier-rate sweep (top-1, merge "before").
 
-    Matchers that need descriptors are skipped when the dataset has none.
+    Matchers that need descriptors are skipped when the dataset has none. `on_run`, if
+    given, gets the results so far after each finished run (to write them at once).
     Returns {"runs": [...], "outlier_rate_runs": [...]}.
     """
     usable = [matcher for matcher in matchers
               if not (matcher.needs_descriptors and not dataset.has_descriptors)]
-    runs = [evaluate_run(matcher, dataset,
-                         dataclasses.replace(settings, topk=int(topk), merge=merge), progress)
-            for matcher in usable for topk in topks]
-    sweep = [evaluate_run(matcher, dataset,
-                          dataclasses.replace(settings, topk=1, merge="before",
-                                              outlier_rate=float(rate)), progress)
-             for matcher in usable for rate in outlier_rates]
-    return {"runs": runs, "outlier_rate_runs": sweep}
+    planned = [("runs", matcher, dataclasses.replace(settings, topk=int(topk), merge=merge))
+               for matcher in usable for topk in topks]
+    planned += [("outlier_rate_runs", matcher,
+                 dataclasses.replace(settings, topk=1, merge="before", outlier_rate=float(rate)))
+                for matcher in usable for rate in outlier_rates]
+    results: dict = {"runs": [], "outlier_rate_runs": []}
+    for kind, matcher, run_settings in planned:
+        results[kind].append(evaluate_run(matcher, dataset, run_settings, progress))
+        if on_run is not None:
+            on_run(results)
+    return results
 
 
 def _fmt(value, digits: int = 2) -> str:
@@ -735,15 +747,25 @@ def per_scene_table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def write_results(results: dict, out_dir, overwrite: bool = False) -> list[pathlib.Path]:
-    """results.json, results.md and the PNG plots under `out_dir`; returns the paths."""
+def _write_text_atomically(path: pathlib.Path, text: str) -> None:
+    staging = path.with_name(f".{path.name}.tmp")
+    staging.write_text(text)
+    staging.replace(path)
+
+
+def write_results(results: dict, out_dir, overwrite: bool = False,
+                  plots: bool = True) -> list[pathlib.Path]:
+    """results.json, results.md (each replaced atomically) and, with `plots`, the PNG
+    plots under `out_dir`; returns the paths."""
     out_dir = check_output_dir(out_dir, overwrite)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / "results.json", out_dir / "results.md"]
-    paths[0].write_text(json.dumps(results, indent=1, allow_nan=False))
-    paths[1].write_text(
+    _write_text_atomically(paths[0], json.dumps(results, indent=1, allow_nan=False))
+    _write_text_atomically(paths[1], (
         f"# Evaluation results\n\n{results_table(results)}\n\n## Per scene\n\n"
-        f"{per_scene_table(results)}\n\n{TIMING_METHOD}\n")
+        f"{per_scene_table(results)}\n\n{TIMING_METHOD}\n"))
+    if not plots:
+        return paths
     paths.append(plot_recall_curves(results, out_dir / "recall_curves.png"))
     if results.get("outlier_rate_runs"):
         paths.append(plot_auc_vs_outlier_rate(results, out_dir / "auc_vs_outlier_rate.png"))

@@ -17,8 +17,10 @@ Exit status 0 only when, in every case: every descriptor array and `ot_scores` i
 within 1e-4 of the array's max magnitude; `knn_idx*`, `mutual_mask` and the -1
 pattern of `match_probs` are identical; `match_probs` is within 1e-4 abs; the loss
 pieces are within 1e-4 relative; every gradient tensor with a real gradient is
-within 1e-3 relative (Frobenius) and each round-off one (biases that a later
-instance norm cancels, listed by the fixtures' READMEs) within 1e-5 abs. Rows marked
+within 1e-3 relative (Frobenius) or has every entry within 1e-6 abs (a floor for
+gradients that are small sums of large terms, docs/parity.md), and each round-off one
+(biases that a later instance norm cancels, listed by the fixtures' READMEs) within
+1e-5 abs. Rows marked
 `info` are reported but not judged. Exit status 2: the inputs could not be read.
 
 Known deliberate difference: with batch > 1 the reference tiles samples cyclically
@@ -33,6 +35,7 @@ import math
 import pathlib
 import re
 import sys
+import zipfile
 from typing import Sequence
 
 import jax
@@ -49,6 +52,7 @@ DESCRIPTOR_REL_TOL = 1e-4
 MATCH_PROBS_ABS_TOL = 1e-4
 LOSS_REL_TOL = 1e-4
 GRAD_REL_TOL = 1e-3
+GRAD_ABS_FLOOR = 1e-6   # a real gradient also passes when every entry is this close
 GRAD_ROUNDOFF_ABS_TOL = 1e-5
 RPTHRES = 0.01        # the fixtures' reprojection threshold of a positive pair
 LOSS_PIECES = ("loss", "loss_log", "loss_cls")
@@ -68,6 +72,25 @@ def case_names(fixtures: pathlib.Path) -> list[str]:
     names = [m.group(1) for p in fixtures.glob("case_*.npz")
              if (m := re.fullmatch(r"case_(\d+x\d+)\.npz", p.name))]
     return sorted(names, key=lambda n: math.prod(int(v) for v in n.split("x")))
+
+
+CASE_KEYS = ("pts2d_bvs", "pts3d_bvs", "color2d", "color3d", "pts3d_world", "R", "t", "K",
+             "matches_bin", "sinkhorn_iters")
+
+
+def read_fixture(path: pathlib.Path, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """Every array of a fixture `.npz`; a truncated or corrupt file, or a missing key, is
+    a ValueError naming the file."""
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            arrays = {key: archive[key] for key in archive.files}
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as err:
+        raise ValueError(f"{path}: unreadable or truncated fixture "
+                         f"({type(err).__name__}: {err})") from err
+    missing = [key for key in required if key not in arrays]
+    if missing:
+        raise ValueError(f"{path}: fixture lacks the array(s) {missing}")
+    return arrays
 
 
 def case_batch(case: dict) -> dict[str, np.ndarray]:
@@ -162,9 +185,9 @@ def compare_gradients(ours: dict, ref: dict) -> tuple[list[dict], dict]:
         else:
             ref_norm = float(np.linalg.norm(r))
             rel = float(np.linalg.norm(g - r)) / ref_norm if ref_norm > 0 else math.inf
-            per_tensor[name] = {"kind": "real", "rel_frobenius": rel,
-                                "max_abs": float(np.max(np.abs(g - r))),
-                                "ok": bool(rel <= GRAD_REL_TOL)}
+            max_abs = float(np.max(np.abs(g - r))) if g.size else 0.0
+            per_tensor[name] = {"kind": "real", "rel_frobenius": rel, "max_abs": max_abs,
+                                "ok": bool(rel <= GRAD_REL_TOL or max_abs <= GRAD_ABS_FLOOR)}
     real = {k: v for k, v in per_tensor.items() if v["kind"] == "real"}
     roundoff = {k: v for k, v in per_tensor.items() if v["kind"] == "roundoff"}
     worst_real = max(real, key=lambda k: real[k]["rel_frobenius"]) if real else None
@@ -218,7 +241,7 @@ def run_parity(checkpoint: pathlib.Path, fixtures: pathlib.Path, config: ModelCo
     report = {"checkpoint": str(checkpoint), "fixtures": str(fixtures),
               "architecture": architecture, "cases": {}}
     for name in names:
-        case = dict(np.load(fixtures / f"case_{name}.npz"))
+        case = read_fixture(fixtures / f"case_{name}.npz", CASE_KEYS)
         batch = case_batch(case)
         iters = int(case["sinkhorn_iters"])
         grads_path = fixtures / f"grads_{name}.npz"
@@ -227,7 +250,7 @@ def run_parity(checkpoint: pathlib.Path, fixtures: pathlib.Path, config: ModelCo
             (_, (pieces, outputs)), grads = gradient(params, batch, iters)
             grad_sd = torch_mapping.params_to_state_dict(jax.device_get(grads), config,
                                                          include_aliases=False)
-            grad_rows, per_tensor = compare_gradients(grad_sd, dict(np.load(grads_path)))
+            grad_rows, per_tensor = compare_gradients(grad_sd, read_fixture(grads_path))
         else:
             _, (pieces, outputs) = forward(params, batch, iters)
             grad_rows = []

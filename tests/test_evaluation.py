@@ -12,7 +12,7 @@ import pytest
 from a2gnn_jax import evaluation
 from a2gnn_jax import model as model_lib
 from a2gnn_jax.config import ModelConfig
-from a2gnn_jax.data.records import Sample
+from a2gnn_jax.data.records import BadSampleError, Sample
 from conftest import REPO_ROOT, require_shared
 
 # evaluate.py is a top-level script, not part of the package.
@@ -301,3 +301,58 @@ def test_no_arguments_without_shipped_weights_exits_2(tmp_path, monkeypatch, cap
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="no_such.ckpt"):
         evaluation.load_checkpoint(tmp_path / "no_such.ckpt")
+
+
+# ------------------------------------------------------------------- bad input, kept work
+
+@pytest.mark.parametrize("bad", [["--topk", "1", "0"], ["--or-threshold", "nan"],
+                                 ["--outlier-rates", "2"], ["--batch-size", "0"],
+                                 ["--seed", "-1"]])
+def test_bad_arguments_are_refused_before_any_query(tmp_path, capsys, bad):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.main(["--oracle", "--data", "synthetic", "--out", str(out)] + bad)
+    assert exit_info.value.code == 2
+    assert bad[0] in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_out_naming_a_file_is_refused_before_the_data_is_read(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "results"
+    out.write_text("mine")
+    monkeypatch.setattr(evaluation, "synthetic_dataset",
+                        lambda *a, **k: pytest.fail("the data was read before --out was checked"))
+
+    assert evaluate.main(["--oracle", "--data", "synthetic", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(out) in err and "not a directory" in err
+    assert out.read_text() == "mine"
+
+
+def test_finished_runs_are_written_when_a_later_run_fails(tmp_path, capsys, monkeypatch):
+    real_run = evaluation.evaluate_run
+
+    def failing_second_run(matcher, dataset, settings, progress=True):
+        if settings.topk == 2:
+            raise ValueError("second run: bad sample")
+        return real_run(matcher, dataset, settings, progress)
+
+    monkeypatch.setattr(evaluation, "evaluate_run", failing_second_run)
+    out = tmp_path / "out"
+    assert evaluate.main(["--oracle", "--data", "synthetic", "--synthetic-queries", "2",
+                          "--topk", "1", "2", "--out", str(out), "--no-progress"]) == 2
+    assert "error: second run: bad sample" in capsys.readouterr().err
+    results = json.loads((out / "results.json").read_text())
+    assert [run["topk"] for run in results["runs"]] == [1]
+    assert results["runs"][0]["n_queries"] == 2
+
+
+def test_dataset_without_queries_is_an_error(tmp_path):
+    from a2gnn_jax.data import gomatch_format
+    scene = evaluation.synthetic_dataset(1, seed=0).scenes[0]
+    scene.query_ids = []
+    gomatch_format.write_released_format(tmp_path, "empty", [scene], "test")
+
+    with pytest.raises(BadSampleError, match=r"empty_2d3d.npy: dataset 'empty' split 'test' "
+                                             r"has no queries"):
+        evaluation.load_released_dataset(tmp_path)

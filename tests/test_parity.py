@@ -254,7 +254,35 @@ def test_cli_reports_unreadable_inputs_with_exit_2(tmp_path, capsys):
     status = parity.main(["--checkpoint", str(tmp_path / "missing.ckpt"),
                           "--fixtures", str(tmp_path)])
     assert status == 2
-    assert capsys.readouterr().err.startswith("parity: error:")
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "missing.ckpt" in err and err.count("\n") == 1
+
+
+def test_truncated_fixture_is_refused_naming_the_file(tmp_path, capsys):
+    directory = require_shared("parity")
+    truncated = tmp_path / "case_10x12.npz"
+    truncated.write_bytes((directory / "case_10x12.npz").read_bytes()[:-200])
+    with pytest.raises(ValueError, match="case_10x12.npz: unreadable or truncated fixture"):
+        parity.read_fixture(truncated, parity.CASE_KEYS)
+
+    status = parity.main(["--checkpoint", str(directory / "reference.ckpt"),
+                          "--fixtures", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert status == 2 and err.count("\n") == 1
+    assert f"error: {truncated}: unreadable or truncated fixture" in err
+
+
+@pytest.mark.parametrize("offset,ok", [(5e-7, True), (2e-6, False)])
+def test_real_gradient_passes_by_relative_error_or_the_absolute_floor(offset, ok):
+    # A tiny bias gradient: 5e-7 off is 5e-3 relative, yet every entry is within 1e-6.
+    reference = {"matcher.attn.proj.0.bias": np.array([1e-4, -1e-4, 0.0])}
+    ours = {name: value + offset for name, value in reference.items()}
+    big = {"matcher.attn.proj.0.weight": np.full(3, 10.0)}
+    rows, per_tensor = parity.compare_gradients({**ours, **big}, {**reference, **big})
+
+    result = per_tensor["matcher.attn.proj.0.bias"]
+    assert result["kind"] == "real" and result["rel_frobenius"] > parity.GRAD_REL_TOL
+    assert result["ok"] is ok and rows[0]["ok"] is ok
 
 
 def test_format_report_last_line():
