@@ -29,6 +29,19 @@ def require_shared(relative: str) -> pathlib.Path:
     return path
 
 
+@pytest.fixture(scope="session", autouse=True)
+def scene_store_cache(tmp_path_factory):
+    """Scene stores the tests build (data.scene_store) go to a temporary folder, not the
+    user's cache; subprocesses inherit it."""
+    before = os.environ.get("A2GNN_CACHE")
+    os.environ["A2GNN_CACHE"] = str(tmp_path_factory.mktemp("a2gnn_cache"))
+    yield
+    if before is None:
+        os.environ.pop("A2GNN_CACHE", None)
+    else:
+        os.environ["A2GNN_CACHE"] = before
+
+
 @pytest.fixture(scope="session")
 def shared_dir() -> pathlib.Path:
     return require_shared("")

@@ -4,7 +4,9 @@ A source has `__len__` and `get(index, rng) -> Sample` (what `batching.SampleLoa
 needs). Two kinds and their mix:
 
 * `ReleasedSource`: the (scene, query) items of scenes in the released GoMatch layout,
-  each turned into a sample by `samples.build_sample` (the reference loader's steps).
+  each turned into a sample by `samples.build_sample` (the reference loader's steps);
+  `StoredReleasedSource` the same read lazily from a `scene_store.SceneStore` (what
+  experiments use: memory independent of the number of scenes).
 * `synthetic.SyntheticSource` (data/synthetic.py): procedurally generated scenes.
 * `MixedSource`: several sources drawn with fixed weights (training). Which source and
   which of its items index `i` stands for is a function of (seed, i) alone, so a resumed
@@ -22,7 +24,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from a2gnn_jax.config import ConfigError
-from a2gnn_jax.data import gomatch_format
+from a2gnn_jax.data import gomatch_format, scene_store
 from a2gnn_jax.data.records import Sample, Scene
 from a2gnn_jax.data.samples import build_sample
 
@@ -111,10 +113,29 @@ class ReleasedSource:
             raise IndexError(f"ReleasedSource: index {index} outside 0..{len(self.items) - 1}")
         scene_index, query_id = self.items[index]
         rng = np.random.default_rng(index) if rng is None else rng
-        return build_sample(self.scenes[scene_index], query_id, topk=self.topk, merge="before",
+        return build_sample(self.query_scene(scene_index, query_id), query_id, topk=self.topk,
+                            merge="before",
                             npts=self.npts, outlier_rate=self.outlier_rate,
                             inls2d_thres=self.inls2d_thres, rng=rng,
                             random_topk=self.random_topk)
+
+
+    def query_scene(self, scene_index: int, query_id) -> Scene:
+        """The scene a query's sample is built from."""
+        return self.scenes[scene_index]
+
+
+class StoredReleasedSource(ReleasedSource):
+    """`ReleasedSource` over a `scene_store.SceneStore`: the same samples, each built from
+    its query's part of the scene, read when asked for (memory independent of the
+    number of scenes). Arguments as `ReleasedSource`, `store` instead of `scenes`."""
+
+    def __init__(self, store, mode: str, **kwargs):
+        super().__init__(store.scenes, mode, **kwargs)
+        self.store = store
+
+    def query_scene(self, scene_index: int, query_id) -> Scene:
+        return self.store.query_scene(scene_index, query_id)
 
 
 class MixedSource:
@@ -192,7 +213,8 @@ class ConcatSource:
 
 
 # --------------------------------------------------------------------- from the config
-def _released_scenes(source_config, data_root: str, where: str) -> list[Scene]:
+def _released_store(source_config, data_root: str, where: str):
+    """The lazily read `SceneStore` of a released source (built on first use)."""
     root = pathlib.Path(source_config.root).expanduser()
     if data_root and not root.is_absolute():
         root = pathlib.Path(data_root).expanduser() / root
@@ -202,16 +224,14 @@ def _released_scenes(source_config, data_root: str, where: str) -> list[Scene]:
         raise FileNotFoundError(f"{where}: datasets_yml {yml} not found (root={root})")
     dataset = gomatch_format.read_dataset_config(yml, source_config.dataset)
     # Unreadable items are left out (and reported) instead of stopping a long run.
-    skipped = gomatch_format.SkipCounter()
-    scenes = gomatch_format.load_scenes(root, dataset, source_config.split,
-                                        source_config.keypoints, on_bad="skip",
-                                        skipped=skipped)
-    if skipped.total:
-        print(f"{where}: {skipped}")
-    if not scenes:
+    store = scene_store.SceneStore(scene_store.build_store(
+        root, dataset, source_config.split, source_config.keypoints, on_bad="skip"))
+    if store.meta["skipped_text"]:
+        print(f"{where}: {store.meta['skipped_text']}")
+    if not len(store):
         raise ValueError(f"{where}: dataset {source_config.dataset!r} split "
                          f"{source_config.split!r} under {root}: no readable scene")
-    return scenes
+    return store
 
 
 def build_one_source(source_config, data_config, mode: str, where: str = "data"):
@@ -240,15 +260,16 @@ def build_one_source(source_config, data_config, mode: str, where: str = "data")
                                npts=tuple(npts), outlier_rate=tuple(outlier_rate),
                                inls2d_thres=data_config.inls2d_thres,
                                cache_size=source_config.cache_scenes)
-    scenes = _released_scenes(source_config, data_config.root, where)
+    store = _released_store(source_config, data_config.root, where)
     queries = {scene.name: select_queries(scene, source_config.query_names,
                                           source_config.exclude_names,
                                           source_config.only_query_every,
                                           source_config.exclude_query_every)
-               for scene in scenes}
-    source = ReleasedSource(scenes, mode, topk=topk, npts=npts,
-                            outlier_rate=outlier_rate, inls2d_thres=data_config.inls2d_thres,
-                            random_topk=random_topk, queries=queries)
+               for scene in store.scenes}
+    source = StoredReleasedSource(store, mode, topk=topk, npts=npts,
+                                  outlier_rate=outlier_rate,
+                                  inls2d_thres=data_config.inls2d_thres,
+                                  random_topk=random_topk, queries=queries)
     if len(source) == 0:
         raise ValueError(f"{where}: dataset {source_config.dataset!r} under "
                          f"{source_config.root}: no query left after the query filters")
