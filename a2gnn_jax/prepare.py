@@ -120,6 +120,8 @@ def summary_lines(scene, report: colmap.PrepareReport) -> list[str]:
     if report.missing_images:
         lines.append(f"skipped {len(report.missing_images)} registered image(s) whose file is "
                      f"missing or unreadable: {_names(report.missing_images)}")
+    for name, reason in report.broken_images.items():
+        lines.append(f"skipped image {name}: {reason}")
     for name, reason in report.dropped_queries.items():
         lines.append(f"query {name} dropped: {reason}")
     if report.unknown_pair_names:

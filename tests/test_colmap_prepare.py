@@ -335,6 +335,20 @@ def test_corrupt_and_unregistered_files_reported(fox_dir, tmp_path):
     assert "extra.png" in lines and "0004.jpg" in lines
 
 
+def test_truncated_image_is_refused_not_half_used(fox_dir, tmp_path):
+    images = link_images(fox_dir, tmp_path / "images", ["0001.jpg"])
+    data = (fox_dir / "images" / "0002.jpg").read_bytes()
+    (images / "0002.jpg").write_bytes(data[:len(data) // 2])   # OpenCV decodes the top half
+    colmap.quiet_pycolmap()
+    options = colmap.PrepareOptions(query_names=("0001.jpg", "0002.jpg"))
+    scene, report = colmap.build_scene(fox_dir / "sparse/0", images, "fox", options)
+    assert [record.name for record in scene.images.values()] == ["0001.jpg"]
+    assert list(report.broken_images) == ["0002.jpg"]
+    assert "0002.jpg: truncated or corrupt image file" in report.broken_images["0002.jpg"]
+    assert report.dropped_queries["0002.jpg"] == report.broken_images["0002.jpg"]
+    assert "skipped image 0002.jpg: " in "\n".join(prepare.summary_lines(scene, report))
+
+
 def test_image_size_mismatch_is_an_error(fox_dir, tmp_path):
     images = tmp_path / "images"
     images.mkdir()

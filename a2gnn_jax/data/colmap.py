@@ -34,6 +34,7 @@ from typing import Callable, Iterable, Optional, Sequence
 
 import cv2
 import numpy as np
+import PIL.Image
 import pycolmap
 
 from a2gnn_jax.data.records import ImageRecord, Scene
@@ -142,6 +143,8 @@ class PrepareReport:
     Attributes:
       missing_images: names of registered images whose file is missing or unreadable
         (left out of the scene).
+      broken_images: name -> reason, for registered images whose file is truncated or
+        corrupt (left out of the scene).
       unregistered_images: image files under the image directory, or images of the model,
         that have no pose in the model (ignored).
       dropped_queries: name -> reason, for requested queries that could not be used.
@@ -150,6 +153,7 @@ class PrepareReport:
     """
 
     missing_images: list[str] = dataclasses.field(default_factory=list)
+    broken_images: dict[str, str] = dataclasses.field(default_factory=dict)
     unregistered_images: list[str] = dataclasses.field(default_factory=list)
     dropped_queries: dict[str, str] = dataclasses.field(default_factory=dict)
     unknown_pair_names: list[str] = dataclasses.field(default_factory=list)
@@ -425,6 +429,28 @@ def pinhole_prior_camera(width: int, height: int, focal: Optional[float] = None
                            params=[focal, width / 2, height / 2])
 
 
+class BrokenImageError(ValueError):
+    """An image file that is truncated or cannot be decoded in full."""
+
+
+def check_image_complete(path: pathlib.Path) -> None:
+    """Refuses a truncated or corrupt image file by decoding it in full with Pillow, which
+    raises where OpenCV only warns and returns the rows it could read.
+
+    A format Pillow does not know is left to OpenCV.
+
+    Raises:
+      BrokenImageError: naming the file and the decoder's reason.
+    """
+    try:
+        with PIL.Image.open(path) as image:
+            image.load()
+    except PIL.UnidentifiedImageError:
+        return
+    except (OSError, SyntaxError, ValueError, PIL.Image.DecompressionBombError) as error:
+        raise BrokenImageError(f"{path}: truncated or corrupt image file ({error})") from error
+
+
 def detect_image(path: str | pathlib.Path, camera: pycolmap.Camera, options: PrepareOptions
                  ) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Keypoints of one image as the scenes of `build_scene` hold them.
@@ -438,12 +464,14 @@ def detect_image(path: str | pathlib.Path, camera: pycolmap.Camera, options: Pre
       detected location), descriptors (n, 128) float32; None when the file is missing or
       unreadable.
     Raises:
+      BrokenImageError: the file is truncated or corrupt (`check_image_complete`).
       ValueError: the image size differs from the camera's.
     """
     path = pathlib.Path(path)
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
     if bgr is None:
         return None
+    check_image_complete(path)
     height, width = bgr.shape[:2]
     if (width, height) != (camera.width, camera.height):
         raise ValueError(f"{path}: image is {width}x{height} but its camera {camera.camera_id} "
@@ -500,7 +528,8 @@ def _choose_queries(model: ColmapModel, available: dict[str, int], options: Prep
         if name not in registered:
             report.dropped_queries[name] = "not registered in the model"
         elif name not in available:
-            report.dropped_queries[name] = "image file missing or unreadable"
+            report.dropped_queries[name] = report.broken_images.get(
+                name, "image file missing or unreadable")
         else:
             query_ids.append(available[name])
     return query_ids
@@ -538,7 +567,11 @@ def build_scene(model_dir: str | pathlib.Path, image_dir: str | pathlib.Path, sc
     ordered = sorted(model.images.values(), key=lambda image: image.name)
     records: dict[int, ImageRecord] = {}
     for model_image in (progress(ordered) if progress is not None else ordered):
-        detected = detect_image(image_dir / model_image.name, model_image.camera, options)
+        try:
+            detected = detect_image(image_dir / model_image.name, model_image.camera, options)
+        except BrokenImageError as error:
+            report.broken_images[model_image.name] = str(error)
+            continue
         if detected is None:
             report.missing_images.append(model_image.name)
             continue
