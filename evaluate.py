@@ -110,7 +110,7 @@ def main(argv=None) -> int:
                 args.database_cache, params, config)
             caches.append((cache, cache_path))
             print(status)
-        label = str(checkpoint) if args.precision == "float32" else f"{checkpoint} [{args.precision}]"
+        label = str(checkpoint) + ("" if args.precision == "float32" else f" [{args.precision}]")
         matchers.append(evaluation.NetworkMatcher(params, config, label=label,
                                                   database_cache=cache,
                                                   threshold=args.or_threshold))

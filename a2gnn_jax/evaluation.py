@@ -354,22 +354,30 @@ def _accepted_cells(match_probs: jax.Array, threshold: float) -> tuple[jax.Array
 
 class NetworkMatcher:
     """Our A2GNN module with given parameters; a match = a mutual-assignment pair whose
-    outlier-classifier probability exceeds `threshold` (threshold <= 0: every pair)."""
+    outlier-classifier probability exceeds `threshold` (threshold <= 0: every pair).
+
+    With a `database_cache` (`database_cache.DatabaseCache` of the same parameters and
+    config) the database images' part of the network comes from the cache (computed
+    there on a miss); same outputs up to float32 round-off.
+    """
 
     needs_descriptors = False
     network = True
 
     def __init__(self, params, config: ModelConfig, label: str,
-                 threshold: Optional[float] = None):
+                 threshold: Optional[float] = None, database_cache=None):
         self.params = params
         self.config = config
         self.label = label
         self.threshold = config.match_threshold if threshold is None else float(threshold)
+        if database_cache is not None and database_cache.config != config:
+            raise ValueError(f"{label}: the database cache was made for another model config")
+        self.database_cache = database_cache
         module = model_lib.A2GNN(config)
         threshold_value = self.threshold
 
-        def forward(params, inputs):
-            outputs = model_lib.apply_matcher(module, {"params": params}, inputs)
+        def forward(params, inputs, database_state):
+            outputs = model_lib.apply_matcher(module, {"params": params}, inputs, database_state)
             return _accepted_cells(outputs["match_probs"], threshold_value)
 
         self._forward = _CompiledByShape(forward)
@@ -391,9 +399,14 @@ class NetworkMatcher:
             inputs.update({key: np.asarray(inputs[key])[:1] for key in keys2d})
         return inputs
 
+    def database_state(self, batch: dict) -> Optional[dict]:
+        """The batch's `database_state` from the cache (None without one)."""
+        return None if self.database_cache is None else self.database_cache.states(batch)
+
     def match(self, batch: dict) -> tuple[np.ndarray, np.ndarray]:
         model_lib.check_batch(batch, self.config)
-        accepted, scores = self._forward(self.params, self.inputs(batch))
+        accepted, scores = self._forward(self.params, self.inputs(batch),
+                                         self.database_state(batch))
         return np.asarray(accepted), np.asarray(scores)
 
     def time_stages(self, batch: dict, repeats: int = 1) -> dict[str, float]:
@@ -409,13 +422,14 @@ class NetworkMatcher:
             return desc2d, desc3d, scores, rejection(params, inputs, desc2d, desc3d, scores)
 
         desc2d, desc3d, scores, _ = jax.block_until_ready(run_all())   # compiles every stage
-        jax.block_until_ready(self._forward(params, inputs))
+        state = self.database_state(batch)
+        jax.block_until_ready(self._forward(params, inputs, state))
         calls = {
             "encoder": lambda: encoder(params, inputs),
             "attention": lambda: attention(params, inputs, desc2d, desc3d),
             "ot": lambda: transport(params, inputs, desc2d, desc3d),
             "outlier_rejection": lambda: rejection(params, inputs, desc2d, desc3d, scores),
-            "network_isolated": lambda: self._forward(params, inputs),
+            "network_isolated": lambda: self._forward(params, inputs, state),
         }
         times = {}
         for stage, call in calls.items():
@@ -459,12 +473,19 @@ def stage_functions(config: ModelConfig) -> tuple[Callable, Callable, Callable, 
     return tuple(jax.jit(function) for function in (encoder, attention, transport, rejection))
 
 
-def load_checkpoint(path) -> tuple[dict, ModelConfig]:
-    """(params, ModelConfig) of our orbax directory or a reference `.ckpt` (`convert`)."""
+def load_checkpoint(path, precision: Optional[str] = None) -> tuple[dict, ModelConfig]:
+    """(params, ModelConfig) of our orbax directory or a reference `.ckpt` (`convert`).
+
+    `precision` ("float32" / "bfloat16") sets the config's compute_dtype: an execution
+    setting, so a checkpoint saved in either precision runs in either.
+    """
     path = pathlib.Path(path)
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path}: no such file or directory")
-    return load_any_checkpoint(path)
+    params, config = load_any_checkpoint(path)
+    if precision is not None:
+        config = dataclasses.replace(config, compute_dtype=precision)
+    return params, config
 
 
 # ----------------------------------------------------------------------------- one query
@@ -645,6 +666,7 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
         "merge": settings.merge,
         "outlier_rate": settings.outlier_rate,
         "or_threshold": getattr(matcher, "threshold", None),
+        "precision": matcher.config.compute_dtype if matcher.network else None,
         "n_queries": summary["n_queries"],
         "failed": summary["failed"],
         "auc_px": summary["auc_px"],

@@ -8,10 +8,18 @@ so a padded entry never changes a valid one; padded outputs are set to 0.
 
 Parameter initialisation follows torch's Conv default (uniform in +-1/sqrt(fan_in) for
 weights and biases), so that training from scratch starts where the reference starts.
+
+Precision: every module's `dtype` is the dtype of its matmul inputs (`dense`, `product`).
+float32 (the default) is the parity path. With bfloat16 the feature matmuls, edge
+convolutions and attention products take bfloat16 inputs and accumulate in float32
+(`preferred_element_type`); parameters, instance norms, softmax and everything outside
+the matmuls stay float32, and so do the products on raw coordinates, colours and
+angles (2-4 input channels: negligible work, and their inputs are the geometry).
 """
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -23,6 +31,22 @@ from a2gnn_jax.config import ModelConfig
 INSTANCE_NORM_EPS = 1e-5
 LEAKY_SLOPE = 0.2
 L2_NORMALIZE_EPS = 1e-12
+
+
+def dense(x: jax.Array, kernel: jax.Array, dtype: Any = jnp.float32) -> jax.Array:
+    """`x @ kernel` with inputs in `dtype`, accumulated and returned in float32."""
+    return product("...i,io->...o", x, kernel, dtype)
+
+
+def product(spec: str, a: jax.Array, b: jax.Array, dtype: Any = jnp.float32) -> jax.Array:
+    """`jnp.einsum(spec, a, b)` with inputs in `dtype`, accumulated and returned in float32.
+
+    float32 is the plain product (the parity path, bit-unchanged).
+    """
+    if jnp.dtype(dtype) == jnp.float32:
+        return a @ b if spec == "...i,io->...o" else jnp.einsum(spec, a, b)
+    return jnp.einsum(spec, a.astype(dtype), b.astype(dtype),
+                      preferred_element_type=jnp.float32)
 
 
 def masked_instance_norm(x: jax.Array, mask: jax.Array, eps: float = INSTANCE_NORM_EPS) -> jax.Array:
@@ -128,12 +152,13 @@ class PointConv(nn.Module):
     features: int
     use_bias: bool = True
     zero_bias_init: bool = False   # the reference zeroes the bias of the cross MLP's last conv
+    dtype: Any = jnp.float32       # of the matmul inputs (module docstring)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel, bias = _linear_params(self, x.shape[-1], self.features, self.use_bias,
                                       self.zero_bias_init)
-        y = x @ kernel
+        y = dense(x, kernel, self.dtype)
         return y if bias is None else y + bias
 
 
@@ -165,6 +190,7 @@ class EdgeConv(nn.Module):
     features: int
     ring_size: int = 1
     use_bias: bool = True
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: jax.Array, idx: jax.Array) -> jax.Array:
@@ -179,8 +205,8 @@ class EdgeConv(nn.Module):
         kernel = kernel.reshape(self.ring_size, 2, channels, self.features)
         w_centre, w_diff = kernel[:, 0], kernel[:, 1]
 
-        centre = x @ jnp.sum(w_centre - w_diff, axis=0)                       # (B, N, F)
-        per_position = jnp.einsum("bnc,tcf->bntf", x, w_diff)                  # (B, N, r, F)
+        centre = dense(x, jnp.sum(w_centre - w_diff, axis=0), self.dtype)     # (B, N, F)
+        per_position = product("bnc,tcf->bntf", x, w_diff, self.dtype)         # (B, N, r, F)
         # Neighbour slot s = g*r + t reads row idx[s] of position t's projection.
         position = jnp.arange(num_neighbors, dtype=idx.dtype) % self.ring_size
         flat_idx = idx * self.ring_size + position
@@ -203,6 +229,7 @@ class ResidualBlock(nn.Module):
     point-wise input layer), the first product runs on the narrow x0 instead.
     """
     features: int
+    dtype: Any = jnp.float32       # of the feature matmuls; the raw-input product is float32
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array,
@@ -212,12 +239,12 @@ class ResidualBlock(nn.Module):
         w_conv2, _ = PointConvWeights(self.features, name="conv2")(self.features)
         first = w_pre @ w_conv1
         if raw_input is None:
-            h = x @ first
+            h = dense(x, first, self.dtype)
         else:
             raw_x, raw_kernel = raw_input
             h = raw_x @ (raw_kernel @ first)
         h = masked_instance_norm(h, mask)
-        h = masked_instance_norm(h @ w_conv2, mask)
+        h = masked_instance_norm(dense(h, w_conv2, self.dtype), mask)
         return x + nn.relu(h)
 
 
@@ -225,6 +252,7 @@ class PointResNet(nn.Module):
     """`conv_in` then `num_blocks` residual blocks, per point. (B, N, C_in) -> (B, N, F)."""
     features: int
     num_blocks: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
@@ -233,7 +261,7 @@ class PointResNet(nn.Module):
         for i in range(self.num_blocks):
             # conv_in is linear: the first block's first product runs on the raw input.
             raw_input = (x, w_in) if i == 0 else None
-            h = ResidualBlock(self.features, name=f"block_{i}")(h, mask, raw_input)
+            h = ResidualBlock(self.features, self.dtype, name=f"block_{i}")(h, mask, raw_input)
         return jnp.where(mask[..., None], h, 0.0)
 
 
@@ -248,18 +276,21 @@ class RingAggregation(nn.Module):
     features: int
     num_groups: int
     from_edges: bool
+    dtype: Any = jnp.float32       # the angle input's ring_conv stays float32
 
     @nn.compact
     def __call__(self, x: jax.Array, graph: graph_lib.KnnGraph, mask: jax.Array) -> jax.Array:
         batch, num_points, num_neighbors = graph.idx.shape
         ring_size = num_neighbors // self.num_groups
         if self.from_edges:
-            h = EdgeConv(self.features, ring_size=ring_size, name="ring_conv")(x, graph.idx)
+            h = EdgeConv(self.features, ring_size=ring_size, dtype=self.dtype,
+                         name="ring_conv")(x, graph.idx)
         else:
             h = PointConv(self.features, name="ring_conv")(graph_lib.group_rings(x, self.num_groups))
         ring_mask = jnp.all(graph.valid.reshape(batch, num_points, self.num_groups, ring_size), axis=-1)
         h = nn.relu(masked_instance_norm(h, ring_mask))
-        h = PointConv(self.features, name="ring_merge")(h.reshape(batch, num_points, -1))
+        h = PointConv(self.features, dtype=self.dtype, name="ring_merge")(
+            h.reshape(batch, num_points, -1))
         return nn.relu(masked_instance_norm(h, mask))
 
 
@@ -276,26 +307,31 @@ class SelfLayer(nn.Module):
                  graph: graph_lib.KnnGraph) -> tuple[jax.Array, dict]:
         """x: (B, N, D); coords: (B, N, 2); mask: (B, N). Returns ((B, N, D), aux arrays)."""
         cfg = self.config
+        dtype = jnp.dtype(cfg.compute_dtype)
         dim = x.shape[-1]
         aux = {}
         out = jnp.zeros_like(x)
         if cfg.use_annular_branch:
-            a1 = RingAggregation(dim, cfg.num_groups, from_edges=True, name="annular1")(x, graph, mask)
-            a2 = RingAggregation(dim, cfg.num_groups, from_edges=True, name="annular2")(a1, graph, mask)
+            a1 = RingAggregation(dim, cfg.num_groups, from_edges=True, dtype=dtype,
+                                 name="annular1")(x, graph, mask)
+            a2 = RingAggregation(dim, cfg.num_groups, from_edges=True, dtype=dtype,
+                                 name="annular2")(a1, graph, mask)
             if cfg.use_angle_embedding:
                 # The reference applies the same angle encoder in both rounds, on the same graph.
                 angles = graph_lib.cosine_angles(coords, graph)[..., None]
-                angle_code = RingAggregation(dim, cfg.num_groups, from_edges=False,
+                angle_code = RingAggregation(dim, cfg.num_groups, from_edges=False, dtype=dtype,
                                              name="angle_encoder")(angles, graph, mask)
                 a1, a2 = a1 + angle_code, a2 + angle_code
-            h = PointConv(dim, use_bias=False, name="annular_merge")(jnp.concatenate([x, a1, a2], -1))
+            h = PointConv(dim, use_bias=False, dtype=dtype, name="annular_merge")(
+                jnp.concatenate([x, a1, a2], -1))
             out = out + nn.leaky_relu(masked_instance_norm(h, mask), LEAKY_SLOPE)
         if cfg.use_maxpool_branch:
-            h1 = EdgeConv(dim, use_bias=False, name="edge_conv1")(x, graph.idx)
+            h1 = EdgeConv(dim, use_bias=False, dtype=dtype, name="edge_conv1")(x, graph.idx)
             m1 = normalized_leaky_max(h1, graph.valid)
-            h2 = EdgeConv(2 * dim, use_bias=False, name="edge_conv2")(m1, graph.idx)
+            h2 = EdgeConv(2 * dim, use_bias=False, dtype=dtype, name="edge_conv2")(m1, graph.idx)
             m2 = normalized_leaky_max(h2, graph.valid)
-            h = PointConv(dim, use_bias=False, name="maxpool_merge")(jnp.concatenate([x, m1, m2], -1))
+            h = PointConv(dim, use_bias=False, dtype=dtype, name="maxpool_merge")(
+                jnp.concatenate([x, m1, m2], -1))
             out = out + nn.leaky_relu(masked_instance_norm(h, mask), LEAKY_SLOPE)
             aux = {"x1": m1, "x2": m2}
         return jnp.where(mask[..., None], out, 0.0), aux
@@ -314,12 +350,13 @@ def merge_heads(x: jax.Array) -> jax.Array:
 
 
 def masked_multihead_attention(query: jax.Array, key: jax.Array, value: jax.Array,
-                               key_mask: jax.Array) -> jax.Array:
+                               key_mask: jax.Array, dtype: Any = jnp.float32) -> jax.Array:
     """Scaled dot-product attention, softmax over the valid source points.
 
     Args:
       query: (B, N, d, H); key, value: (B, M, d, H) (heads split by `split_heads`).
       key_mask: (B, M) bool.
+      dtype: of both products' inputs; the scores and the softmax are float32.
     Returns:
       (B, N, d, H).
     """
@@ -328,12 +365,12 @@ def masked_multihead_attention(query: jax.Array, key: jax.Array, value: jax.Arra
     # (contracting the interleaved layout directly is several times slower on CPU).
     to_head_major = lambda x: jnp.transpose(x, (0, 3, 1, 2))
     query = to_head_major(query) / math.sqrt(head_dim)
-    scores = jnp.einsum("bhnd,bhmd->bhnm", query, to_head_major(key))
+    scores = product("bhnd,bhmd->bhnm", query, to_head_major(key), dtype)
     # A padded source gets the lowest float (weight exactly 0 after the max shift);
     # an all-padding filler sample stays finite.
     scores = jnp.where(key_mask[:, None, None, :], scores, jnp.finfo(scores.dtype).min)
     prob = jax.nn.softmax(scores, axis=-1)
-    message = jnp.einsum("bhnm,bhmd->bhnd", prob, to_head_major(value))
+    message = product("bhnm,bhmd->bhnd", prob, to_head_major(value), dtype)
     return jnp.transpose(message, (0, 2, 3, 1))
 
 
@@ -344,20 +381,22 @@ class CrossLayer(nn.Module):
     `mlp_out` (2C -> C), all with bias.
     """
     num_heads: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: jax.Array, x_mask: jax.Array, source: jax.Array,
                  source_mask: jax.Array) -> jax.Array:
         """x: (B, N, C), source: (B, M, C), masks (B, N) / (B, M). Returns (B, N, C)."""
-        dim = x.shape[-1]
-        query = split_heads(PointConv(dim, name="query")(x), self.num_heads)
-        key = split_heads(PointConv(dim, name="key")(source), self.num_heads)
-        value = split_heads(PointConv(dim, name="value")(source), self.num_heads)
-        message = merge_heads(masked_multihead_attention(query, key, value, source_mask))
-        message = PointConv(dim, name="merge")(message)
-        h = PointConv(2 * dim, name="mlp_hidden")(jnp.concatenate([x, message], axis=-1))
+        dim, dtype = x.shape[-1], self.dtype
+        query = split_heads(PointConv(dim, dtype=dtype, name="query")(x), self.num_heads)
+        key = split_heads(PointConv(dim, dtype=dtype, name="key")(source), self.num_heads)
+        value = split_heads(PointConv(dim, dtype=dtype, name="value")(source), self.num_heads)
+        message = merge_heads(masked_multihead_attention(query, key, value, source_mask, dtype))
+        message = PointConv(dim, dtype=dtype, name="merge")(message)
+        h = PointConv(2 * dim, dtype=dtype, name="mlp_hidden")(
+            jnp.concatenate([x, message], axis=-1))
         h = nn.relu(masked_instance_norm(h, x_mask))
-        update = PointConv(dim, zero_bias_init=True, name="mlp_out")(h)
+        update = PointConv(dim, zero_bias_init=True, dtype=dtype, name="mlp_out")(h)
         return jnp.where(x_mask[..., None], update, 0.0)
 
 
@@ -366,6 +405,7 @@ class OutlierClassifier(nn.Module):
 
     Its instance norms take statistics over the valid pairs of a sample. The reference
     duplicates a lone pair (m = 1 -> 2); instance norm gives the same result either way.
+    The residual blocks run in `config.compute_dtype`; the logits' product is float32.
     """
     config: ModelConfig
 
@@ -373,6 +413,7 @@ class OutlierClassifier(nn.Module):
     def __call__(self, pair_inputs: jax.Array, pair_valid: jax.Array) -> jax.Array:
         """pair_inputs: (B, S, C_in); pair_valid: (B, S). Returns logits (B, S), 0 at invalid slots."""
         cfg = self.config
-        h = PointResNet(cfg.feature_dim, cfg.classifier_blocks, name="encoder")(pair_inputs, pair_valid)
+        h = PointResNet(cfg.feature_dim, cfg.classifier_blocks, jnp.dtype(cfg.compute_dtype),
+                        name="encoder")(pair_inputs, pair_valid)
         logits = PointConv(1, name="conv_out")(h)[..., 0]
         return jnp.where(pair_valid, logits, 0.0)

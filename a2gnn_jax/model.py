@@ -45,20 +45,22 @@ class A2GNN(nn.Module):
 
     def setup(self):
         cfg = self.config
+        dtype = jnp.dtype(cfg.compute_dtype)
         # The bearing-vector encoder is shared by both sides, as is the colour one.
-        self.kp_encoder = layers.PointResNet(cfg.feature_dim, cfg.encoder_blocks)
+        self.kp_encoder = layers.PointResNet(cfg.feature_dim, cfg.encoder_blocks, dtype)
         if cfg.use_color_encoder:
-            self.color_encoder = layers.PointResNet(cfg.feature_dim, cfg.encoder_blocks)
+            self.color_encoder = layers.PointResNet(cfg.feature_dim, cfg.encoder_blocks, dtype)
         self.attention_layers = [
             layers.SelfLayer(cfg, name=f"layer_{index}") if kind == "self"
-            else layers.CrossLayer(cfg.num_heads, name=f"layer_{index}")
+            else layers.CrossLayer(cfg.num_heads, dtype, name=f"layer_{index}")
             for index, kind in enumerate(cfg.layers)]
         self.bin_score = self.param("bin_score", nn.initializers.constant(cfg.bin_score_init), ())
         self.classifier = layers.OutlierClassifier(cfg)
 
     def __call__(self, batch: Mapping[str, Any], iters: int | None = None,
                  return_intermediates: bool = False,
-                 query_state: Mapping[str, jax.Array] | None = None) -> dict[str, jax.Array]:
+                 query_state: Mapping[str, jax.Array] | None = None,
+                 database_state: Mapping[str, jax.Array] | None = None) -> dict[str, jax.Array]:
         """Matches every sample of a padded batch.
 
         Args:
@@ -74,6 +76,9 @@ class A2GNN(nn.Module):
           query_state: in the shared-query layout, the output of `encode_query` on
             this batch's 2D keys; the query's part is then not recomputed (what
             `match_shared_query` uses to run database samples in steps).
+          database_state: the output of `encode_database` on this batch's 3D keys
+            (computed once per database image and cached, `database_cache`); the
+            database side's part is then not recomputed.
         Returns:
           `scores`, `log_scores`, `mutual_mask`, `match_probs` (B, N+1, M+1);
           `desc2d` (B, M, D), `desc3d` (B, N, D) final normalised descriptors;
@@ -82,11 +87,14 @@ class A2GNN(nn.Module):
           `desc{2d,3d}_{kp,color,enc,att<l>}`, `self<l>_x1_{2d,3d}`, `self<l>_x2_{2d,3d}`
           (max-pool branch), `knn_idx2d` (B, M, k), `knn_idx3d` (B, N, k) (-1 at
           invalid slots), `ot_cost`, `u`, `v`, `pair_inputs` (in the shared-query
-          layout the 2D ones before the first cross layer have batch 1).
+          layout the 2D ones before the first cross layer have batch 1; with a
+          query / database state, that side's ones before the first cross layer are
+          absent).
         """
-        encoded = self.encode(batch, with_query=query_state is None)
-        attended = self.attend(batch, encoded.get("desc2d_enc"), encoded["desc3d_enc"],
-                               query_state)
+        encoded = self.encode(batch, with_query=query_state is None,
+                              with_database=database_state is None)
+        attended = self.attend(batch, encoded.get("desc2d_enc"), encoded.get("desc3d_enc"),
+                               query_state, database_state)
         desc2d, desc3d = attended["desc2d"], attended["desc3d"]
         transported = self.transport(batch, desc2d, desc3d, iters)
         rejected = self.reject(batch, desc2d, desc3d, transported["scores"])
@@ -98,14 +106,17 @@ class A2GNN(nn.Module):
                 outputs.update(stage)
         return outputs
 
-    def encode(self, batch: Mapping[str, Any], with_query: bool = True) -> dict[str, jax.Array]:
+    def encode(self, batch: Mapping[str, Any], with_query: bool = True,
+               with_database: bool = True) -> dict[str, jax.Array]:
         """Per-point encoders. Returns `desc{2d,3d}_enc` (B, M|N, D), plus `desc*_kp`
         and (with the colour encoder) `desc*_color`, whose sum they are. Without
-        `with_query` only the 3D side (the query's is in a `query_state`)."""
+        `with_query` (`with_database`) the 2D (3D) side is skipped: it is in a
+        `query_state` (`database_state`)."""
         pts2d, pts3d, mask2d, mask3d = _points_and_masks(batch)
         out = {}
-        for side, pts, mask in (("2d", pts2d, mask2d), ("3d", pts3d, mask3d)):
-            if side == "2d" and not with_query:
+        for side, pts, mask, wanted in (("2d", pts2d, mask2d, with_query),
+                                        ("3d", pts3d, mask3d, with_database)):
+            if not wanted:
                 continue
             desc = out[f"desc{side}_kp"] = self.kp_encoder(pts, mask)
             if self.config.use_color_encoder:
@@ -120,24 +131,38 @@ class A2GNN(nn.Module):
         of the self layers before the first cross layer, which depend on the query
         alone. Returns `desc2d` (1, M, D) and its kNN graph `knn_idx`, `knn_valid`
         (1, M, k); feed it to `__call__` / `attend` as `query_state`."""
+        return self._side_until_first_cross(batch, "2d")
+
+    def encode_database(self, batch: Mapping[str, Any]) -> dict[str, jax.Array]:
+        """The database images' part, the mirror of `encode_query`: the 3D encoders,
+        the 3D kNN graph and the 3D half of the self layers before the first cross
+        layer, which depend on the 3D keys alone (so once per database image, however
+        many queries it serves). Returns `desc3d` (B, N, D) (0 at padded points),
+        `knn_idx`, `knn_valid` (B, N, k) (`graph.knn_graph`'s); feed it to `__call__`
+        / `attend` as `database_state`."""
+        return self._side_until_first_cross(batch, "3d")
+
+    def _side_until_first_cross(self, batch: Mapping[str, Any], side: str) -> dict[str, jax.Array]:
         cfg = self.config
-        pts2d = jnp.asarray(batch["pts2d"], jnp.float32)
-        mask2d = jnp.asarray(batch["mask2d"], bool)
-        desc2d = self.kp_encoder(pts2d, mask2d)
+        pts = jnp.asarray(batch[f"pts{side}"], jnp.float32)
+        mask = jnp.asarray(batch[f"mask{side}"], bool)
+        desc = self.kp_encoder(pts, mask)
         if cfg.use_color_encoder:
-            desc2d = desc2d + self.color_encoder(jnp.asarray(batch["color2d"], jnp.float32), mask2d)
-        graph2d = graph_lib.knn_graph(pts2d, mask2d, cfg.num_neighbors)
+            desc = desc + self.color_encoder(jnp.asarray(batch[f"color{side}"], jnp.float32), mask)
+        graph = graph_lib.knn_graph(pts, mask, cfg.num_neighbors)
         for index in range(_first_cross_layer(cfg)):
-            desc2d, _ = self.attention_layers[index](desc2d, pts2d, mask2d, graph2d)
-        return {"desc2d": desc2d, "knn_idx": graph2d.idx, "knn_valid": graph2d.valid}
+            desc, _ = self.attention_layers[index](desc, pts, mask, graph)
+        return {f"desc{side}": desc, "knn_idx": graph.idx, "knn_valid": graph.valid}
 
     def attend(self, batch: Mapping[str, Any], desc2d: jax.Array | None,
-               desc3d: jax.Array,
-               query_state: Mapping[str, jax.Array] | None = None) -> dict[str, jax.Array]:
+               desc3d: jax.Array | None,
+               query_state: Mapping[str, jax.Array] | None = None,
+               database_state: Mapping[str, jax.Array] | None = None) -> dict[str, jax.Array]:
         """The self / cross stack from the encoded descriptors. Returns the L2-normalised
         `desc2d` (B, M, D), `desc3d` (B, N, D), plus `knn_idx*`, `desc*_att<l>`, `self<l>_*`.
         With a `query_state` (see `encode_query`) `desc2d` is unused and the 2D side
-        starts at the first cross layer."""
+        starts at the first cross layer; likewise `desc3d` with a `database_state`
+        (`encode_database`)."""
         cfg = self.config
         pts2d, pts3d, mask2d, mask3d = _points_and_masks(batch)
         if query_state is None and desc2d.shape[0] != pts2d.shape[0]:   # per-sample 2D descriptors
@@ -151,7 +176,14 @@ class A2GNN(nn.Module):
             desc2d = query_state["desc2d"]
             graph2d = graph_lib.KnnGraph(idx=query_state["knn_idx"], valid=query_state["knn_valid"])
             query_done = _first_cross_layer(cfg)
-        graph3d = graph_lib.knn_graph(pts3d, mask3d, cfg.num_neighbors)
+        database_done = 0
+        if database_state is None:
+            graph3d = graph_lib.knn_graph(pts3d, mask3d, cfg.num_neighbors)
+        else:
+            desc3d = database_state["desc3d"]
+            graph3d = graph_lib.KnnGraph(idx=database_state["knn_idx"],
+                                         valid=database_state["knn_valid"])
+            database_done = _first_cross_layer(cfg)
         out = {"knn_idx2d": graph_lib.knn_indices_for_output(graph2d),
                "knn_idx3d": graph_lib.knn_indices_for_output(graph3d)}
         for index, (kind, layer) in enumerate(zip(cfg.layers, self.attention_layers)):
@@ -159,8 +191,9 @@ class A2GNN(nn.Module):
                 if index >= query_done:
                     desc2d, aux2d = layer(desc2d, pts2d, mask2d, graph2d)
                     out.update({f"self{index}_{key}_2d": value for key, value in aux2d.items()})
-                desc3d, aux3d = layer(desc3d, pts3d, mask3d, graph3d)
-                out.update({f"self{index}_{key}_3d": value for key, value in aux3d.items()})
+                if index >= database_done:
+                    desc3d, aux3d = layer(desc3d, pts3d, mask3d, graph3d)
+                    out.update({f"self{index}_{key}_3d": value for key, value in aux3d.items()})
             else:
                 if desc2d.shape[0] != desc3d.shape[0]:
                     samples = desc3d.shape[0]
@@ -172,7 +205,8 @@ class A2GNN(nn.Module):
                 desc3d = desc3d + layer(desc3d, mask3d, desc2d, mask2d)
             if index >= query_done:
                 out[f"desc2d_att{index}"] = desc2d
-            out[f"desc3d_att{index}"] = desc3d
+            if index >= database_done:
+                out[f"desc3d_att{index}"] = desc3d
         if desc2d.shape[0] != desc3d.shape[0]:
             raise ValueError("A2GNN: the shared-query layout needs a cross layer")
         out["desc2d"] = layers.l2_normalize(desc2d, mask2d)
@@ -231,7 +265,9 @@ def _first_cross_layer(config: ModelConfig) -> int:
 
 
 def match_shared_query(module: A2GNN, variables: Mapping[str, Any], batch: Mapping[str, Any],
-                       samples_per_step: int = 1, iters: int | None = None) -> dict[str, jax.Array]:
+                       samples_per_step: int = 1, iters: int | None = None,
+                       database_state: Mapping[str, jax.Array] | None = None
+                       ) -> dict[str, jax.Array]:
     """One query against B database images, the database images `samples_per_step` at
     a time.
 
@@ -246,6 +282,8 @@ def match_shared_query(module: A2GNN, variables: Mapping[str, Any], batch: Mappi
       batch: `pts2d` (1, M, 2), `mask2d` (1, M), [`color2d` (1, M, 3)], `pts3d`
         (B, N, 2), `mask3d` (B, N), [`color3d` (B, N, 3)]; other keys are ignored.
       samples_per_step: database images per step; must divide B.
+      database_state: `encode_database` of the 3D keys (B, ...), e.g. from the
+        database cache; the database images' part is then not recomputed.
     Returns:
       The outputs of `A2GNN.__call__`, each with leading axis B.
     """
@@ -261,23 +299,29 @@ def match_shared_query(module: A2GNN, variables: Mapping[str, Any], batch: Mappi
                          f">= 1 and divide the {samples} database samples")
     query_state = module.apply(variables, query, method="encode_query")
     steps = samples // samples_per_step
-    grouped = jax.tree.map(lambda x: x.reshape((steps, samples_per_step) + x.shape[1:]), database)
+    grouped = jax.tree.map(lambda x: x.reshape((steps, samples_per_step) + x.shape[1:]),
+                           (database, database_state))
 
     def one_step(group):
-        return module.apply(variables, {**query, **group}, iters, query_state=query_state)
+        keys3d, state = group
+        return module.apply(variables, {**query, **keys3d}, iters, query_state=query_state,
+                            database_state=state)
 
     outputs = jax.lax.map(one_step, grouped)
     return jax.tree.map(lambda x: x.reshape((samples,) + x.shape[2:]), outputs)
 
 
-def apply_matcher(module: A2GNN, variables: Mapping[str, Any],
-                  batch: Mapping[str, Any]) -> dict[str, jax.Array]:
+def apply_matcher(module: A2GNN, variables: Mapping[str, Any], batch: Mapping[str, Any],
+                  database_state: Mapping[str, jax.Array] | None = None
+                  ) -> dict[str, jax.Array]:
     """The evaluation's forward pass: `match_shared_query` one database image per step
     for a shared-query batch (2D batch 1, 3D batch > 1), else `module.apply`.
-    Same outputs either way; the choice depends on shapes only (static under jit)."""
+    Same outputs either way; the choice depends on shapes only (static under jit).
+    `database_state`: see `A2GNN.__call__`."""
     if np.shape(batch["pts2d"])[0] == 1 and np.shape(batch["pts3d"])[0] > 1:
-        return match_shared_query(module, variables, batch, samples_per_step=1)
-    return module.apply(variables, batch)
+        return match_shared_query(module, variables, batch, samples_per_step=1,
+                                  database_state=database_state)
+    return module.apply(variables, batch, database_state=database_state)
 
 
 # What `reject` contributes to the outputs without intermediates.

@@ -520,7 +520,7 @@ def initial_params(config: ExperimentConfig) -> Any:
         return fresh
     from a2gnn_jax.convert import load_any_checkpoint
     params, loaded_config = load_any_checkpoint(config.train.init_from)
-    if loaded_config != config.model:
+    if loaded_config.architecture() != config.model.architecture():   # not compute_dtype
         differences = config_differences(to_dict(loaded_config), to_dict(config.model))
         raise ConfigMismatchError(f"train.init_from={config.train.init_from}: its model config "
                                   f"differs from this run's: " + "; ".join(differences))

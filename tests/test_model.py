@@ -220,6 +220,31 @@ def test_match_shared_query_in_steps_equals_repeated_query(setup, samples_per_st
     assert_same_outputs(stepped, plain)
 
 
+def database_keys(batch: dict) -> dict:
+    return {key: batch[key] for key in ("pts3d", "color3d", "mask3d")}
+
+
+def test_database_state_equals_full_forward(setup):
+    """`encode_database` once, then the forward from its state: the plain forward's
+    outputs, per-sample queries (plain batch) and the shared-query layout in steps alike,
+    the all-padding filler included."""
+    config, params = setup
+    repeated, shared = one_query_against_three(8, 12)
+    net = model_lib.A2GNN(config)
+    state = jax.jit(lambda p, b: net.apply({"params": p}, b, method="encode_database"))(
+        params, database_keys(repeated))
+    chex.assert_shape(state["desc3d"], (4, N_MAX, config.feature_dim))
+    chex.assert_shape([state["knn_idx"], state["knn_valid"]], (4, N_MAX, config.num_neighbors))
+    plain = jax.device_get(jax.jit(lambda p, b: net.apply({"params": p}, b))(params, repeated))
+    cached = jax.device_get(jax.jit(
+        lambda p, b, s: net.apply({"params": p}, b, database_state=s))(params, repeated, state))
+    assert_same_outputs(cached, plain)
+    stepped = jax.device_get(jax.jit(
+        lambda p, b, s: model_lib.match_shared_query(net, {"params": p}, b, 2, database_state=s)
+    )(params, shared, state))
+    assert_same_outputs(stepped, plain)
+
+
 def test_match_shared_query_refuses_bad_steps(setup):
     config, params = setup
     rng = np.random.default_rng(7)
