@@ -56,7 +56,7 @@ import yaml
 from a2gnn_jax import evaluation
 from a2gnn_jax import model as model_lib
 from a2gnn_jax import pose as pose_lib
-from a2gnn_jax.config import ModelConfig
+from a2gnn_jax.config import COMPUTE_DTYPES, ModelConfig
 from a2gnn_jax.data import colmap
 from a2gnn_jax.data import gomatch_format
 from a2gnn_jax.data.batching import DEFAULT_BUCKETS, bucket_size
@@ -470,10 +470,11 @@ class Matcher:
 
     def __init__(self, params, config: ModelConfig, batch_size: int = DEFAULT_BATCH_SIZE,
                  threshold: Optional[float] = None,
-                 buckets: Sequence[int] = DEFAULT_BUCKETS):
+                 buckets: Sequence[int] = DEFAULT_BUCKETS, database_cache=None):
         if batch_size < 1:
             raise ValueError(f"Matcher: batch_size must be >= 1, got {batch_size}")
-        self.network = evaluation.NetworkMatcher(params, config, "localize", threshold)
+        self.network = evaluation.NetworkMatcher(params, config, "localize", threshold,
+                                                 database_cache)
         self.config = config
         self.threshold = self.network.threshold
         self.batch_size = batch_size
@@ -833,6 +834,16 @@ def build_parser() -> argparse.ArgumentParser:
                              "bucket)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of that subsampling (default: %(default)s)")
+    parser.add_argument("--precision", choices=COMPUTE_DTYPES, default="float32",
+                        help="dtype of the network's matmul inputs (model.compute_dtype; "
+                             "default: %(default)s)")
+    parser.add_argument("--database-cache", type=pathlib.Path, default=None, metavar="DIR",
+                        help="folder of the per-map cache of the database images' part of "
+                             "the network, one file per checkpoint and precision, rebuilt "
+                             "when stale (default: MAP.a2gnn-cache beside a map file or "
+                             "prepared dataset; in memory for a COLMAP model)")
+    parser.add_argument("--no-database-cache", action="store_true",
+                        help="compute the database images' part for every query, store nothing")
     parser.add_argument("--viz", type=pathlib.Path, default=None, metavar="DIR",
                         help="write pictures there: per query its matches (inliers, outliers, "
                              "reprojected 3D points), and top_view.png, the map from above "
@@ -911,6 +922,42 @@ def write_pictures(viz_dir: pathlib.Path, paths: Sequence[pathlib.Path],
     return written
 
 
+def open_database_cache(args: argparse.Namespace, params, config: ModelConfig,
+                        localization_map: LocalizationMap):
+    """The map's database cache (None with --no-database-cache).
+
+    Beside a prepared map (a map file or a prepared dataset) or in --database-cache DIR
+    it is loaded, completed for every database image and saved; for a COLMAP model
+    prepared in memory it lives in memory for this run (nothing is written beside the
+    user's model).
+    """
+    if args.no_database_cache:
+        return None
+    from a2gnn_jax import database_cache
+    prepared = mapfile.is_map(args.map) or (args.map / "datasets.yml").is_file()
+    folder = args.database_cache or (database_cache.default_folder(args.map) if prepared
+                                     else None)
+    if folder is None:
+        print("database cache: in memory for this run (give --database-cache DIR to keep it)")
+        return database_cache.DatabaseCache(params, config, args.batch_size)
+    cache, path, status = database_cache.open_in_folder(folder, params, config,
+                                                        args.batch_size)
+    print(status)
+    cache.ensure(((image.pts3d, image.color3d) for image in localization_map.database),
+                 progress=lambda chunks: tqdm.tqdm(chunks, desc="map: database cache",
+                                                   unit="batch"))
+    if cache.dirty:
+        try:
+            cache.save(path)
+        except OSError as error:
+            print(f"warning: database cache {path} not written ({error}); it is used in "
+                  "memory for this run", file=sys.stderr)
+        else:
+            print(f"database cache {path}: {len(cache.used)} images, "
+                  f"{cache.nbytes / 1e6:.1f} MB")
+    return cache
+
+
 def run(args: argparse.Namespace) -> int:
     out: pathlib.Path = args.out
     existing = [path for path in (out, status_path(out)) if path.exists()]
@@ -931,6 +978,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         params, config = load_any_checkpoint(args.checkpoint)
+        config = dataclasses.replace(config, compute_dtype=args.precision)
         localization_map = load_map(args)
         pairs = colmap.read_pairs(args.pairs) if args.pairs else None
         prior_poses = read_poses(args.prior_poses) if args.prior_poses else None
@@ -944,7 +992,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"map {localization_map.name}: {len(localization_map.database)} database images"
           + (f" ({len(localization_map.left_out)} left out)" if localization_map.left_out
              else ""))
-    matcher = Matcher(params, config, args.batch_size, args.match_threshold)
+    try:
+        cache = open_database_cache(args, params, config, localization_map)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    matcher = Matcher(params, config, args.batch_size, args.match_threshold,
+                      database_cache=cache)
     results = []
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
         results.append(localize_query(path, localization_map, matcher, pairs, args.topk,
