@@ -3,16 +3,24 @@
 Re-running the same command continues from the latest checkpoint in DIR (bit for bit as
 if never stopped); `--set train.steps=N` with a larger N trains further. The work
 directory layout is described in a2gnn_jax/training.py.
+
+Several processes (hosts, or one per GPU): run the same command in each, adding
+`--coordinator HOST:PORT --num-processes N --process-id I` (process 0 serves HOST:PORT),
+or `--distributed` where the cluster's environment says it (SLURM, Open MPI, ...). The
+global batch is split over all processes' devices; each process loads only its share;
+checkpoints are written once into the (shared) DIR and process 0 logs the metrics.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 
-from a2gnn_jax.config import ConfigError
-from a2gnn_jax.training import train_from_files
+from a2gnn_jax import cli
+from a2gnn_jax.cli import positive_int
+from a2gnn_jax.training import initialize_distributed, train_from_files
 
 
+@cli.tool
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", required=True, help="experiment YAML (configs/*.yaml)")
@@ -20,13 +28,19 @@ def main(argv=None) -> int:
     parser.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[],
                         metavar="KEY=VALUE", help="dotted overrides, e.g. train.steps=2000")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    launch = parser.add_argument_group("multi-process training")
+    launch.add_argument("--coordinator", metavar="HOST:PORT",
+                        help="address of process 0's coordination service")
+    launch.add_argument("--num-processes", type=positive_int, help="number of processes")
+    launch.add_argument("--process-id", type=int, help="this process's id, 0..N-1")
+    launch.add_argument("--distributed", action="store_true",
+                        help="join the processes the cluster's environment describes")
     args = parser.parse_args(argv)
-    try:
-        result = train_from_files(args.config, args.workdir, args.overrides,
-                                  progress=not args.no_progress)
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    if args.distributed or args.coordinator or args.num_processes or \
+            args.process_id is not None:
+        initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+    result = train_from_files(args.config, args.workdir, args.overrides,
+                              progress=not args.no_progress)
     print(f"trained to step {result.step}; best step {result.best_step} "
           f"({result.best_metric}); parameters in {result.params_dir}")
     return 0

@@ -45,6 +45,7 @@ from a2gnn_jax import pose as pose_lib
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ConfigError, ModelConfig, to_dict
 from a2gnn_jax.data.batching import SampleLoader
+from a2gnn_jax.data.pipeline import TrainPipeline, process_sum
 from a2gnn_jax.data.gomatch_format import SkipCounter
 from a2gnn_jax.data.sources import build_source
 from a2gnn_jax.experiment import ExperimentConfig, load_experiment
@@ -259,9 +260,24 @@ def make_eval_step(model_config: ModelConfig, rpthres: float) -> Callable[[Any, 
 
 # ----------------------------------------------------------------- data parallelism
 def data_mesh(devices: Optional[Iterable] = None) -> Mesh:
-    """A 1-D mesh (axis `data`) over `devices` (default: every device of every process)."""
-    devices = list(jax.devices() if devices is None else devices)
-    return Mesh(np.asarray(devices), (DATA_AXIS,))
+    """A 1-D mesh (axis `data`) over `devices` (default: every device of every process,
+    process by process, so that each process's devices hold one block of the batch)."""
+    if devices is None:
+        devices = sorted(jax.devices(), key=lambda d: (d.process_index, d.id))
+    return Mesh(np.asarray(list(devices)), (DATA_AXIS,))
+
+
+def process_share(mesh: Mesh) -> tuple[int, int]:
+    """(share, num_shares): which consecutive block of the batch axis this process's
+    devices hold, out of how many equal blocks."""
+    devices = list(mesh.devices.flat)
+    mine = [position for position, device in enumerate(devices)
+            if device.process_index == jax.process_index()]
+    if not mine or mine != list(range(mine[0], mine[0] + len(mine))) or \
+            len(devices) % len(mine) or mine[0] % len(mine):
+        raise ValueError(f"data mesh: this process's devices sit at positions {mine} of "
+                         f"{len(devices)}; expected one aligned consecutive block")
+    return mine[0] // len(mine), len(devices) // len(mine)
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
@@ -273,21 +289,28 @@ def batch_sharding(mesh: Mesh) -> NamedSharding:
 
 
 def shard_batch(batch: Mapping[str, np.ndarray], mesh: Mesh,
-                keys: Iterable[str] = DEVICE_KEYS) -> dict:
+                keys: Iterable[str] = DEVICE_KEYS, *, process_local: bool = False) -> dict:
     """Global arrays split along the batch axis over the mesh.
 
-    Every process holds the whole global batch (the loaders are seeded alike) and
-    contributes the slices its own devices hold.
+    process_local=False: `batch` is the whole global batch (every process holds it) and
+    each process contributes the slices its own devices hold. True: `batch` is this
+    process's block only (`process_share`; the training pipeline's share), assembled
+    with the other processes' blocks into the global array.
     """
     sharding = batch_sharding(mesh)
+    num_shares = process_share(mesh)[1] if process_local else 1
     out = {}
     for key in keys:
         array = np.asarray(batch[key])
-        if array.shape[0] % mesh.size:
-            raise ValueError(f"batch of {array.shape[0]} samples cannot be split over "
+        global_shape = (array.shape[0] * num_shares,) + array.shape[1:]
+        if global_shape[0] % mesh.size:
+            raise ValueError(f"batch of {global_shape[0]} samples cannot be split over "
                              f"{mesh.size} devices; choose a batch size divisible by it")
-        out[key] = jax.make_array_from_callback(array.shape, sharding,
-                                                lambda index, a=array: a[index])
+        if process_local:
+            out[key] = jax.make_array_from_process_local_data(sharding, array, global_shape)
+        else:
+            out[key] = jax.make_array_from_callback(array.shape, sharding,
+                                                    lambda index, a=array: a[index])
     return out
 
 
@@ -532,8 +555,11 @@ def initial_params(config: ExperimentConfig) -> Any:
     return params
 
 
-def make_loaders(config: ExperimentConfig, mesh_size: int) -> tuple[SampleLoader, SampleLoader]:
-    """The training loader (endless, shuffled) and the validation loader (one pass)."""
+def make_loaders(config: ExperimentConfig, mesh_size: int, share: int = 0,
+                 num_shares: int = 1) -> tuple[TrainPipeline, SampleLoader]:
+    """The training pipeline (endless, shuffled; this process's `share` of each global
+    batch out of `num_shares`) and the validation loader (one pass, whole batches: every
+    process validates on all of it)."""
     data, train_config = config.data, config.train
     for name, size in (("train.batch_size", train_config.batch_size),
                        ("train.val_batch_size", train_config.val_batch_size)):
@@ -547,9 +573,10 @@ def make_loaders(config: ExperimentConfig, mesh_size: int) -> tuple[SampleLoader
     train_source = build_source(data.train, data, "train", seed=train_config.seed,
                                 num_samples=data.train_samples or None, where="data.train")
     val_source = build_source(data.val, data, "eval", seed=train_config.seed, where="data.val")
-    train_loader = SampleLoader(train_source, train_config.batch_size, train_config.seed,
-                                shuffle=True, drop_last=True, buckets=data.buckets,
-                                prefetch=data.prefetch, skipped=SkipCounter())
+    train_loader = TrainPipeline(train_source, train_config.batch_size, train_config.seed,
+                                 share=share, num_shares=num_shares, shuffle=True,
+                                 drop_last=True, buckets=data.buckets, prefetch=data.prefetch,
+                                 skipped=SkipCounter())
     val_loader = SampleLoader(val_source, train_config.val_batch_size or train_config.batch_size,
                               train_config.seed + 1, shuffle=False, drop_last=False,
                               num_epochs=1, buckets=data.val_buckets, prefetch=data.prefetch,
@@ -561,6 +588,29 @@ def _progress(total: int, initial: int, enabled: bool):
     import tqdm
     return tqdm.tqdm(total=total, initial=initial, disable=not enabled, unit="step",
                      dynamic_ncols=True)
+
+
+def initialize_distributed(coordinator: Optional[str] = None,
+                           num_processes: Optional[int] = None,
+                           process_id: Optional[int] = None) -> None:
+    """Joins JAX's multi-process runtime (call before anything touches a device).
+
+    With all three arguments: the coordinator's HOST:PORT (process 0 serves it), the
+    number of processes and this one's id; with none: what `jax.distributed.initialize`
+    finds in the environment (SLURM, Open MPI, Kubernetes, Cloud TPU, or JAX_COORDINATOR_
+    ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID). CPU collectives (used when the devices
+    are CPUs, as in the tests) go through gloo.
+    """
+    given = [value is not None for value in (coordinator, num_processes, process_id)]
+    if any(given) and not all(given):
+        raise ConfigError("--coordinator, --num-processes and --process-id go together "
+                          f"(got coordinator={coordinator!r}, num_processes={num_processes!r}, "
+                          f"process_id={process_id!r})")
+    if num_processes is not None and not 0 <= process_id < num_processes:
+        raise ConfigError(f"--process-id={process_id}: expected 0..{num_processes - 1}")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
+                               process_id=process_id)
 
 
 def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bool = True,
@@ -576,14 +626,17 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
       devices: the devices of the data mesh (default: all).
     """
     train_config = config.train
-    if train_config.distributed:
-        jax.distributed.initialize()
+    if train_config.distributed and not jax.distributed.is_initialized():
+        initialize_distributed()   # from the cluster's environment variables
     workdir = pathlib.Path(workdir)
     is_main = jax.process_index() == 0
     if is_main:
         prepare_workdir(workdir, config)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        multihost_utils.sync_global_devices("a2gnn prepare_workdir")
     mesh = data_mesh(devices)
-    train_loader, val_loader = make_loaders(config, mesh.size)
+    train_loader, val_loader = make_loaders(config, mesh.size, *process_share(mesh))
     optimizer_settings = OptimizerSettings.of(train_config)
     optimizer, train_step, eval_step = compiled_steps(config.model, optimizer_settings,
                                                       train_config.rpthres, mesh,
@@ -621,7 +674,8 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
         try:
             for step in range(start + 1, total + 1):
                 host_batch = next(batches)
-                state, step_metrics = train_step(state, shard_batch(host_batch, mesh))
+                state, step_metrics = train_step(
+                    state, shard_batch(host_batch, mesh, process_local=True))
                 window_steps += 1
                 bar.update(1)
                 is_last = step == total
@@ -634,7 +688,8 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
                            "steps_per_s": window_steps / max(now - window_start, 1e-9),
                            "nonfinite_samples": int(jax.device_get(state.nonfinite_samples)),
                            "skipped_steps": int(jax.device_get(state.skipped_steps)),
-                           "bad_samples": bad_samples + train_loader.skipped.total}
+                           "bad_samples": bad_samples + int(process_sum(
+                               np.array([train_loader.skipped.total]))[0])}
                     window_start, window_steps = now, 0
                     bar.set_postfix(loss=f"{row['loss']:.4f}",
                                     steps_per_s=f"{row['steps_per_s']:.2f}")
@@ -642,7 +697,7 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
                         row.update({key: _json_number(value)
                                     for key, value in run_validation().items()})
                         data_state = {"loader": train_loader.state(),
-                                      "bad_samples": bad_samples + train_loader.skipped.total}
+                                      "bad_samples": row["bad_samples"]}
                         orbax_io.save_train_state(manager, step, state, data_state,
                                                   metrics={train_config.best_metric:
                                                            _rank_value(row, train_config)})

@@ -102,7 +102,11 @@ def save_params(directory: str | pathlib.Path, params: Any, model_config: ModelC
     staging = pathlib.Path(tempfile.mkdtemp(prefix=f".{directory.name}.tmp-", dir=directory.parent))
     try:
         os.chmod(staging, 0o755)
-        with ocp.StandardCheckpointer() as checkpointer:
+        # A save by this process alone (in a multi-process run only process 0 exports
+        # the parameters; orbax would otherwise wait for the others at its barriers).
+        this_process = ocp.options.MultiprocessingOptions(
+            primary_host=jax.process_index(), active_processes={jax.process_index()})
+        with ocp.StandardCheckpointer(multiprocessing_options=this_process) as checkpointer:
             checkpointer.save(staging / PARAMS_DIR, params)
         (staging / MODEL_FILE).write_text(yaml.safe_dump(to_dict(model_config), sort_keys=False))
         (staging / EXTRA_FILE).write_text(extra_text + "\n")

@@ -117,14 +117,26 @@ class _LoadSlot:
         return index, sample, None
 
 
-def process_max(sizes: np.ndarray) -> np.ndarray:
-    """The element-wise max of `sizes` over all JAX processes (itself with one)."""
+def _over_processes(values: np.ndarray, reduce) -> np.ndarray:
+    """`reduce` (axis 0) of a small int vector over all JAX processes (a collective:
+    every process calls it at the same point)."""
     import jax
+    values = np.asarray(values, np.int64)
     if jax.process_count() == 1:
-        return np.asarray(sizes)
+        return values
     from jax.experimental import multihost_utils
-    gathered = multihost_utils.process_allgather(np.asarray(sizes, np.int32))
-    return np.asarray(gathered).reshape(jax.process_count(), -1).max(axis=0)
+    gathered = multihost_utils.process_allgather(values.astype(np.int32))
+    return reduce(np.asarray(gathered).reshape(jax.process_count(), -1), axis=0)
+
+
+def process_max(values: np.ndarray) -> np.ndarray:
+    """The element-wise max of `values` over all JAX processes (itself with one)."""
+    return _over_processes(values, np.max)
+
+
+def process_sum(values: np.ndarray) -> np.ndarray:
+    """The element-wise sum of `values` over all JAX processes (itself with one)."""
+    return _over_processes(values, np.sum)
 
 
 class TrainPipeline:
@@ -204,8 +216,10 @@ class TrainPipeline:
                    .batch(self.share_size, batch_fn=tuple))
         if self.prefetch <= 0:
             return dataset
+        # More threads than buffered batches would idle (Grain warns about it).
         stream = dataset.to_iter_dataset(grain.ReadOptions(
-            num_threads=max(self.threads, 1), prefetch_buffer_size=self.prefetch))
+            num_threads=max(min(self.threads, self.prefetch), 1),
+            prefetch_buffer_size=self.prefetch))
         if self.workers > 0:
             stream = stream.mp_prefetch(grain.MultiprocessingOptions(num_workers=self.workers))
         return stream
