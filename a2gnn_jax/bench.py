@@ -588,11 +588,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(RESULT_PREFIX + json.dumps(measure(spec)), flush=True)
         return 0
     if args.warmup < 0:
-        raise SystemExit("bench: --warmup must be >= 0")
-    try:
-        config = None if args.checkpoint is not None else _model_config_dict(args)
-    except ConfigError as err:
-        raise SystemExit(str(err)) from err
+        raise ConfigError(f"bench: --warmup must be >= 0, got {args.warmup}")
+    config = None if args.checkpoint is not None else _model_config_dict(args)
     common = {"runs": args.runs, "warmup": args.warmup, "seed": args.seed, "config": config,
               "checkpoint": None if args.checkpoint is None else str(args.checkpoint),
               "stages": not args.no_stages, "rpthres": args.rpthres, "lr": args.lr,

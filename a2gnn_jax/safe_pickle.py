@@ -25,6 +25,7 @@ import io
 import math
 import pickle
 import re
+import reprlib
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -112,14 +113,15 @@ class RestrictedUnpickler(pickle._Unpickler):  # the pure-Python unpickler, to r
 def _codecs_encode(text, encoding="utf-8"):
     # Protocol-2 pickles store `bytes` as `_codecs.encode(str, "latin1")`.
     if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
-        raise ValueError(f"_codecs.encode({text!r}, {encoding!r}): only latin1 text")
+        raise ValueError(f"_codecs.encode({reprlib.repr(text)}, {reprlib.repr(encoding)}): only "
+                         "latin1 text")
     return text.encode("latin1")
 
 
 def _empty_bytes(*args):
     # Protocol-2 pickles store an empty `bytes` as `bytes()`; a size would allocate it.
     if args:
-        raise ValueError(f"bytes{args!r}: only bytes() (empty) is supported")
+        raise ValueError(f"bytes{reprlib.repr(args)}: only bytes() (empty) is supported")
     return b""
 
 
@@ -218,7 +220,7 @@ _NDARRAY = _NdarrayType()
 def _plain_dtype(dtype, what: str) -> np.dtype:
     if not isinstance(dtype, np.dtype) or dtype.kind not in _PLAIN_KINDS or dtype.fields \
             or dtype.subdtype is not None:
-        raise ValueError(f"{what}: dtype {dtype!r} is not a plain dtype")
+        raise ValueError(f"{what}: dtype {reprlib.repr(dtype)} is not a plain dtype")
     return dtype
 
 
@@ -226,7 +228,7 @@ def _dtype(name, align=False, copy=False) -> np.dtype:
     """`numpy.dtype(name, align, copy)` for the names of plain dtypes only; always a copy,
     so the BUILD state that follows never changes numpy's shared builtin dtypes."""
     if not isinstance(name, str) or not _PLAIN_DTYPE.match(name):
-        raise ValueError(f"numpy.dtype({name!r}): only plain dtypes are supported")
+        raise ValueError(f"numpy.dtype({reprlib.repr(name)}): only plain dtypes are supported")
     return np.dtype(name, align=False, copy=True)
 
 
@@ -235,17 +237,18 @@ def _build_dtype(dtype: np.dtype, state) -> None:
     # and alignment from a file could otherwise break numpy's own invariants.
     byteorder = state[1] if isinstance(state, tuple) and len(state) > 1 else None
     if byteorder not in ("<", ">", "|", "="):
-        raise ValueError(f"dtype state {state!r} is not that of a plain dtype")
+        raise ValueError(f"dtype state {reprlib.repr(state)} is not that of a plain dtype")
     expected = dtype.newbyteorder(byteorder) if byteorder in "<>" else dtype
     if expected.__reduce__()[2] != state:
-        raise ValueError(f"dtype state {state!r} is not that of a plain dtype")
+        raise ValueError(f"dtype state {reprlib.repr(state)} is not that of a plain dtype")
     dtype.__setstate__(state)
 
 
 def _reconstruct(subtype, shape, typecode) -> np.ndarray:
     """`numpy.core.multiarray._reconstruct`: an empty array that BUILD fills in."""
     if subtype is not _NDARRAY:
-        raise ValueError(f"_reconstruct of {subtype!r}: only numpy.ndarray is supported")
+        raise ValueError(f"_reconstruct of {reprlib.repr(subtype)}: only numpy.ndarray is "
+                         "supported")
     return np.ndarray((0,), np.uint8)
 
 
@@ -257,10 +260,10 @@ def _build_array(array: np.ndarray, state) -> None:
     _, shape, dtype, fortran, data = state
     if not (isinstance(shape, tuple) and all(
             isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)):
-        raise ValueError(f"array shape {shape!r} is not a tuple of ints >= 0")
+        raise ValueError(f"array shape {reprlib.repr(shape)} is not a tuple of ints >= 0")
     dtype = _plain_dtype(dtype, "array")
     if not isinstance(fortran, bool):
-        raise ValueError(f"array order flag {fortran!r} is not a bool")
+        raise ValueError(f"array order flag {reprlib.repr(fortran)} is not a bool")
     size = math.prod(shape)
     if dtype == object:
         if not isinstance(data, list) or len(data) != size:
@@ -286,7 +289,7 @@ def _frombuffer(buffer, dtype, shape, order):
         buffer = buffer.raw()
     if not (isinstance(shape, tuple) and all(
             isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)):
-        raise ValueError(f"array shape {shape!r} is not a tuple of ints >= 0")
+        raise ValueError(f"array shape {reprlib.repr(shape)} is not a tuple of ints >= 0")
     if dtype == object or order not in ("C", "F") or not isinstance(
             buffer, (bytes, bytearray, memoryview)) or len(buffer) != math.prod(shape) * dtype.itemsize:
         raise ValueError(f"array of shape {shape} and dtype {dtype} needs "

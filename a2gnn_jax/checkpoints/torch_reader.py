@@ -24,6 +24,7 @@ import dataclasses
 import math
 import pathlib
 import pickle
+import struct
 import sys
 import zipfile
 from typing import Any
@@ -42,6 +43,7 @@ __all__ = [
 ]
 
 # `pickle.dumps(LEGACY_MAGIC_NUMBER, protocol=2)` opens every pre-zip torch file.
+_MAX_BROADCAST_ELEMENTS = 2**24
 _LEGACY_TORCH_PREFIX = b"\x80\x02\x8a\nl\xfc\x9cF\xf9 j\xa8P\x19"
 _ZIP_PREFIX = b"PK"
 
@@ -151,6 +153,12 @@ def _tensor_from_storage(storage, storage_offset, size, stride) -> np.ndarray:
         return np.zeros(size, dtype)
     last = storage_offset + sum((n - 1) * s for n, s in zip(size, stride))
     numel = storage.values.shape[0]
+    if math.prod(size) > max(numel, _MAX_BROADCAST_ELEMENTS):
+        # Only zero strides give a view more elements than its storage: bounded, so a
+        # few bytes of pickle cannot ask for gigabytes.
+        raise CheckpointError(
+            f"tensor of size {size} (stride {stride}) has {math.prod(size)} elements, more "
+            f"than its storage data/{storage.key} holds ({numel}); refused")
     if last >= numel:
         raise CheckpointError(
             f"tensor (offset {storage_offset}, size {size}, stride {stride}) reaches element "
@@ -386,7 +394,7 @@ def _unpickle(path: pathlib.Path) -> Any:
                 raise
             raise type(err)(f"{where}: {err}") from err
         except (pickle.UnpicklingError, EOFError, TypeError, ValueError, AttributeError,
-                IndexError, KeyError, RecursionError) as err:
+                IndexError, KeyError, RecursionError, struct.error, OverflowError) as err:
             raise CheckpointError(f"{where}: cannot unpickle data.pkl ({type(err).__name__}: {err})") from err
 
 

@@ -163,8 +163,9 @@ def _npy_pickle(path: pathlib.Path, handle) -> Optional[int]:
         read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                        else np.lib.format.read_array_header_2_0)
         shape, _, dtype = read_header(handle)
-    except (ValueError, SyntaxError) as err:
-        raise BadSampleError(f"{path}: unreadable or truncated .npy file ({err})") from err
+    except Exception as err:  # noqa: BLE001 - numpy parses the header with ast / tokenize
+        raise BadSampleError(f"{path}: unreadable or truncated .npy file "
+                             f"({type(err).__name__}: {err})") from err
     if dtype != object:
         return None
     if shape != ():

@@ -23,7 +23,7 @@ from typing import Optional, Sequence
 import numpy as np
 import tqdm
 
-from a2gnn_jax import viz
+from a2gnn_jax import cli, viz
 from a2gnn_jax.cli import positive_int
 from a2gnn_jax.data import colmap
 from a2gnn_jax.map import build, mapfile
@@ -272,6 +272,7 @@ def run_view(args: argparse.Namespace) -> int:
     return 0
 
 
+@cli.tool
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     return {"build": run_build, "export": run_export, "view": run_view}[args.command](args)
