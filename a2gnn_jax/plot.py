@@ -1,9 +1,11 @@
-"""Training curves: `python -m a2gnn_jax.plot WORKDIR [--out FILE]`.
+"""Training curves: `python -m a2gnn_jax.plot WORKDIR [WORKDIR ...] [--out FILE]`.
 
-Reads `WORKDIR/metrics.jsonl` (one JSON object per line, at least `step` and `loss`)
-and draws every numeric series against the step, training rows and validation rows
-(`val_*` keys) in separate panels. A resumed run may have logged a step twice; the last
-row for a step wins.
+Reads `WORKDIR/metrics.jsonl` (one JSON object per line, at least `step` and `loss`).
+One work directory: every numeric series against the step, training rows and
+validation rows (`val_*` keys) in separate panels. Several: the runs side by side, one
+line per run in each panel (training loss, validation AUC@1/5/10 px, validation loss,
+classifier precision / recall), to compare runs at equal steps. A resumed run may have
+logged a step twice; the last row for a step wins.
 """
 from __future__ import annotations
 
@@ -86,17 +88,74 @@ def plot_curves(workdir: pathlib.Path, out: pathlib.Path | None = None) -> pathl
     return out
 
 
+COMPARED_PANELS = (
+    ("training loss (mean of 10 logged rows)", ("loss",)),
+    ("validation AUC@5px (%)", ("val_auc_5px",)),
+    ("validation AUC@1 / @10px (%)", ("val_auc_1px", "val_auc_10px")),
+    ("validation loss", ("val_loss",)),
+    ("validation classifier precision / recall", ("val_cls_precision", "val_cls_recall")),
+)
+
+
+def _running_mean(values: list[float], width: int) -> list[float]:
+    return [sum(values[max(0, i - width + 1):i + 1]) / len(values[max(0, i - width + 1):i + 1])
+            for i in range(len(values))]
+
+
+def plot_comparison(workdirs: list[pathlib.Path], out: pathlib.Path) -> pathlib.Path:
+    """The runs of `workdirs` side by side, one line per run and key (see the module doc)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [(workdir.name, read_metrics(workdir / "metrics.jsonl")) for workdir in workdirs]
+    columns = 3
+    rows_of_panels = -(-len(COMPARED_PANELS) // columns)
+    fig, axes = plt.subplots(rows_of_panels, columns, figsize=(5 * columns, 4 * rows_of_panels),
+                             squeeze=False)
+    for ax in axes.flat[len(COMPARED_PANELS):]:
+        ax.set_visible(False)
+    styles = ("-", "--", ":", "-.")
+    for ax, (title, keys) in zip(axes.flat, COMPARED_PANELS):
+        for color, (name, rows) in enumerate(runs):
+            for style, key in zip(styles, keys):
+                steps, values = series(rows, key)
+                if not steps:
+                    continue
+                if key == "loss":
+                    values = _running_mean(values, 10)
+                label = name if len(keys) == 1 else f"{name} {key.removeprefix('val_')}"
+                ax.plot(steps, values, style, color=f"C{color}", label=label,
+                        marker="." if key.startswith("val_") else None)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 @cli.tool
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("workdir", type=pathlib.Path)
+    parser.add_argument("workdirs", type=pathlib.Path, nargs="+", metavar="WORKDIR")
     parser.add_argument("--out", type=pathlib.Path, default=None,
-                        help="image to write (default WORKDIR/curves.png)")
+                        help="image to write (default WORKDIR/curves.png for one run; "
+                             "required for several)")
     args = parser.parse_args(argv)
-    if not (args.workdir / "metrics.jsonl").exists():
-        print(f"error: {args.workdir / 'metrics.jsonl'} not found", file=sys.stderr)
+    for workdir in args.workdirs:
+        if not (workdir / "metrics.jsonl").exists():
+            print(f"error: {workdir / 'metrics.jsonl'} not found", file=sys.stderr)
+            return 2
+    if len(args.workdirs) == 1:
+        print(plot_curves(args.workdirs[0], args.out))
+        return 0
+    if args.out is None:
+        print("error: --out FILE is required when comparing several runs", file=sys.stderr)
         return 2
-    print(plot_curves(args.workdir, args.out))
+    print(plot_comparison(args.workdirs, args.out))
     return 0
 
 
