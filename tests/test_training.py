@@ -381,6 +381,9 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
     from a2gnn_jax import plot
     image = plot.plot_curves(interrupted)
     assert image.exists() and image.stat().st_size > 0
+    compared = plot.main([str(interrupted), str(straight), "--out", str(tmp_path / "cmp.png")])
+    assert compared == 0 and (tmp_path / "cmp.png").stat().st_size > 0
+    assert plot.main([str(interrupted), str(straight)]) == 2     # several runs need --out
 
 
 # ------------------------------------------------------------- data parallelism
