@@ -11,6 +11,8 @@ coordinates `(x/z, y/z)`, not a unit 3-vector.
 """
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,8 +23,27 @@ def array_module(*arrays):
     return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
 
 
+def _quiet(xp):
+    """numpy's divide warnings off (a point at depth 0 projects to inf / nan, which the
+    callers mask); nothing for jax."""
+    return np.errstate(divide="ignore", invalid="ignore") if xp is np else contextlib.nullcontext()
+
+
+def _transpose(matrix):
+    return array_module(matrix).swapaxes(matrix, -1, -2)
+
+
+def _homogeneous(points):
+    """(..., n, 2) -> (..., n, 3) with a last coordinate 1."""
+    xp = array_module(points)
+    return xp.concatenate([points, xp.ones(points.shape[:-1] + (1,), points.dtype)], axis=-1)
+
+
 def bearing_vectors_from_pixels(pix, K):
-    """First two components of `K^-1 [u, v, 1]`.
+    """First two components of `K^-1 [u, v, 1]`, in the dtype of `pix`.
+
+    Solved with K rather than multiplied by its inverse, as the reference does, so that
+    the values agree with it to the last bit.
 
     Args:
       pix: (..., n, 2) pixel coordinates (u, v).
@@ -31,10 +52,8 @@ def bearing_vectors_from_pixels(pix, K):
       (..., n, 2) bearing vectors.
     """
     xp = array_module(pix, K)
-    K_inv = xp.linalg.inv(K)
-    # K^-1 @ [u, v, 1]^T for every point, keeping only the x and y rows.
-    return (xp.einsum("...ij,...nj->...ni", K_inv[..., :2, :2], pix)
-            + K_inv[..., None, :2, 2])
+    solved = xp.linalg.solve(K, _transpose(_homogeneous(pix)))     # (..., 3, n)
+    return _transpose(solved[..., :2, :]).astype(pix.dtype)
 
 
 def world_to_camera(xyz, R, t):
@@ -45,15 +64,14 @@ def world_to_camera(xyz, R, t):
     Returns:
       (..., n, 3) camera coordinates.
     """
-    xp = array_module(xyz, R, t)
-    return xp.einsum("...ij,...nj->...ni", R, xyz) + t[..., None, :]
+    return xyz @ _transpose(R) + t[..., None, :]
 
 
 def bearing_vectors_of_world_points(xyz, R, t):
     """Bearing vectors `(x/z, y/z)` of world points in camera (R, t), and their depth z.
 
-    Points with depth <= 0 (behind the camera) get meaningless bearing vectors;
-    callers that may see them must check `depth`.
+    Points with depth <= 0 (behind the camera) get meaningless bearing vectors (inf / nan
+    at depth 0); callers that may see them must check `depth`.
 
     Args:
       xyz: (..., n, 3) world points; R: (..., 3, 3); t: (..., 3).
@@ -61,22 +79,32 @@ def bearing_vectors_of_world_points(xyz, R, t):
       bv: (..., n, 2) bearing vectors; depth: (..., n) camera z.
     """
     xyz_cam = world_to_camera(xyz, R, t)
-    depth = xyz_cam[..., 2]
-    return xyz_cam[..., :2] / depth[..., None], depth
+    with _quiet(array_module(xyz_cam)):
+        bv = xyz_cam[..., :2] / xyz_cam[..., 2:3]
+    return bv, xyz_cam[..., 2]
+
+
+def pixels_and_depth(xyz, K, R, t):
+    """Pinhole projection `K [x/z, y/z, 1]` in pixels (u, v), and the camera depth z.
+
+    Args:
+      xyz: (..., n, 3) world points; K, R: (..., 3, 3); t: (..., 3).
+    Returns:
+      pixels: (..., n, 2) (inf / nan at depth 0); depth: (..., n).
+    """
+    bv, depth = bearing_vectors_of_world_points(xyz, R, t)
+    return (_homogeneous(bv) @ _transpose(K))[..., :2], depth
 
 
 def project_to_pixels(xyz, K, R, t):
-    """Pinhole projection `K (R X + t)`, dehomogenised, in pixels (u, v).
+    """Pinhole projection in pixels (u, v) (`pixels_and_depth` without the depth).
 
     Args:
       xyz: (..., n, 3) world points; K, R: (..., 3, 3); t: (..., 3).
     Returns:
       (..., n, 2) pixel coordinates.
     """
-    xp = array_module(xyz, K, R, t)
-    xyz_cam = world_to_camera(xyz, R, t)
-    homogeneous = xp.einsum("...ij,...nj->...ni", K, xyz_cam)
-    return homogeneous[..., :2] / homogeneous[..., 2:3]
+    return pixels_and_depth(xyz, K, R, t)[0]
 
 
 def reprojection_errors_normalized(bv2d, xyz, R, t):

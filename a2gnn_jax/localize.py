@@ -26,13 +26,20 @@ Per query:
 4. each database image matched on its own, accepted matches (classifier probability above
    the model's `match_threshold`) merged by 3D point id over the kept images (the
    reference's evaluation, merge after matching), then PnP-RANSAC on the merged matches
-   (`pose.estimate_pose`, the reference's solver and settings).
+   (`pose.estimate_pose`, the reference's solver and settings);
+5. the pose is accepted (`AcceptanceRule`) only with at least `--min-inliers` (12) RANSAC
+   inliers making up at least `--min-inlier-ratio` (0.1) of the merged matches; below
+   that the query is reported as not localised (a few inliers fit a wrong pose as well).
 
 Outputs: `--out` is in hloc's format, one `name qw qx qy qz tx ty tz` line per localised
 image (world-to-camera, `x_cam = R X + t`, quaternion w first as in COLMAP) and nothing
 else, so hloc's readers parse it. Beside it, `<out stem>_status.tsv` lists every query,
 localised or not, with its number of RANSAC inliers and matches, the database images used,
-where its intrinsics came from, and, for a query that could not be localised, why.
+where its intrinsics came from, and, for a query that could not be localised, why. Both
+files are rewritten (atomically) after every query, so a crash keeps the finished ones; a
+query whose name the pose format cannot hold (white space) is recorded as failed without
+being matched. Truncated or corrupt image files are refused (a strict decode) with the
+reason in the status table.
 `--viz DIR` draws each query's matches and the map from above with the localised queries
 (`viz`).
 """
@@ -54,6 +61,7 @@ import tqdm
 import yaml
 
 from a2gnn_jax import evaluation
+from a2gnn_jax import geometry
 from a2gnn_jax import model as model_lib
 from a2gnn_jax import pose as pose_lib
 from a2gnn_jax.config import COMPUTE_DTYPES, ModelConfig
@@ -61,7 +69,8 @@ from a2gnn_jax.data import colmap
 from a2gnn_jax.data import gomatch_format
 from a2gnn_jax.data.batching import DEFAULT_BUCKETS, bucket_size
 from a2gnn_jax.data.records import BadSampleError, Scene
-from a2gnn_jax.data.samples import EVAL_NPTS, pixels_to_bearing, project_normalized
+from a2gnn_jax.data.samples import EVAL_NPTS
+from a2gnn_jax import cli
 from a2gnn_jax.cli import positive_int
 from a2gnn_jax.map import mapfile
 from a2gnn_jax.map.retrieval import rank_by_prior_pose
@@ -73,6 +82,36 @@ DEFAULT_BATCH_SIZE = 8
 RELEASED_DETECTION = dict(features="sift", max_keypoints=1024, pixel_convention="opencv",
                           undistort=False)
 STATUS_COLUMNS = ("name", "status", "inliers", "matches", "intrinsics", "database", "reason")
+
+
+@dataclasses.dataclass(frozen=True)
+class AcceptanceRule:
+    """When a RANSAC pose is reported as a localisation (`--min-inliers`,
+    `--min-inlier-ratio`): at least `min_inliers` inliers and at least `min_inlier_ratio`
+    of the merged matches. A handful of inliers fits a wrong pose as well as a right one
+    (a broken image gave one 81 degrees off with 5); below the rule the query is reported
+    as not localised, with its inliers and matches in the status table."""
+
+    min_inliers: int = 12
+    min_inlier_ratio: float = 0.1
+
+    def rejects(self, num_inliers: int, num_matches: int) -> str:
+        """Why the pose is not accepted ("" when it is)."""
+        if num_inliers < self.min_inliers:
+            return (f"pose not accepted: {num_inliers} RANSAC inliers, fewer than "
+                    f"--min-inliers {self.min_inliers}")
+        ratio = num_inliers / max(num_matches, 1)
+        if ratio < self.min_inlier_ratio:
+            return (f"pose not accepted: inlier ratio {ratio:.3f} ({num_inliers} / "
+                    f"{num_matches}), below --min-inlier-ratio {self.min_inlier_ratio:g}")
+        return ""
+
+
+def unwritable_name_reason(name: str) -> str:
+    """Why a query name cannot go into the pose file ("" when it can)."""
+    if any(character.isspace() for character in name):
+        return "name contains white space, which the hloc pose format cannot hold"
+    return ""
 
 
 class QueryFailure(Exception):
@@ -169,7 +208,8 @@ def database_image(scene: Scene, image_id, max_points: int, rng: np.random.Gener
     xyz = scene.point_xyz[rows]
     return DatabaseImage(
         image_id=image_id, name=record.name, point_ids=point_ids,
-        pts3d=project_normalized(record.R, record.t, xyz)[0].astype(np.float32),
+        pts3d=geometry.bearing_vectors_of_world_points(xyz, record.R, record.t)[0].astype(
+            np.float32),
         xyz=xyz.astype(np.float32), color3d=_colors_to_unit_range(scene.point_rgb[rows]))
 
 
@@ -237,6 +277,7 @@ def load_colmap_map(model_dir: str | pathlib.Path, image_dir: str | pathlib.Path
     database, left_out = _database_of_scene(scene, max_points, seed)
     left_out.update({name: "image file missing or unreadable"
                      for name in report.missing_images})
+    left_out.update(report.broken_images)
     reconstruction = pycolmap.Reconstruction(str(model_dir))
     cameras = {image.name: reconstruction.cameras[image.camera_id]
                for image in reconstruction.images.values() if image.has_pose}
@@ -416,7 +457,8 @@ def prepare_query(path: str | pathlib.Path, localization_map: LocalizationMap,
         raise QueryFailure(f"{len(keypoints)} keypoints, fewer than {MIN_POINTS}")
     K = np.asarray(camera.calibration_matrix(), np.float64)
     return QueryImage(name=name, map_name=map_name, K=K, intrinsics=intrinsics,
-                      pts2d=pixels_to_bearing(keypoints, K).astype(np.float32),
+                      pts2d=geometry.bearing_vectors_from_pixels(keypoints, K).astype(
+                          np.float32),
                       color2d=_colors_to_unit_range(colors),
                       image_size=(int(camera.width), int(camera.height)))
 
@@ -621,14 +663,19 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                    matcher: Matcher, pairs: Optional[dict[str, list[str]]] = None,
                    topk: int = DEFAULT_TOPK, focal: Optional[float] = None,
                    max_points: int = EVAL_NPTS[1], seed: int = 0,
-                   prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None
-                   ) -> Localization:
+                   prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None,
+                   acceptance: AcceptanceRule = AcceptanceRule()) -> Localization:
     """Localises one image file against the map (steps in the module docstring).
 
     `matcher(query, databases)` gives the accepted matches per database image (`Matcher`);
-    `pairs` or `prior_poses` choose the database images (`retrieve`).
+    `pairs` or `prior_poses` choose the database images (`retrieve`); a RANSAC pose
+    that `acceptance` rejects is reported as a failure (with its inliers).
     """
     path = pathlib.Path(path)
+    unwritable = unwritable_name_reason(query_name(path, localization_map.image_root))
+    if unwritable:
+        return Localization(name=query_name(path, localization_map.image_root),
+                            success=False, reason=unwritable)
     try:
         query = prepare_query(path, localization_map, focal, max_points, seed)
     except QueryFailure as failure:
@@ -650,8 +697,11 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                                         @ query.K[:2, :2].T + query.K[:2, 2]),
                           match_xyz=xyz, inlier_mask=estimate.inliers)
     if estimate.success:
-        result.R, result.t = estimate.R, estimate.t
         result.num_inliers = int(estimate.inliers.sum())
+        result.reason = acceptance.rejects(result.num_inliers, result.num_matches)
+        result.success = not result.reason
+    if result.success:
+        result.R, result.t = estimate.R, estimate.t
     return result
 
 
@@ -825,6 +875,14 @@ def build_parser() -> argparse.ArgumentParser:
                         help="classifier probability above which a match is accepted "
                              "(default: the checkpoint's model.match_threshold; 0: every "
                              "pair of the mutual assignment), as evaluate's --or-threshold")
+    parser.add_argument("--min-inliers", type=positive_int,
+                        default=AcceptanceRule.min_inliers,
+                        help="RANSAC inliers a pose needs to be reported as localised "
+                             "(default: %(default)s)")
+    parser.add_argument("--min-inlier-ratio", type=cli.unit_interval,
+                        default=AcceptanceRule.min_inlier_ratio,
+                        help="inliers / merged matches a pose needs to be reported as "
+                             "localised (default: %(default)s)")
     parser.add_argument("--batch-size", type=positive_int, default=DEFAULT_BATCH_SIZE,
                         help="query-database pairs per network call (default: %(default)s)")
     parser.add_argument("--max-points", type=positive_int, default=EVAL_NPTS[1],
@@ -851,7 +909,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing --out (and its status table, and --viz "
                              "pictures)")
-
     return parser
 
 
@@ -999,11 +1056,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     matcher = Matcher(params, config, args.batch_size, args.match_threshold,
                       database_cache=cache)
+    acceptance = AcceptanceRule(args.min_inliers, args.min_inlier_ratio)
     results = []
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
         results.append(localize_query(path, localization_map, matcher, pairs, args.topk,
-                                      args.focal, args.max_points, args.seed, prior_poses))
-    status = write_results(out, results)
+                                      args.focal, args.max_points, args.seed, prior_poses,
+                                      acceptance))
+        status = write_results(out, results)     # as they come: a later crash keeps them
     if args.viz is not None:
         pictures = write_pictures(args.viz, args.queries, results, localization_map)
         print(f"{len(pictures)} picture(s) in {args.viz}")
@@ -1016,6 +1075,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+@cli.tool
 def main(argv: Optional[Sequence[str]] = None) -> int:
     return run(build_parser().parse_args(argv))
 

@@ -33,6 +33,8 @@ from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
+from a2gnn_jax import geometry
+
 AUC_THRESHOLDS_PX = (1, 5, 10)
 QUANTILES = (0.25, 0.5, 0.75)
 # (translation in model units (metres on MegaDepth), rotation in degrees)
@@ -95,16 +97,6 @@ def _float32_norm(vectors: np.ndarray) -> np.ndarray:
     return np.sqrt(squared)
 
 
-def _project_to_pixels(xyz_world: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(m, 3) world points -> (m, 2) float64 pixels with pose (R, t) and intrinsics K.
-
-    Points behind the camera are projected too (the reference does not drop them).
-    """
-    xyz_cam = xyz_world @ np.asarray(R).T + np.asarray(t)
-    normalised = xyz_cam / xyz_cam[:, 2:3]
-    return (normalised @ np.asarray(K).T)[:, :2]
-
-
 def mean_reprojection_error_px(pts2d_pix: np.ndarray, pts3d_world: np.ndarray, K: np.ndarray,
                                R: np.ndarray, t: np.ndarray) -> float:
     """Mean pixel distance between matched keypoints and their 3D points projected with (R, t).
@@ -130,7 +122,9 @@ def mean_reprojection_error_px(pts2d_pix: np.ndarray, pts3d_world: np.ndarray, K
     if len(pts2d_pix) == 0:
         return math.inf
     # Projection in float64, differences in float32 (the keypoints' dtype in the reference).
-    projected = _project_to_pixels(pts3d_world, K, R, t).astype(_F32)
+    # Points behind the camera are projected too (the reference does not drop them).
+    projected = geometry.project_to_pixels(pts3d_world, np.asarray(K), np.asarray(R),
+                                           np.asarray(t)).astype(_F32)
     distances = _float32_norm(pts2d_pix.astype(_F32) - projected)
     return float(np.mean(distances))
 

@@ -145,8 +145,12 @@ def localized(fox_dir, subset, prepared, checkpoint, tmp_path_factory):
         "--queries", *map(str, queries + [missing]), "--checkpoint", str(checkpoint[0]),
         "--out", str(out), "--pairs", str(pairs), "--topk", str(TOPK),
         "--max-keypoints", str(MAX_KEYPOINTS), "--batch-size", str(BATCH_SIZE),
-        "--match-threshold", str(MATCH_THRESHOLD)])
+        "--match-threshold", str(MATCH_THRESHOLD), "--database-cache", str(out_dir / "cache"),
+        # No acceptance rule: the poses are compared with evaluate's, which has none.
+        "--min-inliers", "1", "--min-inlier-ratio", "0"])
     assert code == 0
+    # The database side came from the cache, built for every database image first.
+    assert len(list((out_dir / "cache").glob("*.npz"))) == 1
     return out
 
 
@@ -276,6 +280,86 @@ def test_quaternion_matches_pycolmap(seed):
         assert min(np.abs(q - wxyz).max(), np.abs(q + wxyz).max()) < 1e-9
         if wxyz[0] != 0:
             np.testing.assert_allclose(q, np.sign(wxyz[0]) * wxyz, atol=1e-9)
+
+
+@pytest.mark.parametrize("rule,reason", [
+    (localize.AcceptanceRule(min_inliers=10**6), "fewer than --min-inliers 1000000"),
+    (localize.AcceptanceRule(min_inliers=1, min_inlier_ratio=1.0), "below --min-inlier-ratio 1"),
+])
+def test_a_pose_below_the_acceptance_rule_is_not_reported(subset, colmap_map, fox_model,
+                                                          tmp_path, rule, reason):
+    name = subset["queries"][0]
+    gt = next(image for image in fox_model.images.values() if image.name == name)
+    result = localize.localize_query(subset["image_dir"] / name, colmap_map,
+                                     GroundTruthMatcher((gt.R, gt.t)), topk=TOPK,
+                                     acceptance=rule)
+    assert not result.success and reason in result.reason
+    assert result.num_inliers > 50 and result.R is None     # the inliers stay in the status
+    out = tmp_path / "poses.txt"
+    localize.write_results(out, [result])
+    assert localize.read_poses(out) == {}
+    assert read_status(localize.status_path(out))[name]["inliers"] == str(result.num_inliers)
+
+
+def test_truncated_query_image_is_refused_with_the_reason(subset, colmap_map, fox_model,
+                                                          tmp_path):
+    name = subset["queries"][0]
+    data = (subset["image_dir"] / name).read_bytes()
+    truncated = tmp_path / "truncated.jpg"
+    truncated.write_bytes(data[:len(data) // 2])      # OpenCV still decodes the top half
+    gt = next(image for image in fox_model.images.values() if image.name == name)
+
+    result = localize.localize_query(truncated, colmap_map, GroundTruthMatcher((gt.R, gt.t)),
+                                     topk=TOPK)
+    assert not result.success
+    assert "truncated or corrupt image file" in result.reason and "truncated.jpg" in result.reason
+
+
+def test_query_name_with_white_space_is_failed_up_front(colmap_map, tmp_path):
+    path = tmp_path / "my query.jpg"
+    path.write_bytes(b"not read")
+
+    def matcher(query, databases):
+        raise AssertionError("a query the pose file cannot hold was matched")
+
+    result = localize.localize_query(path, colmap_map, matcher)
+    assert not result.success and "white space" in result.reason
+    out = tmp_path / "poses.txt"
+    localize.write_results(out, [result])
+    assert read_status(localize.status_path(out))[path.as_posix()]["status"] == "failed"
+
+
+def test_poses_are_written_as_they_come(tmp_path, monkeypatch):
+    """A crash at the third query keeps the first two in the pose and status files."""
+    import a2gnn_jax.convert
+    good = localize.Localization(name="a.jpg", success=True, R=np.eye(3), t=np.zeros(3),
+                                 num_inliers=40)
+    outcomes = iter([good, localize.Localization(name="b.jpg", success=False, reason="why")])
+
+    def localize_query(path, *args, **kwargs):
+        outcome = next(outcomes, None)
+        if outcome is None:
+            raise RuntimeError("crash")
+        return outcome
+
+    import types
+    fake_map = localize.LocalizationMap(name="m", database=[types.SimpleNamespace(name="d")],
+                                        cameras={},
+                                        detection=DETECTION, image_root=None)
+    monkeypatch.setattr(a2gnn_jax.convert, "load_any_checkpoint",
+                        lambda path: ({}, SMALL_MODEL))
+    monkeypatch.setattr(localize, "load_map", lambda args: fake_map)
+    monkeypatch.setattr(localize, "open_database_cache", lambda *args: None)
+    monkeypatch.setattr(localize, "Matcher", lambda *args, **kwargs: None)
+    monkeypatch.setattr(localize, "localize_query", localize_query)
+    out = tmp_path / "poses.txt"
+    args = localize.build_parser().parse_args([
+        "--map", str(tmp_path), "--queries", "a.jpg", "b.jpg", "c.jpg", "--checkpoint",
+        str(tmp_path), "--out", str(out), "--no-database-cache"])
+    with pytest.raises(RuntimeError, match="crash"):
+        localize.run(args)
+    assert list(localize.read_poses(out)) == ["a.jpg"]
+    assert list(read_status(localize.status_path(out))) == ["a.jpg", "b.jpg"]
 
 
 def test_pose_file_round_trip(tmp_path):

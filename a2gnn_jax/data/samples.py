@@ -28,6 +28,7 @@ from typing import Optional, Sequence, Union
 import numpy as np
 from scipy.spatial import cKDTree
 
+from a2gnn_jax import geometry
 from a2gnn_jax.data.records import BadSampleError, ImageRecord, Sample, Scene
 
 RandomGenerator = Union[np.random.Generator, np.random.RandomState]
@@ -39,42 +40,12 @@ EVAL_NPTS = (10, 1024)
 
 
 # ----------------------------------------------------------------------------- geometry
-def camera_coordinates(R: np.ndarray, t: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-    """World points (N, 3) -> camera coordinates (N, 3), `x_cam = R X + t`."""
-    return xyz @ R.T + t
-
-
-def project_normalized(R: np.ndarray, t: np.ndarray, xyz: np.ndarray
+def usable_projections(K: np.ndarray, R: np.ndarray, t: np.ndarray, xyz: np.ndarray
                        ) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) -> (normalised coordinates (N, 2), in_front (N,) bool).
-
-    `in_front` is `z >= 0` as the reference; points with z = 0 project to inf / nan and are
-    excluded by the callers (`in_front & finite`).
-    """
-    cam = camera_coordinates(R, t, xyz)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        normalized = cam / cam[:, -1, None]
-    return normalized[:, :2], cam[:, -1] >= 0
-
-
-def project_to_pixels(K: np.ndarray, R: np.ndarray, t: np.ndarray, xyz: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) -> (pixels (N, 2), usable (N,) bool: in front, finite)."""
-    normalized, in_front = project_normalized(R, t, xyz)
-    homogeneous = np.concatenate([normalized, np.ones((len(normalized), 1))], axis=1)
-    pixels = (homogeneous @ K.T)[:, :2]
-    usable = in_front & np.all(np.isfinite(pixels), axis=1)
-    return pixels, usable
-
-
-def pixels_to_bearing(pixels: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixels (N, 2) -> bearing vectors `(K^-1 [u, v, 1])[:2]` (N, 2), same dtype.
-
-    Solves with K rather than multiplying by its inverse, as the reference does, so the
-    values agree with it to the last bit.
-    """
-    homogeneous = np.concatenate([pixels, np.ones((len(pixels), 1))], axis=-1)
-    return np.linalg.solve(K, homogeneous.T)[:2].T.astype(pixels.dtype)
+    """World points (N, 3) -> (pixels (N, 2), usable (N,) bool: in front (z >= 0, as the
+    reference), finite)."""
+    pixels, depth = geometry.pixels_and_depth(xyz, K, R, t)
+    return pixels, (depth >= 0) & np.all(np.isfinite(pixels), axis=1)
 
 
 def mutual_nearest_neighbors(points_a: np.ndarray, points_b: np.ndarray,
@@ -92,7 +63,9 @@ def mutual_nearest_neighbors(points_a: np.ndarray, points_b: np.ndarray,
     dist_ab, nn_ab = cKDTree(points_b).query(points_a)
     _, nn_ba = cKDTree(points_a).query(points_b)
     index_a = np.arange(len(points_a))
-    mutual = nn_ba[nn_ab] == index_a
+    # A point without a neighbour (distances overflowing to inf) gets the index len(tree).
+    found = nn_ab < len(points_b)
+    mutual = found & (nn_ba[np.where(found, nn_ab, 0)] == index_a)
     if threshold:
         mutual &= dist_ab < threshold
     return index_a[mutual].astype(np.int64), nn_ab[mutual].astype(np.int64)
@@ -109,7 +82,7 @@ def align_database_points(keypoints: np.ndarray, K: np.ndarray, R: np.ndarray,
       keypoint_index: (a,) int64 increasing index into `keypoints`.
       point_index: (a,) int64 index into `xyz` of the point tied to each.
     """
-    pixels, usable = project_to_pixels(K, R, t, xyz)
+    pixels, usable = usable_projections(K, R, t, xyz)
     usable_rows = np.flatnonzero(usable)
     keypoint_index, usable_index = mutual_nearest_neighbors(keypoints, pixels[usable_rows])
     return keypoint_index, usable_rows[usable_index].astype(np.int64)
@@ -126,10 +99,10 @@ def ground_truth_matches(pixels: np.ndarray, xyz: np.ndarray, K: np.ndarray,
 
     Returns `(index_2d, index_3d)` int64, sorted by the 2D index.
     """
-    projected, usable = project_to_pixels(K, R, t, xyz)
+    projected, usable = usable_projections(K, R, t, xyz)
     usable_rows = np.flatnonzero(usable)
-    keypoints_normalized = pixels_to_bearing(pixels, K)
-    projected_normalized = pixels_to_bearing(projected[usable_rows], K)
+    keypoints_normalized = geometry.bearing_vectors_from_pixels(pixels, K)
+    projected_normalized = geometry.bearing_vectors_from_pixels(projected[usable_rows], K)
     index_2d, usable_index = mutual_nearest_neighbors(
         keypoints_normalized, projected_normalized, threshold=threshold)
     return index_2d, usable_rows[usable_index].astype(np.int64)
@@ -253,7 +226,8 @@ class _DatabasePoints:
                 if len(point_ids) > per_image_npts[1]:
                     point_ids = rng.choice(point_ids, per_image_npts[1], replace=False)
             xyz = scene.point_xyz[scene.point_rows(point_ids)]
-            bearings.append(project_normalized(database.R, database.t, xyz)[0])
+            bearings.append(geometry.bearing_vectors_of_world_points(
+                xyz, database.R, database.t)[0])
             ids.append(point_ids)
             source.append(np.full(len(point_ids), position, dtype=np.int32))
         if not ids:
@@ -283,7 +257,7 @@ def _make_sample(scene: Scene, query: ImageRecord, keypoints: np.ndarray,
                  keypoint_rgb: np.ndarray, points: dict, matches: np.ndarray) -> Sample:
     return Sample(
         name=f"{scene.name}/{query.name}",
-        pts2d=pixels_to_bearing(keypoints, query.K).astype(np.float32),
+        pts2d=geometry.bearing_vectors_from_pixels(keypoints, query.K).astype(np.float32),
         pts2d_pix=keypoints.astype(np.float32),
         color2d=_colors_to_unit_range(keypoint_rgb),
         pts3d=points["bearings"].astype(np.float32),

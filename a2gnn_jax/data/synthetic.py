@@ -38,6 +38,7 @@ from typing import Optional
 
 import numpy as np
 
+from a2gnn_jax import geometry
 from a2gnn_jax.config import ConfigError
 from a2gnn_jax.data.records import ImageRecord, Sample, Scene
 from a2gnn_jax.data.samples import align_database_points, build_sample
@@ -504,8 +505,8 @@ def _occluded(centre: np.ndarray, xyz: np.ndarray, surfaces: _Surfaces, margin: 
                         surfaces.quad_origin + surfaces.quad_v,
                         surfaces.quad_origin + surfaces.quad_u + surfaces.quad_v], 1)
     if camera is not None:
-        corner_pix, corner_depth = project(camera.K, camera.R, camera.t,
-                                           corners.reshape(-1, 3))
+        corner_pix, corner_depth = geometry.pixels_and_depth(corners.reshape(-1, 3), camera.K,
+                                                             camera.R, camera.t)
         corner_pix = corner_pix.reshape(-1, 4, 2)
         corner_depth = corner_depth.reshape(-1, 4)
     point_side = xyz @ surfaces.quad_normal.T - plane_offset                    # (n, Q)
@@ -541,16 +542,6 @@ def _occluded(centre: np.ndarray, xyz: np.ndarray, surfaces: _Surfaces, margin: 
 
 # ------------------------------------------------------------------------- detections
 
-def project(K: np.ndarray, R: np.ndarray, t: np.ndarray,
-            xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels (n, 2) and camera depth (n,) of world points (n, 3) (depth <= 0: behind)."""
-    cam = xyz @ R.T + t
-    depth = cam[:, 2]
-    safe = np.where(np.abs(depth) > 1e-12, depth, 1e-12)
-    normalised = cam[:, :2] / safe[:, None]
-    return normalised @ K[:2, :2].T + K[:2, 2], depth
-
-
 @dataclasses.dataclass
 class _View:
     """What one image sees: surface point indices with their response and pixels."""
@@ -570,7 +561,7 @@ def _observe(config: SyntheticConfig, surfaces: _Surfaces, camera: _Camera,
     facing = np.einsum("ij,ij->i", surfaces.normal[index], to_camera)
     keep = facing > 0
     index, to_camera, facing = index[keep], to_camera[keep], facing[keep]
-    pixels, _ = project(camera.K, camera.R, camera.t, surfaces.xyz[index])
+    pixels, _ = geometry.pixels_and_depth(surfaces.xyz[index], camera.K, camera.R, camera.t)
     keep = ((pixels[:, 0] >= 0) & (pixels[:, 0] <= camera.width - 1)
             & (pixels[:, 1] >= 0) & (pixels[:, 1] <= camera.height - 1))
     for centre, radius, _, _ in blobs:               # transients hide what is behind them
