@@ -4,7 +4,8 @@ SIFT descriptors and against the model's binary files, per scene.
     python scripts/map_sizes.py --data ../shared/data --work /tmp/map_sizes [--scenes fox ...]
 
 Per scene (a folder holding `images/` and `sparse/0`):
-- `map build` on its photos (--keep-work): the SIFT database it made (keypoints,
+- `map build` on its photos (--keep-work; one camera, or one per photo where the scene's
+  model has several): the SIFT database it made (keypoints,
   descriptors, matches, two-view geometries), its model's .bin files and its map.npz
   (a build already in WORK/<scene>/built, with its database in built-work, is reused);
 - `map export` of the scene's own model: that model's .bin files and its map.npz.
@@ -15,6 +16,8 @@ from __future__ import annotations
 import argparse
 import pathlib
 import sys
+
+import pycolmap
 
 
 from a2gnn_jax.map import __main__ as map_cli
@@ -29,8 +32,12 @@ def scene_row(scene_dir: pathlib.Path, work: pathlib.Path) -> str:
     name = scene_dir.name
     built, exported = work / name / "built", work / name / "exported"
     if not (built / mapfile.FILE_NAME).is_file():
+        # Photo collections of several devices (the shared model has several cameras)
+        # need intrinsics per photo.
+        cameras = pycolmap.Reconstruction(str(scene_dir / "sparse/0")).num_cameras()
         code = map_cli.main(["build", "--images", str(scene_dir / "images"), "--out",
-                             str(built), "--keep-work", "--overwrite", "--no-progress"])
+                             str(built), "--keep-work", "--overwrite", "--no-progress",
+                             "--camera-mode", "single" if cameras == 1 else "per-image"])
         if code != 0:
             return f"| {name} | build failed (exit {code}) | | | | | | | |"
     assert map_cli.main(["export", "--model", str(scene_dir / "sparse/0"), "--images",

@@ -189,44 +189,41 @@ def read_status(path: pathlib.Path) -> dict[str, dict]:
 
 
 def test_localize_cli_against_the_map_with_pictures(built, photos, checkpoint, tmp_path):
-    """Build -> localise the held-out photo (+ a map photo under another name, with a prior
-    pose) -> hloc poses, status table, pictures; `map view` draws the poses."""
+    """Build -> localise the held-out photo with a prior pose (+ a map photo without one)
+    -> hloc poses, status table, pictures; `map view` draws the poses. One network call
+    size (--max-points 128: one padding bucket, one compilation)."""
     query = photos / built["held_out"][0]
+    map_file = mapfile.read(built["out"])
+    prior_name = map_file.image_names[0]          # the held-out photo's neighbour's pose
+    prior = tmp_path / "prior.txt"
+    quaternion = localize.rotation_to_quaternion(map_file.image_R[0])
+    prior.write_text(" ".join([query.name, *map(repr, quaternion.tolist()),
+                               *map(repr, map_file.image_t[0].tolist())]) + "\n")
     out = tmp_path / "poses.txt"
-    common = ["--map", str(built["out"]), "--checkpoint", str(checkpoint),
-              "--max-keypoints", str(MAX_KEYPOINTS), "--match-threshold", "0", "--topk", "2"]
-    assert localize.main(common + ["--queries", str(query), "--out", str(out),
-                                   "--viz", str(tmp_path / "viz")]) == 0
+    assert localize.main([
+        "--map", str(built["out"]), "--checkpoint", str(checkpoint), "--max-points", "128",
+        "--max-keypoints", str(MAX_KEYPOINTS), "--match-threshold", "0", "--topk", "2",
+        "--queries", str(query), str(photos / prior_name), "--out", str(out),
+        "--prior-poses", str(prior), "--viz", str(tmp_path / "viz")]) == 0
+
     status = read_status(localize.status_path(out))
-    assert list(status) == [query.as_posix()]
+    assert list(status) == [query.as_posix(), (photos / prior_name).as_posix()]
     row = status[query.as_posix()]
-    assert len(row["database"].split(",")) == 2 and row["intrinsics"].startswith("prior")
-    assert int(row["matches"]) > 0
+    assert row["intrinsics"].startswith("prior") and int(row["matches"]) > 0
+    width, height = cv2.imread(str(query)).shape[1::-1]
+    focal = colmap.DEFAULT_FOCAL_FACTOR * max(width, height)      # the query's prior camera
+    K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+    database = localize.load_map_file(built["out"], {}, max_points=128).database
+    assert row["database"].split(",") == rank_by_reference_visibility(
+        database, K, map_file.image_R[0], map_file.image_t[0], width, height, topk=2)
+    row = status[(photos / prior_name).as_posix()]
+    assert row["intrinsics"] == "map"                 # found in the map by file name
+    assert row["reason"] == "no line for this query in the prior pose file"
     pictures = sorted(path.name for path in (tmp_path / "viz").iterdir())
     assert pictures == sorted([f"{query.name}.matches.png", "top_view.png"])
     assert all((tmp_path / "viz" / name).read_bytes()[:8] == PNG_MAGIC for name in pictures)
     poses = localize.read_poses(out)
     assert set(poses) == {name for name, row in status.items() if row["status"] == "localized"}
-
-    # A prior pose: the map pose of the held-out photo's neighbour.
-    map_file = mapfile.read(built["out"])
-    prior_name = map_file.image_names[0]
-    prior = tmp_path / "prior.txt"
-    quaternion = localize.rotation_to_quaternion(map_file.image_R[0])
-    prior.write_text(" ".join([query.name, *map(repr, quaternion.tolist()),
-                               *map(repr, map_file.image_t[0].tolist())]) + "\n")
-    out_prior = tmp_path / "prior_poses.txt"
-    assert localize.main(common + ["--queries", str(query), str(photos / prior_name),
-                                   "--out", str(out_prior), "--prior-poses", str(prior)]) == 0
-    status = read_status(localize.status_path(out_prior))
-    width, height = cv2.imread(str(query)).shape[1::-1]
-    focal = colmap.DEFAULT_FOCAL_FACTOR * max(width, height)      # the query's prior camera
-    K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
-    expected = rank_by_reference_visibility(map_file, K, map_file.image_R[0],
-                                            map_file.image_t[0], width, height, topk=2)
-    assert status[query.as_posix()]["database"].split(",") == expected
-    assert status[(photos / prior_name).as_posix()]["reason"] == \
-        "no line for this query in the prior pose file"
 
     view = tmp_path / "view.png"
     assert map_cli.main(["view", "--map", str(built["out"]), "--poses", str(out),
@@ -234,18 +231,16 @@ def test_localize_cli_against_the_map_with_pictures(built, photos, checkpoint, t
     assert view.read_bytes()[:8] == PNG_MAGIC
 
 
-def rank_by_reference_visibility(map_file: mapfile.MapFile, K, R, t, width, height,
-                                 topk: int) -> list[str]:
-    """Brute force: database images ranked by their tied points seen by a pinhole camera."""
+def rank_by_reference_visibility(database, K, R, t, width, height, topk: int) -> list[str]:
+    """Brute force: database images ranked by their points seen by a pinhole camera."""
     counts = []
-    for index, name in enumerate(map_file.image_names):
-        _, rows = map_file.ties(index)
+    for image in database:
         inside = 0
-        for xyz in map_file.point_xyz[rows]:
+        for xyz in image.xyz.astype(np.float64):
             x, y, z = K @ (R @ xyz + t)
             inside += z > 0 and 0 <= x / z <= width and 0 <= y / z <= height
         if inside:
-            counts.append((-inside, name))
+            counts.append((-inside, image.name))
     return [name for _, name in sorted(counts)[:topk]]
 
 
