@@ -21,11 +21,14 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import shutil
 import sys
 import time
 
 import numpy as np
 import yaml
+
+from a2gnn_jax.data import scene_store
 
 WIDTH, HEIGHT, FOCAL, KEYPOINTS, TOPK = 1024, 768, 800.0, 1024, 10
 
@@ -142,7 +145,8 @@ def main(argv=None) -> int:
                         help="also write the scene store (data.scene_store) here directly, "
                              "skipping the one-time validation pass over the released files")
     parser.add_argument("--no-released", action="store_true",
-                        help="with --store-out: skip the split-wide released pickles")
+                        help="with --store-out: write only the store (scenes past --distinct "
+                             "are file copies of the generated ones)")
     parser.add_argument("--distinct", type=int, default=10,
                         help="scene geometries generated; later scenes copy them (separate "
                              "arrays and files), as generating costs ~15 s a scene")
@@ -155,18 +159,29 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     for index in range(args.scenes):
         name = f"{index:04d}"
+        if args.no_released and index >= args.distinct:
+            # Only the store is wanted: copy a generated scene's folder (its own files).
+            source = args.store_out / f"{index % args.distinct:05d}"
+            shutil.copytree(source, args.store_out / f"{index:05d}")
+            summary = json.loads((source / scene_store.SCENE_FILE).read_text())
+            summary["name"] = name
+            (args.store_out / f"{index:05d}" / scene_store.SCENE_FILE).write_text(
+                json.dumps(summary))
+            stored.append(dict(folder=f"{index:05d}", name=name,
+                               num_queries=len(summary["query_ids"])))
+            continue
         if index < args.distinct:
             distinct.append(make_scene(np.random.default_rng([args.seed, index]), args))
         entry, points, features = _copy_scene(*distinct[index % args.distinct])
         if args.store_out:
-            from a2gnn_jax.data import scene_store
             summary = scene_store.write_scene(args.store_out / f"{index:05d}",
                                               as_scene(name, entry, points, features))
             stored.append(dict(folder=f"{index:05d}", name=name,
                                num_queries=len(summary["query_ids"])))
         for info in entry["ims"].values():
             del info.detected
-        _save_pickle(processed / "desc_cache" / "SIFT1024" / f"{name}.npy", features)
+        if not args.no_released:
+            _save_pickle(processed / "desc_cache" / "SIFT1024" / f"{name}.npy", features)
         if not args.no_released:
             data[name], all_points[name] = entry, points
         names.append(name)
@@ -176,11 +191,11 @@ def main(argv=None) -> int:
     if not args.no_released:
         _save_pickle(processed / data_file, data)
         _save_pickle(processed / "scene_points3d" / "train.npy", all_points)
-    (args.out / "datasets.yml").write_text(yaml.safe_dump({"megadepth_like": dict(
-        data_dir=".", data_processed_dir="data_processed", data_file=data_file,
-        splits={"train": names})}, sort_keys=False))
+    if not args.no_released:
+        (args.out / "datasets.yml").write_text(yaml.safe_dump({"megadepth_like": dict(
+            data_dir=".", data_processed_dir="data_processed", data_file=data_file,
+            splits={"train": names})}, sort_keys=False))
     if args.store_out:
-        from a2gnn_jax.data import scene_store
         (args.store_out / scene_store.STORE_FILE).write_text(json.dumps(dict(
             format=scene_store.FORMAT_VERSION, dataset="megadepth_like", split="train",
             keypoints="SIFT1024", scenes=stored, skipped={}, skipped_text="")))

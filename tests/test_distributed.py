@@ -29,7 +29,7 @@ from test_training import LR, TINY, leaves, tiny_experiment
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 WORKER = pathlib.Path(__file__).with_name("distributed_worker.py")
 BATCH, STEPS, EVAL_EVERY, PROCESSES = 4, 4, 2, 2
-TIMEOUT_S = 900   # per launch; a quiet 2-core machine needs well under a minute
+TIMEOUT_S = 600   # per launch (compiling dominates; bounded so a hang fails)
 
 
 def experiment():

@@ -41,6 +41,10 @@ from a2gnn_jax.data.records import ImageRecord, Scene
 FORMAT_VERSION = 1
 STORE_FILE = "store.json"
 SCENE_FILE = "scene.json"
+# np.load parses .npy headers with ast.literal_eval, which CPython 3.11 does not make
+# safe to call from several threads at once (SystemError "AST constructor recursion depth
+# mismatch", seen with Grain's reader threads): maps are opened one at a time.
+_HEADER_LOCK = threading.Lock()
 _ARRAYS = ("point_ids", "point_xyz", "point_rgb", "K", "R", "t", "size", "keypoint_offsets",
            "keypoints", "colors", "colors_uint8", "tied_offsets", "tied_ids",
            "tied_keypoint", "has_points", "topk_offsets", "topk")
@@ -242,7 +246,8 @@ class SceneStore:
                 self._open.move_to_end(scene_index)
                 return arrays
         folder = self.scene_folders[scene_index]
-        arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in _ARRAYS}
+        with _HEADER_LOCK:
+            arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in _ARRAYS}
         with self._lock:
             self._open[scene_index] = arrays
             while len(self._open) > self.open_scenes:
