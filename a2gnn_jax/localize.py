@@ -934,10 +934,11 @@ def load_map(args: argparse.Namespace) -> LocalizationMap:
 
 
 def viz_name(name: str) -> str:
-    """A query name as a file name: its file name when absolute (outside the map's image
-    folder), else its path with folders joined by '__'."""
+    """A query name as a file name: its file name when the path leads outside the map's
+    image folder (absolute, or through '..'), else its path with folders joined by '__'."""
     path = pathlib.PurePosixPath(name)
-    return path.name if path.is_absolute() else "__".join(path.parts)
+    outside = path.is_absolute() or ".." in path.parts     # '..' would make a hidden file
+    return path.name if outside else "__".join(path.parts)
 
 
 def write_pictures(viz_dir: pathlib.Path, paths: Sequence[pathlib.Path],

@@ -370,3 +370,9 @@ def test_auto_matching_switches_above_the_exhaustive_limit(num_images, matching)
 def test_build_options_name_the_bad_field(field, value):
     with pytest.raises(ValueError, match=f"BuildOptions.{field}"):
         build.BuildOptions(**{field: value})
+
+
+@pytest.mark.parametrize("name, expected", [("a/b.jpg", "a__b.jpg"), ("b.jpg", "b.jpg"),
+                                            ("/x/y/b.jpg", "b.jpg"), ("../d/b.jpg", "b.jpg")])
+def test_picture_names_stay_visible_files(name, expected):
+    assert localize.viz_name(name) == expected
