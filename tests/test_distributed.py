@@ -99,8 +99,13 @@ def test_two_processes_resume_after_kill_and_equal_one_process(tmp_path):
     step_one, state_one, data_one = final_state(reference_dir)
     assert step_two == step_one == STEPS
     assert data_two["loader"] == data_one["loader"]
+    # Adam divides each gradient by its own running scale, so an entry whose gradient is
+    # at round-off level (2 devices sum the batch in another order) moves by up to lr
+    # either way: the runs agree to a fraction of one step's size (measured: 1.6e-4 at
+    # lr 1e-3 after 4 steps), not to float32 round-off. The exact SGD comparison of the
+    # 2-device step is test_training's.
     for a, b in zip(leaves(state_two.params), leaves(state_one.params)):
-        np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-6)
+        np.testing.assert_allclose(a, b, rtol=0, atol=LR / 2)
 
     # Each process built only its block of each global batch (prefetch reads ahead).
     num_samples, block = config.data.train[0].num_samples, BATCH // PROCESSES

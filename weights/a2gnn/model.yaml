@@ -19,3 +19,4 @@ bin_score_init: 1.0
 mutual_fallback_max: 12
 match_threshold: 0.5
 loss_log_eps: 1.0e-06
+compute_dtype: float32

@@ -19,3 +19,4 @@ bin_score_init: 1.0
 mutual_fallback_max: 4
 match_threshold: 0.5
 loss_log_eps: 0.0
+compute_dtype: float32

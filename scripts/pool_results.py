@@ -1,0 +1,75 @@
+"""One table over several `evaluate.py` outputs: AUC per scene, mean over scenes, pooled.
+
+    python scripts/pool_results.py OUT_DIR [OUT_DIR ...] [--label NAME=CHECKPOINT ...]
+
+Reads each OUT_DIR/results.json and prints a markdown table, one row per (matcher, top-k):
+AUC@1/5/10 px on each scene, their mean over scenes (the headline figure of
+docs/results.md) and the AUC of all queries pooled (what training validation ranks
+checkpoints by). Rows of several folders with the same checkpoint name and top-k merge;
+a scene met twice for the same row (the oracle / SIFT rows of every folder) counts once.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import numpy as np
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT))
+
+from a2gnn_jax import metrics  # noqa: E402
+
+
+def collect(out_dirs, labels: dict) -> dict:
+    """(matcher, topk) -> scene -> list of per-query reprojection errors (inf = failure)."""
+    table: dict = {}
+    for out_dir in out_dirs:
+        path = pathlib.Path(out_dir) / "results.json"
+        results = json.loads(path.read_text())
+        for run in results["runs"]:
+            name = labels.get(run["checkpoint"], run["checkpoint"])
+            scenes = table.setdefault((name, int(run["topk"])), {})
+            errors: dict = {}
+            for record in run["per_query"]:
+                error = record["reproj_err_px"] if record["success"] else None
+                errors.setdefault(record["scene"], []).append(
+                    np.inf if error is None else float(error))
+            for scene, values in errors.items():
+                # The baselines repeat in every folder of a scene: keep one copy (the
+                # reference's AUC depends on the number of queries, not only on the curve).
+                scenes.setdefault(scene, values)
+    return table
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out_dirs", nargs="+")
+    parser.add_argument("--label", action="append", default=[],
+                        help="NAME=CHECKPOINT: show CHECKPOINT's rows as NAME")
+    args = parser.parse_args(argv)
+    labels = {}
+    for item in args.label:
+        name, _, checkpoint = item.partition("=")
+        labels[checkpoint] = name
+    table = collect(args.out_dirs, labels)
+    scenes = sorted({scene for per_scene in table.values() for scene in per_scene})
+    fmt = lambda auc: "/".join(f"{value:.1f}" for value in auc)
+    print("| matcher | topk | " + " | ".join(scenes) + " | mean over scenes | pooled |")
+    print("|---" * (len(scenes) + 4) + "|")
+    for (name, topk), per_scene in sorted(table.items(), key=lambda item: (item[0][1], item[0][0])):
+        aucs = [metrics.reprojection_auc(per_scene[s]) if s in per_scene else None for s in scenes]
+        cells = [fmt(auc) if auc is not None else "-" for auc in aucs]
+        if any(auc is None for auc in aucs):      # a scene missing: no summary over scenes
+            summary = ["-", "-"]
+        else:
+            pooled = metrics.reprojection_auc([e for errors in per_scene.values() for e in errors])
+            summary = [fmt(np.mean(aucs, axis=0)), fmt(pooled)]
+        print(f"| {name} | {topk} | " + " | ".join(cells + summary) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
