@@ -122,7 +122,13 @@ def test_fixture_recipe_reproduces_desc_cache(fixture_recipe_scene, released):
         chex.assert_shape(record.keypoints, (len(unique), 2))
         np.testing.assert_array_equal(record.keypoints, unique)
         np.testing.assert_array_equal(record.colors, cached["color"][first])
-        np.testing.assert_array_equal(record.descriptors, cached["descs"][first])
+        # OpenCV's SIFT picks its SIMD code path by CPU (AVX-512 on the machine that made
+        # the fixture, AVX2 on an AMD Zen 3): a descriptor entry that sits on a rounding
+        # boundary can come out one unit apart (measured: 1 of 112000 entries).
+        difference = np.abs(record.descriptors.astype(np.int64)
+                            - cached["descs"][first].astype(np.int64))
+        assert difference.max() <= 1
+        assert np.count_nonzero(difference) <= max(1, difference.size // 10000)
         assert record.colors.dtype == np.uint8
 
 
