@@ -6,9 +6,13 @@ import json
 import os
 import subprocess
 
+import pytest
+
 from conftest import REPO_ROOT, require_shared
 
 
+@pytest.mark.slow   # full parity on both fixtures + benches: minutes (the parity CLI's own
+                    # light test is test_parity's default-run case)
 def test_gpu_check_dry_run_on_cpu(tmp_path):
     shared = require_shared("")
     out = tmp_path / "out"

@@ -465,14 +465,15 @@ COVERED_ELSEWHERE = {
     "python train.py --config configs/a2gnn_megadepth.yaml --workdir runs/a2gnn "
     "--coordinator *":
         "tests/test_distributed.py::test_two_processes_resume_after_kill_and_equal_one_process",
-    # The same commands on the CPU at toy sizes (--cpu).
-    "bash scripts/gpu_check.sh": "tests/test_gpu_check.py::test_gpu_check_dry_run_on_cpu",
 }
 
 NOT_RUN = {
     "pip install -e .": "the set-up; CI installs the project (.ci/run)",
     "pip install -e '.[test]'": "the set-up; CI installs the project (.ci/run)",
     "pip install -e '.[cuda]'": "the set-up on an NVIDIA GPU machine (CI has none)",
+    # Its --cpu dry run (full parity, both precisions, training steps) is
+    # tests/test_gpu_check.py, marked slow.
+    "bash scripts/gpu_check.sh": "needs an NVIDIA GPU (CI has none)",
 }
 
 TEST_COMMAND = "python -m pytest -q"
