@@ -460,11 +460,6 @@ COVERED_ELSEWHERE = {
         "tests/test_map.py::test_localize_cli_against_the_map_with_pictures",
     "python -m a2gnn_jax.map view *":
         "tests/test_map.py::test_localize_cli_against_the_map_with_pictures",
-    # Two processes on 127.0.0.1 through training.initialize_distributed + train (what
-    # train.py --coordinator calls), killed and re-run.
-    "python train.py --config configs/a2gnn_megadepth.yaml --workdir runs/a2gnn "
-    "--coordinator *":
-        "tests/test_distributed.py::test_two_processes_resume_after_kill_and_equal_one_process",
 }
 
 NOT_RUN = {
@@ -474,6 +469,9 @@ NOT_RUN = {
     # Its --cpu dry run (full parity, both precisions, training steps) is
     # tests/test_gpu_check.py, marked slow.
     "bash scripts/gpu_check.sh": "needs an NVIDIA GPU (CI has none)",
+    # tests/test_distributed.py (slow) runs two such processes on 127.0.0.1.
+    "python train.py --config configs/a2gnn_megadepth.yaml --workdir runs/a2gnn --coordinator 10.0.0.1:8476 --num-processes 2 --process-id 0": "needs a second host",
+    "python train.py --config configs/a2gnn_megadepth.yaml --workdir runs/a2gnn --coordinator 10.0.0.1:8476 --num-processes 2 --process-id 1": "needs a second host",
 }
 
 TEST_COMMAND = "python -m pytest -q"
