@@ -38,13 +38,15 @@ class SourceConfig:
     exclude_names: tuple[str, ...] = ()  # released: drop these queries
     only_query_every: int = 0       # released: keep only the queries `--query-every N` picks
     exclude_query_every: int = 0    # released: drop them (held-out evaluation images)
-    # Per-source sampling, overriding data.topk / data.random_topk / data.outlier_rate
-    # (training) for this source only: e.g. a share of samples whose 3D side is one
-    # database image drawn from the query's top 10 at a higher outlier rate, as the
-    # weaker retrievals of top-k evaluation bring.
+    # Per-source sampling, overriding data.topk / data.random_topk / data.outlier_rate /
+    # data.npts (training) for this source only: e.g. a share of samples whose 3D side is
+    # one database image drawn from the query's top 10 at a higher outlier rate, as the
+    # weaker retrievals of top-k evaluation bring; or a lower minimum of points for
+    # sparse real maps, where most queries have fewer than 50 ground-truth inliers.
     topk: int = 0                   # 0: data.topk
     random_topk: Optional[bool] = None   # None: data.random_topk
     outlier_rate: tuple[float, ...] = ()  # (): data.outlier_rate (training only)
+    npts: tuple[int, ...] = ()      # (): data.npts (training only), else [min, max]
 
     def __post_init__(self):
         if self.kind not in ("synthetic", "released"):
@@ -62,6 +64,9 @@ class SourceConfig:
                                       and 0 <= self.outlier_rate[0] <= self.outlier_rate[1] <= 1):
             raise ConfigError(f"data source outlier_rate={list(self.outlier_rate)!r}: expected "
                               "[min, max] with 0 <= min <= max <= 1, or empty")
+        if self.npts and not (len(self.npts) == 2 and 1 <= self.npts[0] <= self.npts[1]):
+            raise ConfigError(f"data source npts={list(self.npts)!r}: expected [min, max] with "
+                              "1 <= min <= max, or empty")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,7 +96,9 @@ class TrainConfig:
     steps: int = 1000               # total steps; re-running with a larger value continues
     batch_size: int = 16
     microbatches: int = 1           # chunks per batch run in sequence (same step, less memory)
-    lr: float = 1e-3                # peak learning rate (Adam)
+    optimizer: str = "adam"         # "adam" (the reference) or "sgd" (plain gradient steps:
+                                    # runs that differ by round-off stay round-off apart)
+    lr: float = 1e-3                # peak learning rate
     lr_schedule: str = "constant"   # "constant" (the reference) or "warmup_cosine"
     warmup_steps: int = 0           # linear warm-up from 0 to lr (both schedules)
     decay_steps: int = 0            # warmup_cosine: steps from 0 to the end of the decay
@@ -118,6 +125,8 @@ class TrainConfig:
             raise ConfigError(f"train.val_batch_size={self.val_batch_size!r}: expected >= 0")
         if not self.lr > 0:
             raise ConfigError(f"train.lr={self.lr!r}: expected > 0")
+        if self.optimizer not in ("adam", "sgd"):
+            raise ConfigError(f"train.optimizer={self.optimizer!r}: expected 'adam' or 'sgd'")
         if self.lr_schedule not in ("constant", "warmup_cosine"):
             raise ConfigError(f"train.lr_schedule={self.lr_schedule!r}: expected 'constant' or "
                               "'warmup_cosine'")

@@ -81,6 +81,7 @@ class TrainState:
 class OptimizerSettings:
     """The optimizer part of `TrainConfig` (hashable: it keys the compiled steps)."""
 
+    optimizer: str = "adam"
     lr: float = 1e-3
     lr_schedule: str = "constant"
     warmup_steps: int = 0
@@ -109,20 +110,21 @@ def learning_rate_schedule(settings: OptimizerSettings) -> optax.Schedule:
 
 
 def make_optimizer(settings: float | OptimizerSettings) -> optax.GradientTransformation:
-    """Adam as the reference (torch defaults: b1 0.9, b2 0.999, eps 1e-8), on the
-    schedule of `settings`, after global-norm clipping when `clip_grad_norm` > 0.
+    """Adam as the reference (torch defaults: b1 0.9, b2 0.999, eps 1e-8), or plain SGD,
+    on the schedule of `settings`, after global-norm clipping when `clip_grad_norm` > 0.
 
-    A bare float is a constant learning rate (the reference's optimizer exactly).
+    A bare float is a constant learning rate with Adam (the reference's optimizer exactly).
     """
     if not isinstance(settings, OptimizerSettings):
         return optax.adam(float(settings))
     if settings.lr_schedule == "constant" and not settings.warmup_steps:
-        adam = optax.adam(settings.lr)
+        learning_rate = settings.lr
     else:
-        adam = optax.adam(learning_rate_schedule(settings))
+        learning_rate = learning_rate_schedule(settings)
+    step = optax.sgd(learning_rate) if settings.optimizer == "sgd" else optax.adam(learning_rate)
     if settings.clip_grad_norm > 0:
-        return optax.chain(optax.clip_by_global_norm(settings.clip_grad_norm), adam)
-    return adam
+        return optax.chain(optax.clip_by_global_norm(settings.clip_grad_norm), step)
+    return step
 
 
 def create_train_state(params: Any, optimizer: optax.GradientTransformation) -> TrainState:

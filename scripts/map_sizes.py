@@ -38,22 +38,29 @@ def scene_row(scene_dir: pathlib.Path, work: pathlib.Path) -> str:
         code = map_cli.main(["build", "--images", str(scene_dir / "images"), "--out",
                              str(built), "--keep-work", "--overwrite", "--no-progress",
                              "--camera-mode", "single" if cameras == 1 else "per-image"])
-        if code != 0:
-            return f"| {name} | build failed (exit {code}) | | | | | | | |"
+        if code != 0 and not (built.with_name("built-work") / build.DATABASE_NAME).is_file():
+            return f"| {name} | build failed before matching (exit {code}) | | | | | | | |"
     assert map_cli.main(["export", "--model", str(scene_dir / "sparse/0"), "--images",
                          str(scene_dir / "images"), "--out", str(exported), "--overwrite",
                          "--no-progress"]) == 0
     database = built.with_name("built-work") / build.DATABASE_NAME
     counts = build.database_counts(database)
+    shared_columns = (f"{build.binary_model_bytes(scene_dir / 'sparse/0') / 1e3:.0f} | "
+                      f"{kilobytes(exported / mapfile.FILE_NAME):.0f}")
+    if not (built / mapfile.FILE_NAME).is_file():
+        # The photos did not register here (e.g. internet photos of several cameras):
+        # the database was still made, and the shared model's map file stands for the map.
+        return (f"| {name} | 0 / {counts['images']} (no model) | {counts['descriptors']} | "
+                f"{kilobytes(database):.0f} | - | - | {shared_columns} | "
+                f"{kilobytes(database) / kilobytes(exported / mapfile.FILE_NAME):.0f}x "
+                "(against the shared model's map) |")
     built_map = mapfile.read(built)
     ties = int(built_map.tie_offsets[-1])
     return (f"| {name} | {len(built_map.image_names)} / {counts['images']} | "
             f"{counts['descriptors']} | {kilobytes(database):.0f} | "
             f"{build.binary_model_bytes(built / 'sparse/0') / 1e3:.0f} | "
             f"{kilobytes(built / mapfile.FILE_NAME):.0f} ({len(built_map.point_ids)} points, "
-            f"{ties} ties) | "
-            f"{build.binary_model_bytes(scene_dir / 'sparse/0') / 1e3:.0f} | "
-            f"{kilobytes(exported / mapfile.FILE_NAME):.0f} | "
+            f"{ties} ties) | {shared_columns} | "
             f"{kilobytes(database) / kilobytes(built / mapfile.FILE_NAME):.0f}x |")
 
 

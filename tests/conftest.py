@@ -6,12 +6,53 @@ in CI (`CI` set) it is a failure, so a broken checkout cannot pass by skipping.
 """
 from __future__ import annotations
 
+import atexit
 import os
 import pathlib
+import shutil
+import tempfile
 
 import pytest
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+# LLVM's optimisation level for the tests' XLA programs (XLA's own HLO passes, fusion
+# included, are unchanged). Compiling dominates the tests on a CPU and level 0 cuts it by
+# ~40 % (measured: the tiny train step 72 -> 43 s); the programs compute the same
+# operations, rounded in another order (the tiny model's loss agreed to 1e-7). The
+# README's parity command runs at XLA's default level (`default_xla_env`), so parity is
+# also proven for the program users run.
+FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
+
+
+def _compile_fast_and_share() -> None:
+    """Set before JAX is imported, inherited by the subprocesses (CLI tests): the compile
+    level above, and one persistent XLA compilation cache for the whole run, since many
+    tests compile the same programs (the released model at the same padded sizes) in
+    fresh functions or processes. A user's own settings are left alone."""
+    if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAG}".strip()
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return
+    directory = tempfile.mkdtemp(prefix="a2gnn-tests-xla-cache-")
+    atexit.register(shutil.rmtree, directory, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = directory
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+
+def default_xla_env(env: dict) -> dict:
+    """`env` without the tests' compile level: a subprocess compiled as users run it."""
+    env = dict(env)
+    flags = env.get("XLA_FLAGS", "").replace(FAST_COMPILE_FLAG, "").strip()
+    if flags:
+        env["XLA_FLAGS"] = flags
+    else:
+        env.pop("XLA_FLAGS", None)
+    return env
+
+
+_compile_fast_and_share()
 
 
 def shared_root() -> pathlib.Path:

@@ -2,9 +2,11 @@
 collectives), a tiny model, four steps with a checkpoint at step 2.
 
 Checked: both processes killed after step 2 and the command re-run, the run ends at
-the parameters of a one-process run on the same global batches (to round-off: the
-gradient is summed in another order); each process built only its block of every
-global batch (from a numpy permutation of the epoch, independent of the pipeline);
+the parameters of a one-process run on two devices over the same global batches (SGD;
+measured against a one-device run instead, 7 entries of a classifier kernel ended
+6.8e-5 apart after 4 steps: another summation order tips near-ties of the mutual
+assignment, which changes what the classifier is trained on); each process built only
+its block of every global batch (from a numpy permutation of the epoch, independent of the pipeline);
 the checkpoint's data position is the one-process run's; process 0 alone logged.
 """
 from __future__ import annotations
@@ -17,15 +19,14 @@ import socket
 import subprocess
 import sys
 
-import jax
 import numpy as np
-import pytest
 import yaml
 
 from a2gnn_jax import training
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import to_dict
-from test_training import LR, TINY, leaves, tiny_experiment
+from conftest import FAST_COMPILE_FLAG
+from test_training import TINY, leaves, tiny_experiment
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 WORKER = pathlib.Path(__file__).with_name("distributed_worker.py")
@@ -36,7 +37,7 @@ TIMEOUT_S = 600   # per launch (compiling dominates; bounded so a hang fails)
 def experiment():
     config = tiny_experiment(STEPS, EVAL_EVERY)
     return dataclasses.replace(config, train=dataclasses.replace(
-        config.train, batch_size=BATCH, val_batch_size=2))
+        config.train, batch_size=BATCH, val_batch_size=2, optimizer="sgd"))
 
 
 def free_port() -> int:
@@ -51,7 +52,9 @@ def run_processes(config_path, workdir, reads_dir, stop_after=None):
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO_ROOT),
                JAX_COMPILATION_CACHE_DIR=str(workdir.parent / "jax_cache"),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-    env.pop("XLA_FLAGS", None)   # one CPU device per process
+    # One CPU device per process, compiled as the one-process run in this process is.
+    env["XLA_FLAGS"] = FAST_COMPILE_FLAG if FAST_COMPILE_FLAG in os.environ.get(
+        "XLA_FLAGS", "") else ""
     launched = []
     for process_id in range(PROCESSES):
         command = [sys.executable, str(WORKER), str(config_path), str(workdir),
@@ -73,21 +76,16 @@ def run_processes(config_path, workdir, reads_dir, stop_after=None):
     return [json.loads((reads_dir / f"reads{p}.json").read_text()) for p in range(PROCESSES)]
 
 
-def final_state(workdir):
+def final_state(workdir, config):
     manager = orbax_io.make_checkpoint_manager(workdir / "checkpoints",
                                                keep_best_metric="val_loss")
     with manager:
         template = training.create_train_state(training.fresh_params(TINY, 0),
-                                               training.make_optimizer(LR))
+                                               training.make_optimizer(
+                                                   training.OptimizerSettings.of(config.train)))
         return orbax_io.restore_latest(manager, template)
 
 
-# Slow (10 min on a loaded 2-core machine) and, as measured, failing its parameter check:
-# the biases that feed an instance norm have round-off gradients whose sign differs
-# between the 2-process and 1-process sums, and Adam moves them by lr either way (one
-# 32-entry leaf 3.5e-3 apart after 4 steps). The loader state, steps, per-process reads
-# and metrics checks before / after it are what this test establishes today.
-@pytest.mark.slow
 def test_two_processes_resume_after_kill_and_equal_one_process(tmp_path):
     config = experiment()
     config_path = tmp_path / "config.yaml"
@@ -100,19 +98,24 @@ def test_two_processes_resume_after_kill_and_equal_one_process(tmp_path):
                   if p.name.isdigit()) == [EVAL_EVERY]
     second = run_processes(config_path, workdir, reads_dir)
 
+    # The reference: one process with two CPU devices, i.e. the same partitioned program
+    # on the same two shards of each global batch; only the sum of the two shards'
+    # gradients crosses processes, and a sum of two numbers is exact in either order.
+    # (That the 2-device step is the 1-device step is test_training's SGD check.)
     reference_dir = tmp_path / "one"
-    training.train(config, reference_dir, progress=False, devices=jax.devices()[:1])
-    step_two, state_two, data_two = final_state(workdir)
-    step_one, state_one, data_one = final_state(reference_dir)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=" ".join(
+        ["--xla_force_host_platform_device_count=2"]
+        + [FAST_COMPILE_FLAG] * (FAST_COMPILE_FLAG in os.environ.get("XLA_FLAGS", ""))))
+    one = subprocess.run([sys.executable, "train.py", "--config", str(config_path), "--workdir",
+                          str(reference_dir), "--no-progress"], cwd=REPO_ROOT, env=env,
+                         capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert one.returncode == 0, one.stdout[-3000:] + one.stderr[-3000:]
+    step_two, state_two, data_two = final_state(workdir, config)
+    step_one, state_one, data_one = final_state(reference_dir, config)
     assert step_two == step_one == STEPS
     assert data_two["loader"] == data_one["loader"]
-    # Adam divides each gradient by its own running scale, so an entry whose gradient is
-    # at round-off level (2 devices sum the batch in another order) moves by up to lr
-    # either way: the runs agree to a fraction of one step's size (measured: 1.6e-4 at
-    # lr 1e-3 after 4 steps), not to float32 round-off. The exact SGD comparison of the
-    # 2-device step is test_training's.
     for a, b in zip(leaves(state_two.params), leaves(state_one.params)):
-        np.testing.assert_allclose(a, b, rtol=0, atol=LR / 2)
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
 
     # Each process built only its block of each global batch (prefetch reads ahead).
     num_samples, block = config.data.train[0].num_samples, BATCH // PROCESSES

@@ -55,6 +55,16 @@ def test_params_round_trip(tmp_path, as_jax):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]      # no staging left
 
 
+def test_exported_params_name_no_machine_path(tmp_path):
+    """Shipped weights are committed and copied: no file may hold the folder they were
+    written in (orbax's commit marker names it)."""
+    target = orbax_io.save_params(tmp_path / "ckpt", small_params(4, False), CONFIG)
+    files = [path for path in target.rglob("*") if path.is_file()]
+    assert any(path.name == "commit_success.txt" for path in files)
+    for path in files:
+        assert str(tmp_path).encode() not in path.read_bytes(), path
+
+
 def test_refuses_to_overwrite_unless_asked(tmp_path):
     target = tmp_path / "ckpt"
     first, second = small_params(1, False), small_params(2, False)

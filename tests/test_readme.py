@@ -50,7 +50,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import REPO_ROOT, require_shared
+from conftest import REPO_ROOT, default_xla_env, require_shared
 
 README = REPO_ROOT / "README.md"
 CI_SCRIPT = REPO_ROOT / ".ci" / "run"
@@ -137,7 +137,9 @@ class Workspace:
         """The README command (substituted, `extra` appended), run once per workspace."""
         if command not in self.results:
             argv = self.substitute(command) + list(extra)
-            completed = subprocess.run(argv, cwd=self.root, env=self.env, capture_output=True,
+            # Parity is proven for the program users run: XLA at its default level.
+            env = default_xla_env(self.env) if "a2gnn_jax.parity" in argv else self.env
+            completed = subprocess.run(argv, cwd=self.root, env=env, capture_output=True,
                                        text=True, timeout=timeout)
             self.results[command] = Completed(argv, self.root, completed.returncode,
                                               completed.stdout, completed.stderr)

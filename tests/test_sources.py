@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from a2gnn_jax.config import ConfigError
-from a2gnn_jax.data import gomatch_format, sources
+from a2gnn_jax.data import gomatch_format, samples, sources
 from a2gnn_jax.data.samples import build_sample
 from a2gnn_jax.experiment import DataConfig, SourceConfig, load_experiment
 from conftest import REPO_ROOT, require_shared
@@ -188,7 +188,26 @@ def test_per_source_sampling_overrides(fox_root, fox_scene):
     assert len(owner_sets) >= 3          # drawn from the list, not always the same image
 
 
+def test_per_source_npts_replaces_data_npts_in_training(fox_root):
+    """A sparse map's source with its own [min, max] points: training samples obey it
+    (at most max per side), evaluation keeps data.val_npts; a query with 40 inliers is
+    kept at a minimum of 16 and rejected at the paper's 100 (40 + 40 outliers < 100)."""
+    sparse = SourceConfig(kind="released", root=str(fox_root), dataset="fox", split="test",
+                          npts=(16, 64))
+    data = DataConfig(npts=(100, 1024), outlier_rate=(0.5, 0.5))
+    train = sources.build_one_source(sparse, data, "train")
+    assert tuple(train.npts) == (16, 64)
+    assert tuple(sources.build_one_source(sparse, data, "eval").npts) == tuple(data.val_npts)
+    for seed in range(3):
+        sample = train.get(seed % len(train), np.random.default_rng(seed))
+        assert 16 <= min(sample.num_2d, sample.num_3d) and max(sample.num_2d, sample.num_3d) <= 64
+    assert samples.outlier_controlled_counts(40, 700, 200, 0.5, (16, 256)) == (40, 40, 40)
+    assert samples.outlier_controlled_counts(40, 700, 200, 0.5, (100, 256)) == (0, 0, 0)
+
+
 @pytest.mark.parametrize("fields, message", [
+    (dict(npts=(64, 16)), "npts"),
+    (dict(npts=(0, 16)), "npts"),
     (dict(outlier_rate=(0.9, 0.5)), "outlier_rate"),
     (dict(outlier_rate=(0.5,)), "outlier_rate"),
     (dict(topk=-1), "topk"),

@@ -428,8 +428,8 @@ def test_one_step_on_two_devices_is_the_global_batch_gradient(tmp_path, fixed_ba
     inputs, outputs = tmp_path / "inputs.npz", tmp_path / "outputs.npz"
     np.savez(inputs, **{f"batch_{key}": fixed_batch[key] for key in training.DEVICE_KEYS},
              **{f"param_{i}": leaf for i, leaf in enumerate(leaves(params))})
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2 "
+               + os.environ.get("XLA_FLAGS", ""), JAX_PLATFORMS="cpu")
     script = (f"MODEL_FIELDS = {TINY_FIELDS!r}\nRPTHRES = {RPTHRES!r}\n"
               f"INPUTS = {str(inputs)!r}\nOUTPUTS = {str(outputs)!r}\n" + TWO_DEVICE_SCRIPT)
     result = subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO_ROOT,
@@ -525,6 +525,21 @@ def test_clipped_scheduled_adam_is_numpy_adam_on_clipped_gradients():
         np.testing.assert_allclose(np.asarray(got[k]), want[k], rtol=1e-5, atol=1e-7)
 
 
+def test_clipped_scheduled_sgd_is_the_closed_form():
+    """SGD: each update is -lr(t) x the clipped gradient (numpy), on the warm-up."""
+    settings = training.OptimizerSettings(optimizer="sgd", lr=1e-2, warmup_steps=4,
+                                          clip_grad_norm=1.0)
+    optimizer = training.make_optimizer(settings)
+    params = {"a": np.array([1.0, -2.0, 0.5], np.float32)}
+    grads = [np.array([6.0, -8.0, 0.0]), np.array([0.1, 0.2, -0.1]), np.array([-0.3, 0.0, 0.4])]
+    state, got, want = optimizer.init(params), params, params["a"].astype(np.float64)
+    for t, g in enumerate(grads, start=1):
+        updates, state = optimizer.update({"a": jnp.float32(g)}, state, got)
+        got = optax.apply_updates(got, updates)
+        want = want - 1e-2 * min((t - 1) / 4, 1.0) * g * min(1.0, 1.0 / np.linalg.norm(g))
+    np.testing.assert_allclose(np.asarray(got["a"]), want, rtol=1e-6, atol=1e-8)
+
+
 def test_plain_settings_are_the_reference_adam():
     """No schedule, no clipping: the optimizer is optax.adam(lr) itself (same state tree
     as checkpoints written before the settings existed)."""
@@ -540,6 +555,7 @@ def test_plain_settings_are_the_reference_adam():
     (dict(final_lr_fraction=1.5), "final_lr_fraction"),
     (dict(clip_grad_norm=-1.0), "clip_grad_norm"),
     (dict(warmup_steps=-1), "warmup_steps"),
+    (dict(optimizer="lamb"), "optimizer"),
 ])
 def test_optimizer_fields_are_checked(fields, message):
     with pytest.raises(ConfigError, match=message):

@@ -108,12 +108,22 @@ def save_params(directory: str | pathlib.Path, params: Any, model_config: ModelC
             primary_host=jax.process_index(), active_processes={jax.process_index()})
         with ocp.StandardCheckpointer(multiprocessing_options=this_process) as checkpointer:
             checkpointer.save(staging / PARAMS_DIR, params)
+        _drop_machine_paths(staging)
         (staging / MODEL_FILE).write_text(yaml.safe_dump(to_dict(model_config), sort_keys=False))
         (staging / EXTRA_FILE).write_text(extra_text + "\n")
         _move_into_place(staging, directory)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return directory
+
+
+def _drop_machine_paths(directory: pathlib.Path) -> None:
+    """Orbax's commit markers name the absolute path they were written to; exported
+    parameters are shipped (committed, copied between machines), so the marker keeps only
+    its message."""
+    for marker in directory.rglob("commit_success.txt"):
+        text = marker.read_text()
+        marker.write_text(text.split(" to ", 1)[0].strip() if " to " in text else text)
 
 
 def _move_into_place(staging: pathlib.Path, directory: pathlib.Path) -> None:

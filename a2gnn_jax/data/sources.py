@@ -247,6 +247,8 @@ def build_one_source(source_config, data_config, mode: str, where: str = "data")
     outlier_rate = data_config.outlier_rate if training else data_config.val_outlier_rate
     if training and source_config.outlier_rate:
         outlier_rate = source_config.outlier_rate
+    if training and source_config.npts:
+        npts = source_config.npts
     topk = source_config.topk or data_config.topk
     random_topk = (data_config.random_topk if source_config.random_topk is None
                    else source_config.random_topk)

@@ -1,0 +1,52 @@
+# python train.py --config configs/real_a2gnn_512.yaml --workdir runs/real_a2gnn_512 --set train.init_from=runs/real_a2gnn3/params
+# The second stage of the point curriculum (256 -> 512 points per side): the data,
+# sources and validation scenes of configs/real_a2gnn.yaml (prepare them with the
+# commands in its header), samples of up to 512 points padded to one size (512), warm
+# started from the 256-point stage's best parameters at half its peak rate. A 512-point
+# step costs about twice a 256-point one; the validation queries have up to 1024 points.
+model: a2gnn
+data:
+  root: data
+  train:
+    - {kind: synthetic, weight: 30, num_samples: 1600, seed: 0, cache_scenes: 100}
+    - {kind: released, weight: 5, root: statue_train, dataset: statue, npts: [16, 512]}
+    - {kind: released, weight: 8, root: kitchen_train, dataset: kitchen, npts: [16, 512]}
+    - {kind: released, weight: 8, root: monstree_train, dataset: monstree, npts: [16, 512]}
+    - {kind: released, weight: 5, root: kermit_train, dataset: kermit, npts: [16, 512]}
+    - {kind: released, weight: 5, root: s06_train, dataset: s06, npts: [16, 512]}
+    - {kind: released, weight: 9, root: fox_all, dataset: fox, exclude_query_every: 8, npts: [16, 512]}
+    - {kind: released, weight: 3, root: statue_train, dataset: statue, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 512]}
+    - {kind: released, weight: 4, root: kitchen_train, dataset: kitchen, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 512]}
+    - {kind: released, weight: 4, root: monstree_train, dataset: monstree, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 512]}
+    - {kind: released, weight: 2, root: kermit_train, dataset: kermit, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 512]}
+    - {kind: released, weight: 2, root: s06_train, dataset: s06, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 512]}
+    - {kind: released, weight: 5, root: fox_all, dataset: fox, exclude_query_every: 8, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 512]}
+  val:
+    - {kind: released, root: sceaux_castle_val, dataset: sceaux_castle, split: test}
+    - {kind: released, root: british_museum_val, dataset: british_museum, split: test}
+    - {kind: released, root: fox_heldout, dataset: fox, split: test}
+  train_samples: 4000
+  topk: 1
+  npts: [100, 512]
+  outlier_rate: [0.5, 0.5]
+  val_npts: [10, 1024]
+  val_outlier_rate: [0.0, 1.0]
+  inls2d_thres: 0.001
+  buckets: [512]
+  val_buckets: [256, 512, 1024]
+train:
+  steps: 600
+  batch_size: 4
+  lr: 5.0e-4
+  lr_schedule: warmup_cosine
+  warmup_steps: 50
+  decay_steps: 600
+  final_lr_fraction: 0.05
+  clip_grad_norm: 5.0
+  seed: 94
+  rpthres: 0.01
+  log_every: 10
+  eval_every: 150
+  best_metric: val_auc_5px
+  best_mode: max
+  init_from: runs/real_a2gnn3/params
