@@ -16,24 +16,27 @@
 # image at random from the query's top 10 at outlier rates 0.5..0.9 (the weaker
 # retrievals a top-10 evaluation matches too, where the classifier must reject most
 # pairs), the rest the top-1 image at the paper's outlier rate 0.5. Real sources are
-# weighted by their query counts.
+# weighted by their query counts. Real samples may have as few as 16 points (the paper's
+# minimum is 100): these sparse maps give most queries 3-80 ground-truth inliers, and at
+# the minimum of 100 two thirds of the real draws were rejected (kitchen 24 of 24,
+# monstree 22 of 23; measured session 4), leaving fox as nearly the only real scene.
 model: a2gnn
 data:
   root: data
   train:
     - {kind: synthetic, weight: 30, num_samples: 1600, seed: 0, cache_scenes: 100}
-    - {kind: released, weight: 5, root: statue_train, dataset: statue}
-    - {kind: released, weight: 8, root: kitchen_train, dataset: kitchen}
-    - {kind: released, weight: 8, root: monstree_train, dataset: monstree}
-    - {kind: released, weight: 5, root: kermit_train, dataset: kermit}
-    - {kind: released, weight: 5, root: s06_train, dataset: s06}
-    - {kind: released, weight: 9, root: fox_all, dataset: fox, exclude_query_every: 8}
-    - {kind: released, weight: 3, root: statue_train, dataset: statue, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9]}
-    - {kind: released, weight: 4, root: kitchen_train, dataset: kitchen, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9]}
-    - {kind: released, weight: 4, root: monstree_train, dataset: monstree, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9]}
-    - {kind: released, weight: 2, root: kermit_train, dataset: kermit, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9]}
-    - {kind: released, weight: 2, root: s06_train, dataset: s06, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9]}
-    - {kind: released, weight: 5, root: fox_all, dataset: fox, exclude_query_every: 8, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9]}
+    - {kind: released, weight: 5, root: statue_train, dataset: statue, npts: [16, 256]}
+    - {kind: released, weight: 8, root: kitchen_train, dataset: kitchen, npts: [16, 256]}
+    - {kind: released, weight: 8, root: monstree_train, dataset: monstree, npts: [16, 256]}
+    - {kind: released, weight: 5, root: kermit_train, dataset: kermit, npts: [16, 256]}
+    - {kind: released, weight: 5, root: s06_train, dataset: s06, npts: [16, 256]}
+    - {kind: released, weight: 9, root: fox_all, dataset: fox, exclude_query_every: 8, npts: [16, 256]}
+    - {kind: released, weight: 3, root: statue_train, dataset: statue, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 256]}
+    - {kind: released, weight: 4, root: kitchen_train, dataset: kitchen, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 256]}
+    - {kind: released, weight: 4, root: monstree_train, dataset: monstree, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 256]}
+    - {kind: released, weight: 2, root: kermit_train, dataset: kermit, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 256]}
+    - {kind: released, weight: 2, root: s06_train, dataset: s06, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 256]}
+    - {kind: released, weight: 5, root: fox_all, dataset: fox, exclude_query_every: 8, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 256]}
   val:
     - {kind: released, root: sceaux_castle_val, dataset: sceaux_castle, split: test}
     - {kind: released, root: british_museum_val, dataset: british_museum, split: test}

@@ -471,7 +471,7 @@ NOT_RUN = {
     # Its --cpu dry run (full parity, both precisions, training steps) is
     # tests/test_gpu_check.py, marked slow.
     "bash scripts/gpu_check.sh": "needs an NVIDIA GPU (CI has none)",
-    # tests/test_distributed.py (slow) runs two such processes on 127.0.0.1.
+    # tests/test_distributed.py runs two such processes on 127.0.0.1.
     "python train.py --config configs/a2gnn_megadepth.yaml --workdir runs/a2gnn --coordinator 10.0.0.1:8476 --num-processes 2 --process-id 0": "needs a second host",
     "python train.py --config configs/a2gnn_megadepth.yaml --workdir runs/a2gnn --coordinator 10.0.0.1:8476 --num-processes 2 --process-id 1": "needs a second host",
 }
