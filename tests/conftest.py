@@ -52,6 +52,13 @@ def default_xla_env(env: dict) -> dict:
     return env
 
 
+def subprocess_xla_flags(*flags: str) -> str:
+    """XLA_FLAGS for a test subprocess that sets its own (e.g. its device count): `flags`,
+    plus the tests' compile level when this run uses it."""
+    compile_level = [FAST_COMPILE_FLAG] * (FAST_COMPILE_FLAG in os.environ.get("XLA_FLAGS", ""))
+    return " ".join([*flags, *compile_level])
+
+
 _compile_fast_and_share()
 
 

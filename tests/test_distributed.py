@@ -25,7 +25,7 @@ import yaml
 from a2gnn_jax import training
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import to_dict
-from conftest import FAST_COMPILE_FLAG
+from conftest import subprocess_xla_flags
 from test_training import TINY, leaves, tiny_experiment
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -52,9 +52,8 @@ def run_processes(config_path, workdir, reads_dir, stop_after=None):
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO_ROOT),
                JAX_COMPILATION_CACHE_DIR=str(workdir.parent / "jax_cache"),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-    # One CPU device per process, compiled as the one-process run in this process is.
-    env["XLA_FLAGS"] = FAST_COMPILE_FLAG if FAST_COMPILE_FLAG in os.environ.get(
-        "XLA_FLAGS", "") else ""
+    # One CPU device per process, compiled at the level of the one-process reference run.
+    env["XLA_FLAGS"] = subprocess_xla_flags()
     launched = []
     for process_id in range(PROCESSES):
         command = [sys.executable, str(WORKER), str(config_path), str(workdir),
@@ -103,9 +102,8 @@ def test_two_processes_resume_after_kill_and_equal_one_process(tmp_path):
     # gradients crosses processes, and a sum of two numbers is exact in either order.
     # (That the 2-device step is the 1-device step is test_training's SGD check.)
     reference_dir = tmp_path / "one"
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=" ".join(
-        ["--xla_force_host_platform_device_count=2"]
-        + [FAST_COMPILE_FLAG] * (FAST_COMPILE_FLAG in os.environ.get("XLA_FLAGS", ""))))
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS=subprocess_xla_flags("--xla_force_host_platform_device_count=2"))
     one = subprocess.run([sys.executable, "train.py", "--config", str(config_path), "--workdir",
                           str(reference_dir), "--no-progress"], cwd=REPO_ROOT, env=env,
                          capture_output=True, text=True, timeout=TIMEOUT_S)

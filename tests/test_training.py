@@ -37,6 +37,7 @@ from a2gnn_jax.experiment import (DataConfig, ExperimentConfig, SourceConfig, Tr
                                   load_experiment)
 from a2gnn_jax.plot import read_metrics
 from a2gnn_jax.model import A2GNN
+from conftest import subprocess_xla_flags
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY_FIELDS = dict(feature_dim=32, encoder_blocks=1, classifier_blocks=1)
@@ -428,8 +429,8 @@ def test_one_step_on_two_devices_is_the_global_batch_gradient(tmp_path, fixed_ba
     inputs, outputs = tmp_path / "inputs.npz", tmp_path / "outputs.npz"
     np.savez(inputs, **{f"batch_{key}": fixed_batch[key] for key in training.DEVICE_KEYS},
              **{f"param_{i}": leaf for i, leaf in enumerate(leaves(params))})
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2 "
-               + os.environ.get("XLA_FLAGS", ""), JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS=subprocess_xla_flags("--xla_force_host_platform_device_count=2"))
     script = (f"MODEL_FIELDS = {TINY_FIELDS!r}\nRPTHRES = {RPTHRES!r}\n"
               f"INPUTS = {str(inputs)!r}\nOUTPUTS = {str(outputs)!r}\n" + TWO_DEVICE_SCRIPT)
     result = subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO_ROOT,
