@@ -1,7 +1,7 @@
 """Localisation benchmark of A2-GNN / GoMatch checkpoints (the reference's benchmark protocol).
 
     python evaluate.py --checkpoint CKPT [--checkpoint CKPT2 ...] --data DATASET
-        [--topk 1 10] [--merge after|before] [--outlier-rates 0 0.25 0.5 0.75 1]
+        [--topk 1 10] [--merge after|mutual|before] [--outlier-rates 0 0.25 0.5 0.75 1]
         [--or-threshold 0.5] [--oracle] [--sift] [--out DIR] [--overwrite]
 
 CKPT: our orbax parameter directory or a reference `.ckpt`. DATASET: a folder in the
@@ -22,7 +22,7 @@ import dataclasses
 import pathlib
 import sys
 
-from a2gnn_jax import cli
+from a2gnn_jax import cli, merging
 
 # The shipped weights live in the repository, wherever the command is run from.
 REPO_ROOT = pathlib.Path(__file__).resolve().parent
@@ -38,7 +38,10 @@ def parse_args(argv):
     parser.add_argument("--dataset-entry", help="datasets.yml entry (when it has several)")
     parser.add_argument("--split", default="test")
     parser.add_argument("--topk", type=cli.positive_int, nargs="+", default=[1])
-    parser.add_argument("--merge", choices=("after", "before"), default="after")
+    parser.add_argument("--merge", choices=merging.MERGES, default="after",
+                        help="after: the union of the top-k images' matches (the reference); "
+                             "mutual: only the merged table's mutual best cells (one-to-one "
+                             "across the images); before: points merged, then one matching")
     parser.add_argument("--outlier-rates", type=cli.unit_interval, nargs="*", default=[])
     parser.add_argument("--or-threshold", type=cli.unit_interval, default=None,
                         help="outlier-classifier threshold (default: the model config's, 0.5)")

@@ -9,8 +9,10 @@ reference benchmark does (a2gnn_eval/benchmark.py, `MatcherEvaluator`):
   own; the cells an image's matcher accepts keep their score, the k score matrices are
   merged into one over the union of the images' 3D points (by point id, sorted, as the
   reference's `np.unique`) by the maximum, and the matches are the cells with a score
-  above 0. Merge "before": the k images' points are merged (and subsampled to 1024) before
-  one matching, whose accepted cells are the matches;
+  above 0. Merge "mutual" (ours, `merging`): the same table, but only its mutual best
+  cells are matches (one-to-one across the images). Merge "before": the k images' points
+  are merged (and subsampled to 1024) before one matching, whose accepted cells are the
+  matches;
 - the matches, in row-major order over (3D, 2D), go to `pose.estimate_pose` on the host;
   the metrics are `metrics.summarize` over the per-query records, a query whose sample
   cannot be built counting as a failure.
@@ -50,6 +52,7 @@ import yaml
 from tqdm import tqdm
 
 from a2gnn_jax import matching
+from a2gnn_jax import merging
 from a2gnn_jax import metrics
 from a2gnn_jax import model as model_lib
 from a2gnn_jax.config import ModelConfig
@@ -80,8 +83,9 @@ class RunSettings:
 
     Attributes:
       topk: database images per query.
-      merge: "after" (each image matched on its own, matches merged by max score) or
-        "before" (points merged by id, then one matching).
+      merge: "after" (each image matched on its own, matches merged by max score),
+        "mutual" (the same, then only the merged table's mutual best cells: `merging`)
+        or "before" (points merged by id, then one matching).
       outlier_rate: None for the evaluation protocol; a rate r in [0, 1] builds every
         sample with exactly r outliers per side as the training data (merge "before").
       npts: (min, max) points per side.
@@ -106,8 +110,7 @@ class RunSettings:
     num_threads: int = 2
 
     def __post_init__(self):
-        if self.merge not in ("after", "before"):
-            raise ValueError(f"RunSettings: merge={self.merge!r}: expected 'after' or 'before'")
+        merging.check_merge(self.merge, "RunSettings: merge")
         if self.topk < 1:
             raise ValueError(f"RunSettings: topk={self.topk}: expected >= 1")
         if self.outlier_rate is not None:
@@ -124,7 +127,7 @@ class RunSettings:
     @property
     def capacity(self) -> int:
         """Samples per padded batch."""
-        return max(self.batch_size, self.topk if self.merge == "after" else 1)
+        return max(self.batch_size, self.topk if self.merge != "before" else 1)
 
 
 # ----------------------------------------------------------------------------- datasets
@@ -210,7 +213,8 @@ def synthetic_dataset(num_queries: int = 6, seed: int = 0, **config_overrides) -
 # ----------------------------------------------------------------------------- queries
 @dataclasses.dataclass
 class QueryItem:
-    """The samples of one query (k for merge "after", one otherwise) and their descriptors.
+    """The samples of one query (k for merge "after" / "mutual", one for "before") and their
+    descriptors.
 
     `desc2d[i]` (M_i, D) / `desc3d[i]` (N_i, D) belong to `samples[i]` (None without
     descriptors). `error` holds why no sample could be built (then `samples` is empty).
@@ -269,7 +273,8 @@ def iter_queries(dataset: Dataset, settings: RunSettings,
         for query_id in scene.query_ids:
             name = scene.images[query_id].name
             try:
-                built = build_sample(scene, query_id, topk=settings.topk, merge=settings.merge,
+                built = build_sample(scene, query_id, topk=settings.topk,
+                                     merge="before" if settings.merge == "before" else "after",
                                      npts=settings.npts, outlier_rate=outlier_rate,
                                      inls2d_thres=settings.inls2d_thres, rng=rng)
             except BadSampleError as err:
@@ -508,41 +513,35 @@ class _QueryMatches:
 
 def merge_query_matches(item: QueryItem, accepted: Sequence[np.ndarray],
                         scores: Sequence[np.ndarray], merge: str) -> _QueryMatches:
-    """Merges the per-sample matches of one query onto its merged 3D points.
+    """Merges the per-sample matches of one query onto its merged 3D points (`merging`).
 
     Args:
       item: the query's samples (all with the same keypoints, in the same order).
       accepted, scores: per sample, (N_i, M) accepted cells and their scores.
-      merge: "before": one sample, its accepted cells are the matches. "after": the
-        union of the samples' points by id (sorted ids when k > 1, the sample's own order
-        for k = 1, as the reference), each cell's score the maximum over the samples that
-        accepted it, the matches the cells with a positive score.
+      merge: "before": one sample, its accepted cells are the matches. "after" /
+        "mutual": the samples' score tables merged over the union of their points
+        (`merging.merged_scores`), the matches `merging.merged_matches`.
     """
     samples = item.samples
     first = samples[0]
-    if merge == "before" or len(samples) == 1:
-        point_ids = first.point_ids
-        rows = [np.arange(first.num_3d)]
-    else:
-        point_ids = np.unique(np.concatenate([sample.point_ids for sample in samples]))
-        rows = [np.searchsorted(point_ids, sample.point_ids) for sample in samples]
+    merging.check_merge(merge)
+    point_ids, rows = merging.union_of_points(
+        [first.point_ids] if merge == "before" else [sample.point_ids for sample in samples])
     world = np.zeros((len(point_ids), 3), np.float32)
     gt = np.zeros((len(point_ids), first.num_2d), bool)
-    merged_scores = np.zeros((len(point_ids), first.num_2d), np.float64)
-    estimated = np.zeros_like(gt)
-    for sample, sample_rows, sample_accepted, sample_scores in zip(samples, rows, accepted, scores):
+    for sample, sample_rows in zip(samples, rows):
         if sample.num_2d != first.num_2d or not np.array_equal(sample.pts2d, first.pts2d):
             raise ValueError(f"{item.scene}/{item.name}: the samples of a query must share "
                              "their keypoints")
         world[sample_rows] = sample.pts3d_world
         gt[sample_rows] |= sample.matches_bin[:-1, :-1]
-        if merge == "before":
-            estimated[sample_rows] |= sample_accepted
-        else:
-            cell = np.where(sample_accepted, sample_scores, 0.0)
-            merged_scores[sample_rows] = np.maximum(merged_scores[sample_rows], cell)
-    if merge == "after":
-        estimated = merged_scores > 0
+    if merge == "before":
+        estimated = np.asarray(accepted[0], bool)
+    else:
+        table = merging.merged_scores(
+            rows, [np.where(cells, values, 0.0) for cells, values in zip(accepted, scores)],
+            len(point_ids))
+        estimated = merging.merged_matches(table, merge)
     gt_i3d, gt_i2d = np.nonzero(gt)
     est_i3d, est_i2d = np.nonzero(estimated)
     return _QueryMatches(item=item, pts2d=first.pts2d, pts2d_pix=first.pts2d_pix,

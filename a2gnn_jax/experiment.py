@@ -13,6 +13,7 @@ from typing import Optional, Sequence
 
 from a2gnn_jax import config as config_lib
 from a2gnn_jax.config import ConfigError, ModelConfig
+from a2gnn_jax.data.augment import ColorJitter
 from a2gnn_jax.data.synthetic import SyntheticConfig
 
 CONFIG_DIR = pathlib.Path(__file__).resolve().parents[1] / "configs"
@@ -83,6 +84,8 @@ class DataConfig:
     val_outlier_rate: tuple[float, float] = (0.0, 1.0)
     inls2d_thres: float = 0.001
     random_topk: bool = False
+    # Training only: per-sample changes of the query photo's colours (data/augment.py).
+    color_jitter: ColorJitter = ColorJitter()
     # Pad sizes; every (N bucket, M bucket) pair compiles the train step once, so keep
     # the training buckets few. Validation samples (all keypoints) use val_buckets.
     buckets: tuple[int, ...] = (1024,)

@@ -24,9 +24,11 @@ Per query:
    database image matched and the `--topk` with the most accepted matches kept (the
    matcher's own score ranks them: no descriptor, no global feature);
 4. each database image matched on its own, accepted matches (classifier probability above
-   the model's `match_threshold`) merged by 3D point id over the kept images (the
-   reference's evaluation, merge after matching), then PnP-RANSAC on the merged matches
-   (`pose.estimate_pose`, the reference's solver and settings);
+   the model's `match_threshold`) merged by 3D point id over the kept images, keeping by
+   default only the merged table's mutual best cells (`--merge mutual`, one-to-one across
+   the images: `merging`; `--merge after` keeps every accepted cell, the reference's
+   evaluation), then PnP-RANSAC on the merged matches (`pose.estimate_pose`, the
+   reference's solver and settings);
 5. the pose is accepted (`AcceptanceRule`) only with at least `--min-inliers` (12) RANSAC
    inliers making up at least `--min-inlier-ratio` (0.1) of the merged matches; below
    that the query is reported as not localised (a few inliers fit a wrong pose as well).
@@ -62,6 +64,7 @@ import yaml
 
 from a2gnn_jax import evaluation
 from a2gnn_jax import geometry
+from a2gnn_jax import merging
 from a2gnn_jax import model as model_lib
 from a2gnn_jax import pose as pose_lib
 from a2gnn_jax.config import COMPUTE_DTYPES, ModelConfig
@@ -78,6 +81,7 @@ from a2gnn_jax.map.retrieval import rank_by_prior_pose
 MIN_POINTS = model_lib.MIN_POINTS_PER_SIDE
 DEFAULT_TOPK = 10
 DEFAULT_BATCH_SIZE = 8
+DEFAULT_MERGE = "mutual"
 # The detection recipe of the released GoMatch / DGC-GNN files (no record beside them).
 RELEASED_DETECTION = dict(features="sift", max_keypoints=1024, pixel_convention="opencv",
                           undistort=False)
@@ -524,45 +528,43 @@ class Matcher:
 
     def __call__(self, query: QueryImage, databases: Sequence[DatabaseImage]
                  ) -> list[np.ndarray]:
-        """The accepted matches per database image: one (n_i, M) bool array each (n_i its
-        points, M the query's keypoints)."""
-        accepted_per_image = []
+        """The scores of the accepted matches per database image: one (n_i, M) float
+        array each (n_i its points, M the query's keypoints), > 0 where accepted, 0 else."""
+        scores_per_image = []
         for start in range(0, len(databases), self.batch_size):
             chunk = list(databases[start:start + self.batch_size])
-            accepted, _ = self.network.match(
+            accepted, scores = self.network.match(
                 pad_inputs(query, chunk, self.batch_size, self.buckets))
             for b, image in enumerate(chunk):
-                accepted_per_image.append(accepted[b, :len(image.point_ids),
-                                                   :query.num_keypoints])
-        return accepted_per_image
+                n, m = len(image.point_ids), query.num_keypoints
+                scores_per_image.append(np.where(accepted[b, :n, :m], scores[b, :n, :m], 0.0))
+        return scores_per_image
 
 
-def merge_matches(databases: Sequence[DatabaseImage], accepted: Sequence[np.ndarray]
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Accepted matches of several database images merged by 3D point id.
-
-    As the reference's merge after matching: a (3D point, keypoint) pair is a match when
-    at least one image accepted it (its merged score, the maximum over the images, is
-    then positive); matches are ordered by point id, then keypoint index (row-major over
-    the merged points, the order RANSAC sees in evaluate).
+def merge_matches(databases: Sequence[DatabaseImage], scores: Sequence[np.ndarray],
+                  merge: str = DEFAULT_MERGE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Accepted matches of several database images merged by 3D point id (`merging`).
 
     Args:
-      databases: the k database images; accepted: their (n_i, M) bool arrays.
+      databases: the k database images; scores: their (n_i, M) arrays, > 0 where the
+        image accepted the cell (a bool array counts as score 1).
+      merge: "after" (every accepted cell of the merged table, the reference's
+        evaluation) or "mutual" (only its mutual best cells).
     Returns:
-      point_ids (P,) int64, keypoint_index (P,) int64, xyz (P, 3) float32 of the matches.
+      point_ids (P,) int64, keypoint_index (P,) int64, xyz (P, 3) float32 of the matches,
+      row-major over the merged points (the order RANSAC sees in evaluate).
     """
-    ids, keypoints, xyz = [], [], []
-    for image, image_accepted in zip(databases, accepted):
-        rows, cols = np.nonzero(image_accepted)
-        ids.append(image.point_ids[rows])
-        keypoints.append(cols.astype(np.int64))
-        xyz.append(image.xyz[rows])
-    if not ids:
+    if merge not in ("after", "mutual"):
+        raise ValueError(f"merge={merge!r}: expected 'after' or 'mutual'")
+    if not databases:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3), np.float32)
-    ids, keypoints, xyz = np.concatenate(ids), np.concatenate(keypoints), np.concatenate(xyz)
-    pairs = np.stack([ids, keypoints], axis=1)
-    _, first = np.unique(pairs, axis=0, return_index=True)   # sorted by (id, keypoint)
-    return ids[first], keypoints[first], xyz[first].reshape(-1, 3)
+    ids, rows = merging.union_of_points([image.point_ids for image in databases])
+    xyz = np.zeros((len(ids), 3), np.float32)
+    for image, image_rows in zip(databases, rows):
+        xyz[image_rows] = image.xyz
+    table = merging.merged_scores(rows, [np.asarray(s, np.float64) for s in scores], len(ids))
+    point_rows, keypoint_index = np.nonzero(merging.merged_matches(table, merge))
+    return ids[point_rows], keypoint_index.astype(np.int64), xyz[point_rows]
 
 
 # ------------------------------------------------------------------------- localisation
@@ -608,7 +610,8 @@ def retrieve(query: QueryImage, localization_map: LocalizationMap,
              pairs: Optional[dict[str, list[str]]], topk: int, matcher: Matcher,
              prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None
              ) -> tuple[list[DatabaseImage], list[np.ndarray]]:
-    """The query's database images (at most `topk`) and their accepted matches.
+    """The query's database images (at most `topk`) and their accepted matches' scores
+    (`Matcher`: (n_i, M), > 0 where accepted).
 
     With `pairs`: its listed images in order; with `prior_poses` (name -> (R, t)): the
     images with the most tied points seen from the query's prior pose
@@ -652,11 +655,11 @@ def retrieve(query: QueryImage, localization_map: LocalizationMap,
     candidates = [image for image in localization_map.database if not is_query(image)]
     if not candidates:
         raise QueryFailure("the map has no usable database image")
-    accepted = matcher(query, candidates)
-    counts = [int(image_accepted.sum()) for image_accepted in accepted]
+    scores = matcher(query, candidates)
+    counts = [int((image_scores > 0).sum()) for image_scores in scores]
     order = sorted(range(len(candidates)), key=lambda i: (-counts[i], candidates[i].name))
     kept = order[:topk]
-    return [candidates[i] for i in kept], [accepted[i] for i in kept]
+    return [candidates[i] for i in kept], [scores[i] for i in kept]
 
 
 def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
@@ -664,10 +667,12 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                    topk: int = DEFAULT_TOPK, focal: Optional[float] = None,
                    max_points: int = EVAL_NPTS[1], seed: int = 0,
                    prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None,
-                   acceptance: AcceptanceRule = AcceptanceRule()) -> Localization:
+                   acceptance: AcceptanceRule = AcceptanceRule(),
+                   merge: str = DEFAULT_MERGE) -> Localization:
     """Localises one image file against the map (steps in the module docstring).
 
-    `matcher(query, databases)` gives the accepted matches per database image (`Matcher`);
+    `matcher(query, databases)` gives the accepted matches' scores per database image
+    (`Matcher`); `merge` merges them (`merge_matches`);
     `pairs` or `prior_poses` choose the database images (`retrieve`); a RANSAC pose
     that `acceptance` rejects is reported as a failure (with its inliers).
     """
@@ -682,12 +687,12 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
         return Localization(name=query_name(path, localization_map.image_root),
                             success=False, reason=str(failure))
     try:
-        databases, accepted = retrieve(query, localization_map, pairs, topk, matcher,
+        databases, scores = retrieve(query, localization_map, pairs, topk, matcher,
                                        prior_poses)
     except QueryFailure as failure:
         return Localization(name=query.name, success=False, intrinsics=query.intrinsics,
                             reason=str(failure))
-    _, keypoint_index, xyz = merge_matches(databases, accepted)
+    _, keypoint_index, xyz = merge_matches(databases, scores, merge)
     estimate = pose_lib.estimate_pose(query.pts2d[keypoint_index], xyz)
     result = Localization(name=query.name, success=estimate.success,
                           num_matches=len(keypoint_index),
@@ -847,6 +852,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--topk", type=positive_int, default=DEFAULT_TOPK,
                         help="database images whose matches are merged (default: "
                              "%(default)s)")
+    parser.add_argument("--merge", choices=("mutual", "after"), default=DEFAULT_MERGE,
+                        help="mutual: of the database images' merged matches only the "
+                             "mutual best ones, one per keypoint and per 3D point (default); "
+                             "after: every accepted match of every image (the reference's "
+                             "evaluation)")
     parser.add_argument("--map-images", type=pathlib.Path, default=None,
                         help="images of a COLMAP map (default: an 'images' folder in the "
                              "model folder or up to two folders above it)")
@@ -1062,7 +1072,7 @@ def run(args: argparse.Namespace) -> int:
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
         results.append(localize_query(path, localization_map, matcher, pairs, args.topk,
                                       args.focal, args.max_points, args.seed, prior_poses,
-                                      acceptance))
+                                      acceptance, args.merge))
         status = write_results(out, results)     # as they come: a later crash keeps them
     if args.viz is not None:
         pictures = write_pictures(args.viz, args.queries, results, localization_map)

@@ -32,6 +32,9 @@ data:
   val_npts: [10, 1024]
   val_outlier_rate: [0.0, 1.0]
   inls2d_thres: 0.001
+  # Query colours changed as internet photos change them (data/augment.py; measured on
+  # british_museum: per-photo log brightness 0.18, channel gain spread 0.05).
+  color_jitter: {probability: 0.75, brightness: 0.35, contrast: 0.2, gamma: 0.2, channel_gain: 0.05, noise: 0.03}
   buckets: [512]
   val_buckets: [256, 512, 1024]
 train:

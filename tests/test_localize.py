@@ -3,8 +3,9 @@
 The evaluation side is evaluate's pipeline on the same queries and database images:
 `prepare colmap`'s scene written in the released format, read back by
 `evaluation.load_released_dataset`, then `evaluation.evaluate_run` (samples of
-`build_sample(merge="after")`, `pad_batch`, network, merge by max score, PnP, metrics).
-`localize` shares only the network call (`evaluation.NetworkMatcher`) with it. The weights
+`build_sample(merge="after")`, `pad_batch`, network, merge by max score and mutual best
+cells, PnP, metrics). `localize` shares only the network call (`evaluation.NetworkMatcher`)
+and the merge's table functions (`merging`) with it. The weights
 are random (a small configuration, for speed): the test is that both give the same poses,
 not that the poses are good. A stub matcher that returns the ground-truth matches checks
 the geometry (intrinsics, keypoints, merge, pose file) against the COLMAP poses.
@@ -114,7 +115,8 @@ def evaluated(prepared, checkpoint):
     root, _ = prepared
     dataset = evaluation.load_released_dataset(root, "test")
     matcher = evaluation.NetworkMatcher(checkpoint[1], SMALL_MODEL, "small", MATCH_THRESHOLD)
-    settings = evaluation.RunSettings(topk=TOPK, merge="after", batch_size=BATCH_SIZE)
+    # localize's default merge: the merged matches' mutual best cells.
+    settings = evaluation.RunSettings(topk=TOPK, merge="mutual", batch_size=BATCH_SIZE)
     # Stage timing compiles four more functions; it is not what is compared here.
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(evaluation, "TIMING_BATCHES", 0)
@@ -221,8 +223,8 @@ def test_without_pairs_keeps_the_images_with_most_accepted_matches(subset, colma
     result = localize.localize_query(path, colmap_map, matcher, topk=2)
     query = localize.prepare_query(path, colmap_map)
     candidates = [d for d in colmap_map.database if d.name != query.name]
-    counts = {d.name: int(accepted.sum()) for d, accepted in zip(candidates,
-                                                                  matcher(query, candidates))}
+    counts = {d.name: int((scores > 0).sum()) for d, scores in zip(candidates,
+                                                                    matcher(query, candidates))}
     best = sorted(counts, key=lambda name: (-counts[name], name))[:2]
     assert list(result.database) == best
     assert query.name not in result.database
@@ -401,11 +403,19 @@ def test_merge_matches_is_the_union_by_point_id(num_images, num_2d):
             dense[point_id] = np.maximum(dense[point_id], np.where(probability[row] > 0.5,
                                                                    probability[row], 0))
     expected_ids, expected_2d = np.nonzero(dense > 0)
-    ids, keypoints, xyz = localize.merge_matches(
-        databases, [probability > 0.5 for probability in probabilities])
+    accepted_scores = [np.where(probability > 0.5, probability, 0.0)
+                       for probability in probabilities]
+    ids, keypoints, xyz = localize.merge_matches(databases, accepted_scores, "after")
     np.testing.assert_array_equal(ids, expected_ids)
     np.testing.assert_array_equal(keypoints, expected_2d)
     np.testing.assert_array_equal(xyz, xyz_of[expected_ids])
+    # "mutual" (the default): the dense table's cells that are the best of their point's
+    # row and of their keypoint's column (ties: the first).
+    expected_mutual = [(point_id, j) for point_id, j in zip(expected_ids, expected_2d)
+                       if dense[point_id].argmax() == j and dense[:, j].argmax() == point_id]
+    ids, keypoints, xyz = localize.merge_matches(databases, accepted_scores)
+    assert list(zip(ids.tolist(), keypoints.tolist())) == expected_mutual
+    np.testing.assert_array_equal(xyz, xyz_of[ids])
 
 
 @pytest.mark.parametrize("width,height,focal", [(576, 1024, None), (640, 480, None),

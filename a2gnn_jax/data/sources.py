@@ -14,7 +14,8 @@ needs). Two kinds and their mix:
 * `ConcatSource`: every item of several sources once (evaluation sets).
 
 `build_source(source_configs, data_config, mode, seed)` builds the source of an
-experiment's `data.train` / `data.val` list.
+experiment's `data.train` / `data.val` list (training samples through
+`augment.ColorJitterSource` when `data.color_jitter` is on).
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ import numpy as np
 
 from a2gnn_jax.config import ConfigError
 from a2gnn_jax.data import gomatch_format, scene_store
+from a2gnn_jax.data.augment import ColorJitterSource
 from a2gnn_jax.data.records import Sample, Scene
 from a2gnn_jax.data.samples import build_sample
 
@@ -293,6 +295,9 @@ def build_source(source_configs: Sequence, data_config, mode: str, seed: int,
     if mode == "eval":
         return sources[0] if len(sources) == 1 else ConcatSource(sources)
     if len(sources) == 1 and num_samples is None:
-        return sources[0]
-    return MixedSource(sources, [config.weight for config in source_configs],
-                       num_samples=num_samples, seed=seed)
+        source = sources[0]
+    else:
+        source = MixedSource(sources, [config.weight for config in source_configs],
+                             num_samples=num_samples, seed=seed)
+    jitter = data_config.color_jitter
+    return ColorJitterSource(source, jitter) if jitter.enabled else source

@@ -1,0 +1,76 @@
+"""merging: the union of points, the max-merged table and its mutual best cells against
+loops written out here, and a hand case where the mutual rule drops a wrongly retrieved
+image's mistakes."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from a2gnn_jax import merging
+
+
+def _brute_mutual(table: np.ndarray) -> np.ndarray:
+    keep = np.zeros(table.shape, bool)
+    for i in range(table.shape[0]):
+        for j in range(table.shape[1]):
+            if table[i, j] <= 0:
+                continue
+            # first index on ties, as argmax
+            row_best = int(np.flatnonzero(table[i] == table[i].max())[0])
+            column_best = int(np.flatnonzero(table[:, j] == table[:, j].max())[0])
+            keep[i, j] = row_best == j and column_best == i
+    return keep
+
+
+@pytest.mark.parametrize("shape, seed", [((7, 5), 0), ((1, 9), 1), ((12, 1), 2), ((30, 40), 3)])
+def test_mutual_best_is_the_brute_force_rule(shape, seed):
+    rng = np.random.default_rng(seed)
+    # Few distinct values so that ties occur, a third of the cells not accepted.
+    table = rng.choice([0.0, 0.0, 0.3, 0.5, 0.5, 0.9], size=shape)
+    np.testing.assert_array_equal(merging.mutual_best(table), _brute_mutual(table))
+
+
+def test_mutual_best_of_an_empty_table():
+    assert merging.mutual_best(np.zeros((0, 4))).shape == (0, 4)
+    assert not merging.mutual_best(np.zeros((3, 4))).any()
+
+
+@pytest.mark.parametrize("num_images", [1, 2, 4])
+def test_union_and_max_merge_against_a_dense_table(num_images):
+    rng = np.random.default_rng(num_images)
+    ids = [rng.choice(20, rng.integers(2, 10), replace=False) for _ in range(num_images)]
+    scores = [rng.choice([0.0, -1.0, 0.2, 0.8], size=(len(image_ids), 6)) for image_ids in ids]
+    union, rows = merging.union_of_points(ids)
+    if num_images == 1:
+        np.testing.assert_array_equal(union, ids[0])          # its own order
+    else:
+        np.testing.assert_array_equal(union, np.unique(np.concatenate(ids)))
+    for image_ids, image_rows in zip(ids, rows):
+        np.testing.assert_array_equal(union[image_rows], image_ids)
+    dense = np.zeros((20, 6))
+    for image_ids, image_scores in zip(ids, scores):
+        for row, point_id in enumerate(image_ids):
+            dense[point_id] = np.maximum(dense[point_id], np.maximum(image_scores[row], 0))
+    table = merging.merged_scores(rows, scores, len(union))
+    np.testing.assert_array_equal(table, dense[union])
+    np.testing.assert_array_equal(merging.merged_matches(table, "after"), dense[union] > 0)
+
+
+def test_mutual_keeps_one_match_per_keypoint_and_point():
+    # Image 0 (right) matches point 10 <-> keypoint 0 at 0.9 and 11 <-> 1 at 0.8; image 1
+    # (wrongly retrieved) matches point 20 <-> keypoint 0 at 0.6 and point 11 <-> 2 at 0.7.
+    union, rows = merging.union_of_points([np.array([10, 11]), np.array([20, 11])])
+    np.testing.assert_array_equal(union, [10, 11, 20])
+    scores = [np.array([[0.9, 0.0, 0.0], [0.0, 0.8, 0.0]]),
+              np.array([[0.6, 0.0, 0.0], [0.0, 0.0, 0.7]])]
+    table = merging.merged_scores(rows, scores, len(union))
+    assert sorted(zip(*np.nonzero(merging.merged_matches(table, "after")))) == [
+        (0, 0), (1, 1), (1, 2), (2, 0)]
+    assert sorted(zip(*np.nonzero(merging.merged_matches(table, "mutual")))) == [(0, 0), (1, 1)]
+
+
+def test_unknown_merge_is_refused():
+    with pytest.raises(ValueError, match="merge='sideways'"):
+        merging.check_merge("sideways")
+    with pytest.raises(ValueError, match="before"):
+        merging.merged_matches(np.ones((2, 2)), "before")
