@@ -29,7 +29,7 @@ import math
 import os
 import pathlib
 import time
-from typing import Any, Callable, Iterable, Mapping, Optional
+from typing import Any, Callable, Iterable, Mapping, Optional, Sequence
 
 import flax
 import jax
@@ -348,10 +348,10 @@ def compiled_steps(model_config: ModelConfig, optimizer_settings: float | Optimi
 
 # ----------------------------------------------------------------------- validation
 def _sample_record(batch: Mapping[str, np.ndarray], out: Mapping[str, np.ndarray], b: int,
-                   estimate: pose_lib.PoseEstimate, n_matches: int) -> dict:
+                   estimate: pose_lib.PoseEstimate, n_matches: int, scene: str = "val") -> dict:
     n, m = int(batch["mask3d"][b].sum()), int(batch["mask2d"][b].sum())
     gt_i3d, gt_i2d = np.nonzero(batch["matches_bin"][b, :n, :m])
-    record = {"name": str(int(batch["index"][b])), "scene": "val", "success": estimate.success,
+    record = {"name": str(int(batch["index"][b])), "scene": scene, "success": estimate.success,
               "R_err": None, "t_err": None, "reproj_err_px": math.inf, "n2d": m, "n3d": n,
               "n_gt": len(gt_i3d), "n_matches": n_matches}
     if estimate.success:
@@ -375,12 +375,16 @@ def _accepted_matches(out: Mapping[str, np.ndarray], b: int) -> tuple[np.ndarray
 
 
 def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np.ndarray]],
-             mesh: Mesh, pose_threads: int = 2) -> dict:
+             mesh: Mesh, pose_threads: int = 2,
+             scene_of: Optional[Callable[[int], str]] = None) -> dict:
     """Validation metrics over padded host batches (with `pts2d_pix`, `K`, `index`).
 
     Returns val_loss, val_loss_m, val_loss_or, val_cls_precision, val_cls_recall (means
     over the samples with a finite loss), val_auc_{1,5,10}px (percent), val_R_err_q{25,
     50,75} (deg), val_t_err_q{25,50,75}, val_failed, val_n_queries, val_n_nonfinite.
+    With `scene_of` (sample index -> validation scene) naming two or more scenes, also
+    val_auc_5px_<scene> per scene and val_scene_mean_auc_5px, their mean (every scene
+    counts the same, however many queries it has).
     """
     sums = {key: 0.0 for key in ("loss", "loss_m", "loss_or", "cls_precision", "cls_recall")}
     n_finite = n_nonfinite = 0
@@ -398,7 +402,8 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
                 i3d, i2d = _accepted_matches(out, b)
                 future = pool.submit(batch["pts2d"][b, i2d], batch["pts3d_world"][b, i3d])
                 futures.append((batch, out, b, future, len(i3d)))
-        records = [_sample_record(batch, out, b, future.result(), n_matches)
+        records = [_sample_record(batch, out, b, future.result(), n_matches,
+                                  scene_of(int(batch["index"][b])) if scene_of else "val")
                    for batch, out, b, future, n_matches in futures]
     row = {f"val_{key}": value / max(n_finite, 1) for key, value in sums.items()}
     if n_finite == 0:
@@ -411,7 +416,24 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
             row[f"val_{name}_q{quantile}"] = value
     row.update(val_failed=summary["failed"], val_n_queries=summary["n_queries"],
                val_n_nonfinite=n_nonfinite)
+    scenes = sorted({record["scene"] for record in records})
+    if len(scenes) > 1:
+        per_scene = [metrics_lib.summarize([r for r in records if r["scene"] == scene])[
+            "auc_px"]["5"] for scene in scenes]
+        row.update({f"val_auc_5px_{scene}": value for scene, value in zip(scenes, per_scene)})
+        row["val_scene_mean_auc_5px"] = float(np.mean(per_scene))
     return row
+
+
+def validation_scene_names(source, source_configs: Sequence) -> Callable[[int], str]:
+    """Sample index of the validation source -> the name of its `data.val` entry (its
+    dataset, or "synthetic"; the entry's position appended where names repeat)."""
+    names = [config.dataset or config.kind for config in source_configs]
+    names = [f"{name}{position}" if names.count(name) > 1 else name
+             for position, name in enumerate(names)]
+    if not hasattr(source, "locate"):
+        return lambda index: names[0]
+    return lambda index: names[source.locate(index)[0]]
 
 
 # ---------------------------------------------------------------------- work directory
@@ -666,7 +688,8 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
             if val_batches is None:
                 val_batches = list(val_loader)   # built once, reused at every validation
             return validate(eval_step, state.params, val_batches, mesh,
-                            train_config.pose_threads)
+                            train_config.pose_threads,
+                            validation_scene_names(val_loader.source, config.data.val))
 
         total = train_config.steps
         last_row: dict = {}

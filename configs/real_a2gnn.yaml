@@ -10,7 +10,8 @@
 #   python -m a2gnn_jax.prepare colmap --model ../shared/data/fox/sparse/0 --images ../shared/data/fox/images --out data/fox_heldout --query-every 8 --split test
 # Validation scenes no training sample comes from: sceaux_castle (façade) and
 # british_museum (internet photos, one camera each), plus fox's held-out queries (fox's
-# other images are training samples). Checkpoints are ranked by their AUC@5px (top-1).
+# other images are training samples). Checkpoints are ranked by the mean over the three
+# scenes of their AUC@5px (top-1; each scene counts the same, as in the reported means).
 # Training samples: 33 % synthetic (100 scenes of 16 queries, all kept in memory: a new
 # scene costs seconds to generate, so a larger set makes the loader the bottleneck); 67 % real, of which a third draw their database
 # image at random from the query's top 10 at outlier rates 0.5..0.9 (the weaker
@@ -66,6 +67,6 @@ train:
   rpthres: 0.01
   log_every: 10
   eval_every: 250
-  best_metric: val_auc_5px
+  best_metric: val_scene_mean_auc_5px
   best_mode: max
   init_from: weights/a2gnn

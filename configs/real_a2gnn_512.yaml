@@ -50,6 +50,6 @@ train:
   rpthres: 0.01
   log_every: 10
   eval_every: 150
-  best_metric: val_auc_5px
+  best_metric: val_scene_mean_auc_5px
   best_mode: max
   init_from: runs/real_a2gnn3/params

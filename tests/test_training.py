@@ -452,6 +452,42 @@ def test_one_step_on_two_devices_is_the_global_batch_gradient(tmp_path, fixed_ba
                                    err_msg=f"parameter leaf {i}")
 
 
+def test_validation_reports_each_scene_and_their_mean():
+    """Two validation entries; a stand-in eval step accepts the ground-truth pairs of the
+    first entry's samples and nothing of the second's: a positive AUC@5 and exactly 0, and
+    (two queries each) both the scene mean and the pooled AUC half the first's."""
+    base = tiny_experiment(1, 1)
+    second = dataclasses.replace(base.data.val[0], seed=2)
+    config = dataclasses.replace(base, data=dataclasses.replace(
+        base.data, val=(base.data.val[0], second)))
+    _, val_loader = training.make_loaders(config, 1)
+    scene_of = training.validation_scene_names(val_loader.source, config.data.val)
+    assert [scene_of(index) for index in range(4)] == ["synthetic0"] * 2 + ["synthetic1"] * 2
+
+    batches = list(val_loader)
+    in_order = iter(batches)      # the device batch carries no index: validate goes in order
+
+    def ground_truth_step(params, batch):
+        host = next(in_order)
+        matches = np.asarray(host["matches_bin"])[:, :-1, :-1]
+        has_pair = matches.any(axis=2)
+        first_entry = np.array([scene_of(int(i)) == "synthetic0" for i in host["index"]])
+        count = len(matches)
+        zeros = np.zeros(count, np.float32)
+        return dict(loss=zeros, loss_m=zeros, loss_or=zeros, cls_precision=zeros,
+                    cls_recall=zeros, finite=np.ones(count, bool),
+                    accepted=has_pair & first_entry[:, None],
+                    pair_i3d=np.broadcast_to(np.arange(matches.shape[1]), has_pair.shape),
+                    pair_i2d=matches.argmax(axis=2))
+
+    row = training.validate(ground_truth_step, None, batches, training.data_mesh(),
+                            pose_threads=1, scene_of=scene_of)
+    assert row["val_auc_5px_synthetic0"] > 10.0 and row["val_auc_5px_synthetic1"] == 0.0
+    assert row["val_scene_mean_auc_5px"] == pytest.approx(row["val_auc_5px_synthetic0"] / 2)
+    assert row["val_auc_5px"] == pytest.approx(row["val_auc_5px_synthetic0"] / 2)
+    assert row["val_n_queries"] == 4
+
+
 # ------------------------------------------------------------------ learning (slow)
 @pytest.mark.slow
 def test_synthetic_quick_lowers_val_loss_and_raises_precision(tmp_path):
