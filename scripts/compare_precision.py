@@ -33,7 +33,7 @@ class RecordingMatcher(evaluation.NetworkMatcher):
     def __init__(self, params, config, label):
         super().__init__(params, config, label)
         module = model_lib.A2GNN(config)
-        self._probs = evaluation._CompiledByShape(
+        self._probs = evaluation.matchers._CompiledByShape(
             lambda p, inputs: model_lib.apply_matcher(module, {"params": p}, inputs)["match_probs"])
         self.calls: list[tuple[dict, np.ndarray, np.ndarray]] = []
 

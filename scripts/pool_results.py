@@ -2,7 +2,8 @@
 
     python scripts/pool_results.py OUT_DIR [OUT_DIR ...] [--label NAME=CHECKPOINT ...]
 
-Reads each OUT_DIR/results.json and prints a markdown table, one row per (matcher, top-k):
+Reads each OUT_DIR/results.json and prints a markdown table, one row per (matcher, top-k,
+merge: a top-k run merged other than "after" is shown as "NAME (merge M)"):
 AUC@1/5/10 px on each scene, their mean over scenes (the headline figure of
 docs/results.md) and the AUC of all queries pooled (what training validation ranks
 checkpoints by). Rows of several folders with the same checkpoint name and top-k merge;
@@ -31,6 +32,9 @@ def collect(out_dirs, labels: dict) -> dict:
         results = json.loads(path.read_text())
         for run in results["runs"]:
             name = labels.get(run["checkpoint"], run["checkpoint"])
+            # top-k runs of another merge than the reference's "after" get their own rows.
+            if int(run["topk"]) > 1 and run.get("merge", "after") != "after":
+                name = f"{name} (merge {run['merge']})"
             scenes = table.setdefault((name, int(run["topk"])), {})
             errors: dict = {}
             for record in run["per_query"]:

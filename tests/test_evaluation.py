@@ -215,7 +215,7 @@ def first_group(network_run):
     """The run's first top-1 batch (2 queries) and the full model's outputs on it (one compile)."""
     settings = network_run["settings"]
     items = list(evaluation.iter_queries(network_run["dataset"], settings))[:settings.capacity]
-    batch = evaluation._pad_group(items, settings, with_descriptors=False)
+    batch = evaluation.run._pad_group(items, settings, with_descriptors=False)
     inputs = network_run["matcher"].inputs(batch)
     model = model_lib.A2GNN(TINY)
     outputs = jax.jit(lambda p, b: model.apply({"params": p}, b))(network_run["params"], inputs)
@@ -234,7 +234,7 @@ def test_network_matches_are_the_model_probabilities_above_threshold(network_run
         assert query["n_matches"] == int((probs > 0.5).sum()), item.name
         assert query["n3d"] == sample.num_3d and query["n_gt"] == sample.num_gt_matches
     # Outside the valid block nothing is accepted.
-    accepted, _ = evaluation._accepted_cells(outputs["match_probs"], 0.5)
+    accepted, _ = evaluation.matchers._accepted_cells(outputs["match_probs"], 0.5)
     for slot, item in enumerate(items):
         sample = item.samples[0]
         assert accepted[slot].sum() == accepted[slot, :sample.num_3d, :sample.num_2d].sum()
@@ -253,10 +253,10 @@ def test_stage_functions_compose_to_the_model(network_run, first_group):
 
 def test_threshold_zero_keeps_every_assigned_pair(first_group):
     _, _, outputs = first_group
-    every_pair, scores = evaluation._accepted_cells(outputs["match_probs"], 0.0)
+    every_pair, scores = evaluation.matchers._accepted_cells(outputs["match_probs"], 0.0)
     np.testing.assert_array_equal(np.asarray(every_pair).sum(axis=(1, 2)), outputs["pair_valid"].sum(axis=1))
     assert np.all(np.asarray(scores)[np.asarray(every_pair)] > 0)
-    rejected, _ = evaluation._accepted_cells(outputs["match_probs"], 0.5)
+    rejected, _ = evaluation.matchers._accepted_cells(outputs["match_probs"], 0.5)
     assert np.all(np.asarray(rejected) <= np.asarray(every_pair))
 
 
@@ -337,7 +337,7 @@ def test_finished_runs_are_written_when_a_later_run_fails(tmp_path, capsys, monk
             raise ValueError("second run: bad sample")
         return real_run(matcher, dataset, settings, progress)
 
-    monkeypatch.setattr(evaluation, "evaluate_run", failing_second_run)
+    monkeypatch.setattr(evaluation.run, "evaluate_run", failing_second_run)   # run_benchmark's
     out = tmp_path / "out"
     assert evaluate.main(["--oracle", "--data", "synthetic", "--synthetic-queries", "2",
                           "--topk", "1", "2", "--out", str(out), "--no-progress"]) == 2

@@ -119,7 +119,7 @@ def evaluated(prepared, checkpoint):
     settings = evaluation.RunSettings(topk=TOPK, merge="mutual", batch_size=BATCH_SIZE)
     # Stage timing compiles four more functions; it is not what is compared here.
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(evaluation, "TIMING_BATCHES", 0)
+        patch.setattr(evaluation.run, "TIMING_BATCHES", 0)   # read by evaluate_run there
         run = evaluation.evaluate_run(matcher, dataset, settings, progress=False)
     return {record["name"]: record for record in run["per_query"]}
 
