@@ -113,6 +113,7 @@ data:
     topk: 0
     random_topk: null
     outlier_rate: []
+    npts: []
   - kind: released
     weight: 5.0
     num_samples: 1024
@@ -202,6 +203,9 @@ data:
     topk: 0
     random_topk: null
     outlier_rate: []
+    npts:
+    - 16
+    - 256
   - kind: released
     weight: 8.0
     num_samples: 1024
@@ -291,6 +295,9 @@ data:
     topk: 0
     random_topk: null
     outlier_rate: []
+    npts:
+    - 16
+    - 256
   - kind: released
     weight: 8.0
     num_samples: 1024
@@ -380,6 +387,9 @@ data:
     topk: 0
     random_topk: null
     outlier_rate: []
+    npts:
+    - 16
+    - 256
   - kind: released
     weight: 5.0
     num_samples: 1024
@@ -469,6 +479,9 @@ data:
     topk: 0
     random_topk: null
     outlier_rate: []
+    npts:
+    - 16
+    - 256
   - kind: released
     weight: 5.0
     num_samples: 1024
@@ -558,6 +571,9 @@ data:
     topk: 0
     random_topk: null
     outlier_rate: []
+    npts:
+    - 16
+    - 256
   - kind: released
     weight: 9.0
     num_samples: 1024
@@ -647,6 +663,9 @@ data:
     topk: 0
     random_topk: null
     outlier_rate: []
+    npts:
+    - 16
+    - 256
   - kind: released
     weight: 3.0
     num_samples: 1024
@@ -738,6 +757,9 @@ data:
     outlier_rate:
     - 0.5
     - 0.9
+    npts:
+    - 16
+    - 256
   - kind: released
     weight: 4.0
     num_samples: 1024
@@ -829,6 +851,9 @@ data:
     outlier_rate:
     - 0.5
     - 0.9
+    npts:
+    - 16
+    - 256
   - kind: released
     weight: 4.0
     num_samples: 1024
@@ -920,6 +945,9 @@ data:
     outlier_rate:
     - 0.5
     - 0.9
+    npts:
+    - 16
+    - 256
   - kind: released
     weight: 2.0
     num_samples: 1024
@@ -1011,6 +1039,9 @@ data:
     outlier_rate:
     - 0.5
     - 0.9
+    npts:
+    - 16
+    - 256
   - kind: released
     weight: 2.0
     num_samples: 1024
@@ -1102,6 +1133,9 @@ data:
     outlier_rate:
     - 0.5
     - 0.9
+    npts:
+    - 16
+    - 256
   - kind: released
     weight: 5.0
     num_samples: 1024
@@ -1193,6 +1227,9 @@ data:
     outlier_rate:
     - 0.5
     - 0.9
+    npts:
+    - 16
+    - 256
   val:
   - kind: released
     weight: 1.0
@@ -1283,6 +1320,7 @@ data:
     topk: 0
     random_topk: null
     outlier_rate: []
+    npts: []
   - kind: released
     weight: 1.0
     num_samples: 1024
@@ -1372,6 +1410,7 @@ data:
     topk: 0
     random_topk: null
     outlier_rate: []
+    npts: []
   - kind: released
     weight: 1.0
     num_samples: 1024
@@ -1461,6 +1500,7 @@ data:
     topk: 0
     random_topk: null
     outlier_rate: []
+    npts: []
   topk: 1
   npts:
   - 100
@@ -1476,6 +1516,13 @@ data:
   - 1.0
   inls2d_thres: 0.001
   random_topk: false
+  color_jitter:
+    probability: 0.75
+    brightness: 0.35
+    contrast: 0.2
+    gamma: 0.2
+    channel_gain: 0.05
+    noise: 0.03
   buckets:
   - 256
   val_buckets:
@@ -1485,9 +1532,10 @@ data:
   train_samples: 4000
   prefetch: 2
 train:
-  steps: 1500
+  steps: 2000
   batch_size: 4
   microbatches: 1
+  optimizer: adam
   lr: 0.001
   lr_schedule: warmup_cosine
   warmup_steps: 100
@@ -1500,7 +1548,7 @@ train:
   log_every: 10
   eval_every: 250
   keep_checkpoints: 1
-  best_metric: val_auc_5px
+  best_metric: val_scene_mean_auc_5px
   best_mode: max
   init_from: weights/gomatch
   distributed: false
