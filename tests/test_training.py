@@ -199,13 +199,15 @@ def sgd_steps_by_microbatches():
     mesh = training.data_mesh(jax.devices()[:1])
     optimizer = optax.sgd(1.0)
     return mesh, optimizer, {m: training.compile_train_step(
-        training.make_train_step(TINY, optimizer, RPTHRES, microbatches=m), mesh) for m in (1, 2)}
+        training.make_train_step(TINY, optimizer, RPTHRES, microbatches=m), mesh) for m in (2,)}
 
 
-@pytest.mark.parametrize("microbatches", [1, 2])
+# One chunk is the plain step, which test_step_is_adam_on_the_reference_loss checks
+# against the same reference gradient (through Adam).
+@pytest.mark.parametrize("microbatches", [2])
 def test_microbatched_step_is_the_mean_of_chunk_gradients(fixed_batch, reference,
                                                           sgd_steps_by_microbatches, microbatches):
-    """One SGD(1.0) step with the batch in 1 or 2 sequential chunks: params move by the
+    """One SGD(1.0) step with the batch in 2 sequential chunks: params move by the
     mean over the chunks of the reference gradient of each chunk's mean loss (written
     out above; each chunk run as a batch of its own, as the step runs it: programs of
     another batch size round differently, and a near-tie of a max or an assignment can
