@@ -1,8 +1,8 @@
-# python train.py --config configs/real_a2gnn_512.yaml --workdir runs/real_a2gnn_512 --set train.init_from=runs/real_a2gnn3/params
+# python train.py --config configs/real_a2gnn_512.yaml --workdir runs/real_a2gnn_512
 # The second stage of the point curriculum (256 -> 512 points per side): the data,
 # sources and validation scenes of configs/real_a2gnn.yaml (prepare them with the
 # commands in its header), samples of up to 512 points padded to one size (512), warm
-# started from the 256-point stage's best parameters at half its peak rate. A 512-point
+# started from the shipped weights (the 256-point stage's best) at half its peak rate. A 512-point
 # step costs about twice a 256-point one; the validation queries have up to 1024 points.
 model: a2gnn
 data:
@@ -52,4 +52,4 @@ train:
   eval_every: 150
   best_metric: val_scene_mean_auc_5px
   best_mode: max
-  init_from: runs/real_a2gnn3/params
+  init_from: weights/a2gnn
