@@ -562,7 +562,7 @@ def merge_matches(databases: Sequence[DatabaseImage], scores: Sequence[np.ndarra
     xyz = np.zeros((len(ids), 3), np.float32)
     for image, image_rows in zip(databases, rows):
         xyz[image_rows] = image.xyz
-    table = merging.merged_scores(rows, [np.asarray(s, np.float64) for s in scores], len(ids))
+    table = merging.merged_scores(rows, scores, len(ids))
     point_rows, keypoint_index = np.nonzero(merging.merged_matches(table, merge))
     return ids[point_rows], keypoint_index.astype(np.int64), xyz[point_rows]
 
