@@ -22,26 +22,21 @@ import os
 import pathlib
 
 import chex
-import jax
 import numpy as np
 import pycolmap
 import pytest
 
 from a2gnn_jax import evaluation, localize, metrics
-from a2gnn_jax import model as model_lib
-from a2gnn_jax.checkpoints import orbax_io
-from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.convert import load_any_checkpoint
 from a2gnn_jax.data import colmap, gomatch_format
 from a2gnn_jax.data.samples import ground_truth_matches
 from conftest import require_shared
+from small_model import SMALL_MODEL, save_random_checkpoint
 
 TOPK = 4
 MAX_KEYPOINTS = 256
 BATCH_SIZE = 8
 # Small so that its two compilations (evaluate's and the CLI's) stay at a few seconds each.
-SMALL_MODEL = ModelConfig(feature_dim=16, encoder_blocks=1, classifier_blocks=1,
-                          layers=("self", "cross"), sinkhorn_iters=5)
 DETECTION = colmap.PrepareOptions(max_keypoints=MAX_KEYPOINTS)
 # The random classifier's probabilities here lie in about 0.05..0.42 (median 0.26): this
 # threshold accepts about half of the mutual-assignment pairs.
@@ -81,14 +76,7 @@ def subset(fox_dir, fox_model, tmp_path_factory):
 def checkpoint(tmp_path_factory):
     """Random weights of the small model (shapes traced, not compiled: fast), saved and
     restored as the CLI reads them."""
-    shapes = jax.eval_shape(
-        lambda: model_lib.A2GNN(SMALL_MODEL).init(jax.random.PRNGKey(0),
-                                                  model_lib.dummy_batch(SMALL_MODEL)))
-    rng = np.random.default_rng(3)
-    params = jax.tree.map(lambda leaf: (0.3 * rng.normal(size=leaf.shape)).astype(leaf.dtype),
-                          shapes["params"])
-    directory = tmp_path_factory.mktemp("ckpt") / "small"
-    orbax_io.save_params(directory, params, SMALL_MODEL)
+    directory = save_random_checkpoint(tmp_path_factory.mktemp("ckpt") / "small")
     restored, config = load_any_checkpoint(directory)
     assert config == SMALL_MODEL
     return directory, restored

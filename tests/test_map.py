@@ -13,26 +13,21 @@ import pathlib
 import zipfile
 
 import cv2
-import jax
 import numpy as np
 import pycolmap
 import pytest
 
 from a2gnn_jax import localize, viz
-from a2gnn_jax import model as model_lib
-from a2gnn_jax.checkpoints import orbax_io
-from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.data import colmap
 from a2gnn_jax.map import __main__ as map_cli
 from a2gnn_jax.map import build, mapfile
 from a2gnn_jax.map.retrieval import rank_by_prior_pose, visible_in_view
 from conftest import require_shared
+from small_model import save_random_checkpoint
 
 PHOTO_SIZE = 320
 FIRST_PHOTO, NUM_PHOTOS = 9, 7
 MAX_KEYPOINTS = 512
-SMALL_MODEL = ModelConfig(feature_dim=16, encoder_blocks=1, classifier_blocks=1,
-                          layers=("self", "cross"), sinkhorn_iters=5)
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
@@ -72,14 +67,7 @@ def model(built) -> pycolmap.Reconstruction:
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> pathlib.Path:
     """Random weights of a small model, saved as the CLI reads them (poses not checked)."""
-    shapes = jax.eval_shape(
-        lambda: model_lib.A2GNN(SMALL_MODEL).init(jax.random.PRNGKey(0),
-                                                  model_lib.dummy_batch(SMALL_MODEL)))
-    rng = np.random.default_rng(3)
-    params = jax.tree.map(lambda leaf: (0.3 * rng.normal(size=leaf.shape)).astype(leaf.dtype),
-                          shapes["params"])
-    directory = tmp_path_factory.mktemp("ckpt") / "small"
-    orbax_io.save_params(directory, params, SMALL_MODEL)
+    directory = save_random_checkpoint(tmp_path_factory.mktemp("ckpt") / "small")
     return directory
 
 

@@ -13,7 +13,7 @@ import pytest
 
 from a2gnn_jax.data.batching import SampleLoader
 from a2gnn_jax.data.pipeline import BatchPlan, TrainPipeline
-from test_batching import ToySource
+from test_batching import ToySource, assert_same_batches, run_batches
 
 
 class RecordingSource(ToySource):
@@ -27,23 +27,6 @@ class RecordingSource(ToySource):
         with self._lock:
             self.asked.append(int(index))
         return super().get(index, rng)
-
-
-def take(iterable, count):
-    batches = []
-    for batch in iterable:
-        batches.append(batch)
-        if len(batches) == count:
-            break
-    return batches
-
-
-def assert_same_batches(first, second):
-    assert len(first) == len(second)
-    for a, b in zip(first, second):
-        assert a.keys() == b.keys()
-        for key in a:
-            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
 def expected_indices(num_samples, batch_size, seed, count, bad=lambda i: False):
@@ -75,7 +58,7 @@ def run_shares(make, num_shares, count):
     results = [None] * num_shares
 
     def run(share):
-        results[share] = take(make(share, agree(share)), count)
+        results[share] = run_batches(make(share, agree(share)), count)
 
     threads = [threading.Thread(target=run, args=(share,)) for share in range(num_shares)]
     for thread in threads:
@@ -90,8 +73,8 @@ def test_one_share_gives_sample_loader_batches(prefetch, threads):
     loader = SampleLoader(ToySource(bad_every=0), batch_size=4, seed=11)
     pipeline = TrainPipeline(ToySource(bad_every=0), batch_size=4, seed=11,
                              prefetch=prefetch, threads=threads)
-    ours = take(pipeline, 12)                  # 23 samples: 5 batches an epoch, 3 epochs
-    assert_same_batches(ours, take(loader, 12))
+    ours = run_batches(pipeline, 12)                  # 23 samples: 5 batches an epoch, 3 epochs
+    assert_same_batches(ours, run_batches(loader, 12))
     assert [b["index"].tolist() for b in ours] == expected_indices(23, 4, 11, 12)
     assert pipeline.state() == loader.state()
 
@@ -104,7 +87,7 @@ def test_shares_stack_into_the_global_batch_and_read_only_their_block(num_shares
         sources[share], batch_size, seed=3, share=share, num_shares=num_shares, prefetch=2,
         threads=2, agree_sizes=agree)
     shares = run_shares(make, num_shares, count)
-    global_batches = take(SampleLoader(ToySource(size=29, bad_every=0), batch_size, 3), count)
+    global_batches = run_batches(SampleLoader(ToySource(size=29, bad_every=0), batch_size, 3), count)
     for k, expected in enumerate(global_batches):
         stacked = {key: np.concatenate([shares[s][k][key] for s in range(num_shares)])
                    for key in expected}
@@ -123,7 +106,7 @@ def test_shares_stack_into_the_global_batch_and_read_only_their_block(num_shares
 def test_bad_samples_become_fillers_in_place():
     bad = lambda i: i % 7 == 0  # noqa: E731 - ToySource's default unusable indices
     pipeline = TrainPipeline(ToySource(), batch_size=4, seed=5, prefetch=2)
-    batches = take(pipeline, 10)
+    batches = run_batches(pipeline, 10)
     expected = expected_indices(23, 4, 5, 10, bad)
     assert [b["index"].tolist() for b in batches] == expected
     for batch, indices in zip(batches, expected):
@@ -135,26 +118,26 @@ def test_bad_samples_become_fillers_in_place():
 @pytest.mark.parametrize("stop_after", [1, 4, 6])
 def test_resumed_pipeline_sees_the_uninterrupted_batches(stop_after):
     make = lambda: TrainPipeline(ToySource(), batch_size=4, seed=2, prefetch=2)  # noqa: E731
-    uninterrupted = take(make(), 12)
+    uninterrupted = run_batches(make(), 12)
     first = make()
-    head = take(first, stop_after)
+    head = run_batches(first, stop_after)
     saved = json.loads(json.dumps(first.state()))
     resumed = make()
     resumed.restore(saved)
-    assert_same_batches(head + take(resumed, 12 - stop_after), uninterrupted)
+    assert_same_batches(head + run_batches(resumed, 12 - stop_after), uninterrupted)
 
 
 def test_restores_a_sample_loader_checkpoint_state():
     """A state saved by the previous loader (checkpoints of earlier runs) continues with
     the batches that loader would have produced (no bad samples)."""
     loader = SampleLoader(ToySource(bad_every=0), batch_size=4, seed=9)
-    take(loader, 7)
+    run_batches(loader, 7)
     saved = json.loads(json.dumps(loader.state()))
     assert set(saved) == {"epoch", "cursor", "seed", "batch_size", "num_samples", "shuffle",
                           "drop_last"}
     pipeline = TrainPipeline(ToySource(bad_every=0), batch_size=4, seed=9, prefetch=0)
     pipeline.restore(saved)
-    assert_same_batches(take(pipeline, 6), take(loader, 6))
+    assert_same_batches(run_batches(pipeline, 6), run_batches(loader, 6))
     with pytest.raises(ValueError, match="seed"):
         TrainPipeline(ToySource(), batch_size=4, seed=1).restore(saved)
 
