@@ -107,6 +107,7 @@ class TrainConfig:
     decay_steps: int = 0            # warmup_cosine: steps from 0 to the end of the decay
     final_lr_fraction: float = 0.0  # warmup_cosine: lr after the decay, as a fraction of lr
     clip_grad_norm: float = 0.0     # > 0: clip the gradient to this global norm before Adam
+    ema_decay: float = 0.0          # > 0: validate and ship a moving average of the weights
     seed: int = 93                  # the reference's default seed
     rpthres: float = 0.01           # classifier label threshold (normalised reprojection)
     val_batch_size: int = 0         # 0: batch_size
@@ -142,6 +143,8 @@ class TrainConfig:
         if not 0 <= self.final_lr_fraction <= 1:
             raise ConfigError(f"train.final_lr_fraction={self.final_lr_fraction!r}: expected "
                               "0..1")
+        if not 0 <= self.ema_decay < 1:
+            raise ConfigError(f"train.ema_decay={self.ema_decay!r}: expected 0 <= ema_decay < 1")
         if not self.clip_grad_norm >= 0:
             raise ConfigError(f"train.clip_grad_norm={self.clip_grad_norm!r}: expected >= 0")
         if self.best_mode not in ("min", "max"):

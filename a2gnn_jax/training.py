@@ -1,8 +1,9 @@
 """Training: the train state, the jitted train / eval steps, validation, and the loop.
 
-* `TrainState`: step, parameters, Adam state and two counters (samples whose loss was
-  not finite, steps skipped for a non-finite gradient); a pytree of arrays only, so
-  orbax saves it as is.
+* `TrainState`: step, parameters, Adam state, two counters (samples whose loss was
+  not finite, steps skipped for a non-finite gradient) and, with `train.ema_decay`, a
+  moving average of the parameters (what validation ranks and the export ships); a
+  pytree of arrays only, so orbax saves it as is.
 * `make_train_step(model_config, optimizer, rpthres)`: the pure
   `train_step(state, batch) -> (state, metrics)` with the reference losses
   (`losses.total_loss`); `compile_train_step` jits it over a `data` mesh (data
@@ -18,7 +19,8 @@ Work directory layout:
   config.yaml      the resolved experiment config (a rerun must match it except train.steps)
   checkpoints/     orbax training checkpoints: the latest and the best by train.best_metric
   metrics.jsonl    one JSON object per logged step (appended, never rewritten)
-  params/          the best step's parameters (`orbax_io.save_params`), for evaluate.py
+  params/          the best step's parameters, or their moving average with
+                   train.ema_decay (`orbax_io.save_params`), for evaluate.py
 """
 from __future__ import annotations
 
@@ -75,6 +77,7 @@ class TrainState:
     opt_state: Any
     nonfinite_samples: jax.Array   # () int32, samples left out for a non-finite loss
     skipped_steps: jax.Array       # () int32, steps not applied (non-finite gradient)
+    ema_params: Any = None         # moving average of params (train.ema_decay > 0), else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,11 +130,29 @@ def make_optimizer(settings: float | OptimizerSettings) -> optax.GradientTransfo
     return step
 
 
-def create_train_state(params: Any, optimizer: optax.GradientTransformation) -> TrainState:
+def create_train_state(params: Any, optimizer: optax.GradientTransformation,
+                       ema: bool = False) -> TrainState:
+    """Step 0 at `params`; with `ema` the moving average starts at `params` too (a warm
+    start's weights: no bias correction needed)."""
     params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)
     zero = jnp.zeros((), jnp.int32)
     return TrainState(step=zero, params=params, opt_state=optimizer.init(params),
-                      nonfinite_samples=zero, skipped_steps=zero)
+                      nonfinite_samples=zero, skipped_steps=zero,
+                      ema_params=jax.tree.map(jnp.copy, params) if ema else None)
+
+
+def checkpoint_tree(state: TrainState) -> dict:
+    """The state as checkpoints hold it: a dict of its fields, without `ema_params` when
+    the run keeps no average (so checkpoints of such runs keep the layout they had before
+    averaging existed, and runs of either kind resume). `TrainState(**tree)` inverts it."""
+    return {field.name: getattr(state, field.name) for field in dataclasses.fields(state)
+            if getattr(state, field.name) is not None}
+
+
+def evaluated_params(state: TrainState) -> Any:
+    """The parameters that validation ranks and the export ships: the moving average
+    when the run keeps one, else the trained parameters."""
+    return state.params if state.ema_params is None else state.ema_params
 
 
 # ---------------------------------------------------------------------------- steps
@@ -162,7 +183,7 @@ def _device_view(batch: Mapping[str, Any]) -> dict:
 
 
 def make_train_step(model_config: ModelConfig, optimizer: optax.GradientTransformation,
-                    rpthres: float, microbatches: int = 1
+                    rpthres: float, microbatches: int = 1, ema_decay: float = 0.0
                     ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
     """The pure `train_step(state, batch) -> (state, metrics)` (jit it yourself or with
     `compile_train_step`).
@@ -176,11 +197,16 @@ def make_train_step(model_config: ModelConfig, optimizer: optax.GradientTransfor
     the same update (up to float32 summation order), a fraction of the memory, and
     on a CPU faster, as a chunk's working set stays in cache. It must divide the
     batch size (per device under data parallelism).
+    ema_decay: > 0 (the state must hold `ema_params`): after each applied step
+    ema = ema_decay * ema + (1 - ema_decay) * params (Polyak averaging: at batch 4 the
+    weights of consecutive checkpoints scatter widely); a skipped step leaves it.
     metrics: scalars loss, loss_m, loss_or, cls_precision, cls_recall (means over the
     usable samples), n_usable, n_nonfinite, grad_norm, skipped (0 / 1).
     """
     if microbatches < 1:
         raise ValueError(f"make_train_step: microbatches={microbatches}: expected >= 1")
+    if not 0 <= ema_decay < 1:
+        raise ValueError(f"make_train_step: ema_decay={ema_decay}: expected 0 <= ema_decay < 1")
     model = A2GNN(model_config)
     log_eps = model_config.loss_log_eps
 
@@ -212,6 +238,9 @@ def make_train_step(model_config: ModelConfig, optimizer: optax.GradientTransfor
         return jax.tree.map(lambda g: g / n_usable, grad_sum), pieces
 
     def train_step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
+        if ema_decay > 0 and state.ema_params is None:
+            raise ValueError("train step with ema_decay > 0 on a state without "
+                             "ema_params (create_train_state(..., ema=True))")
         batch = _device_view(batch)
         grads, pieces = loss_gradient(state.params, batch)
         metrics = _batch_metrics(pieces, jnp.asarray(batch["sample_valid"], bool))
@@ -223,12 +252,18 @@ def make_train_step(model_config: ModelConfig, optimizer: optax.GradientTransfor
         updates, new_opt_state = optimizer.update(safe_grads, state.opt_state, state.params)
         new_params = optax.apply_updates(state.params, updates)
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(apply, a, b), new, old)
+        ema_params = state.ema_params
+        if ema_decay > 0:
+            averaged = jax.tree.map(lambda e, p: ema_decay * e + (1 - ema_decay) * p,
+                                    ema_params, new_params)
+            ema_params = keep(averaged, ema_params)
         state = TrainState(
             step=state.step + 1,
             params=keep(new_params, state.params),
             opt_state=keep(new_opt_state, state.opt_state),
             nonfinite_samples=state.nonfinite_samples + metrics["n_nonfinite"],
             skipped_steps=state.skipped_steps + (~apply).astype(jnp.int32),
+            ema_params=ema_params,
         )
         metrics.update(grad_norm=grad_norm, skipped=(~apply).astype(jnp.int32))
         return state, metrics
@@ -333,7 +368,7 @@ def compile_eval_step(eval_step: Callable, mesh: Mesh) -> Callable:
 
 @functools.lru_cache(maxsize=8)
 def compiled_steps(model_config: ModelConfig, optimizer_settings: float | OptimizerSettings,
-                   rpthres: float, mesh: Mesh, microbatches: int = 1
+                   rpthres: float, mesh: Mesh, microbatches: int = 1, ema_decay: float = 0.0
                    ) -> tuple[optax.GradientTransformation, Callable, Callable]:
     """(optimizer, jitted train step, jitted eval step), shared by the `train` calls of
     one process (compiling the network takes tens of seconds on a CPU).
@@ -341,8 +376,8 @@ def compiled_steps(model_config: ModelConfig, optimizer_settings: float | Optimi
     optimizer_settings: `OptimizerSettings`, or a float: constant-rate Adam."""
     optimizer = make_optimizer(optimizer_settings)
     return (optimizer,
-            compile_train_step(make_train_step(model_config, optimizer, rpthres, microbatches),
-                               mesh),
+            compile_train_step(make_train_step(model_config, optimizer, rpthres, microbatches,
+                                               ema_decay), mesh),
             compile_eval_step(make_eval_step(model_config, rpthres), mesh))
 
 
@@ -664,10 +699,12 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
     optimizer_settings = OptimizerSettings.of(train_config)
     optimizer, train_step, eval_step = compiled_steps(config.model, optimizer_settings,
                                                       train_config.rpthres, mesh,
-                                                      train_config.microbatches)
+                                                      train_config.microbatches,
+                                                      train_config.ema_decay)
     schedule = learning_rate_schedule(optimizer_settings)
 
-    state = replicate(create_train_state(initial_params(config), optimizer), mesh)
+    state = replicate(create_train_state(initial_params(config), optimizer,
+                                         ema=train_config.ema_decay > 0), mesh)
     manager = orbax_io.make_checkpoint_manager(
         workdir / CHECKPOINT_DIR, keep_best_metric=train_config.best_metric,
         best_mode=train_config.best_mode,
@@ -675,9 +712,10 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
     metrics_path = workdir / METRICS_FILE
     bad_samples = 0
     try:
-        restored = orbax_io.restore_latest(manager, state)
+        restored = orbax_io.restore_latest(manager, checkpoint_tree(state))
         if restored is not None:
-            _, state, data_state = restored
+            _, tree, data_state = restored
+            state = TrainState(**tree)
             train_loader.restore(data_state["loader"])
             bad_samples = int(data_state.get("bad_samples", 0))
         start = int(jax.device_get(state.step))
@@ -687,7 +725,7 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
             nonlocal val_batches
             if val_batches is None:
                 val_batches = list(val_loader)   # built once, reused at every validation
-            return validate(eval_step, state.params, val_batches, mesh,
+            return validate(eval_step, evaluated_params(state), val_batches, mesh,
                             train_config.pose_threads,
                             validation_scene_names(val_loader.source, config.data.val))
 
@@ -723,7 +761,8 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
                                     for key, value in run_validation().items()})
                         data_state = {"loader": train_loader.state(),
                                       "bad_samples": row["bad_samples"]}
-                        orbax_io.save_train_state(manager, step, state, data_state,
+                        orbax_io.save_train_state(manager, step, checkpoint_tree(state),
+                                                  data_state,
                                                   metrics={train_config.best_metric:
                                                            _rank_value(row, train_config)})
                         window_start = time.perf_counter()   # steps/s counts training only
@@ -743,11 +782,13 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
         params_dir = None
         best_value = None
         if best_step is not None:
-            best_state, _ = orbax_io.restore_step(manager, best_step, state)
+            best_tree, _ = orbax_io.restore_step(manager, best_step, checkpoint_tree(state))
+            best_state = TrainState(**best_tree)
             best_value = _logged_metric(metrics_path, best_step, train_config.best_metric)
             if is_main:
                 params_dir = orbax_io.save_params(
-                    workdir / PARAMS_DIR, jax.device_get(best_state.params), config.model,
+                    workdir / PARAMS_DIR, jax.device_get(evaluated_params(best_state)),
+                    config.model,
                     extra={"step": best_step, train_config.best_metric: best_value,
                            "config": to_dict(config)}, overwrite=True)
         return TrainResult(final_step, best_step, best_value, params_dir, last_row)

@@ -82,7 +82,9 @@ def final_state(workdir, config):
         template = training.create_train_state(training.fresh_params(TINY, 0),
                                                training.make_optimizer(
                                                    training.OptimizerSettings.of(config.train)))
-        return orbax_io.restore_latest(manager, template)
+        step, tree, data_state = orbax_io.restore_latest(manager,
+                                                         training.checkpoint_tree(template))
+        return step, training.TrainState(**tree), data_state
 
 
 def test_two_processes_resume_after_kill_and_equal_one_process(tmp_path):

@@ -269,7 +269,90 @@ def test_a_few_dozen_steps_lower_the_loss_on_a_fixed_batch(fixed_batch, steps_1d
     assert all(int(m["skipped"]) == 0 for m in history)
 
 
+# --------------------------------------------------------------- weight averaging
+EMA_DECAY = 0.75
+
+
+@pytest.fixture(scope="module")
+def ema_sgd_step():
+    """SGD(0.1) train step that keeps a moving average of the parameters."""
+    mesh = training.data_mesh(jax.devices()[:1])
+    optimizer = optax.sgd(0.1)
+    step = training.compile_train_step(
+        training.make_train_step(TINY, optimizer, RPTHRES, ema_decay=EMA_DECAY), mesh)
+    return mesh, optimizer, step
+
+
+def test_moving_average_is_the_closed_form_and_skips_with_the_step(fixed_batch, ema_sgd_step):
+    """Three steps, then a skipped one: the average is the numpy recursion over the
+    parameters after each applied step, from the initial parameters; the skipped step
+    leaves it where it was."""
+    mesh, optimizer, step = ema_sgd_step
+    params = jax.device_get(training.fresh_params(TINY, 0))
+    state = training.replicate(training.create_train_state(params, optimizer, ema=True), mesh)
+    expected = [np.asarray(leaf, np.float64) for leaf in leaves(params)]
+    batch = training.shard_batch(fixed_batch, mesh)
+    for _ in range(3):
+        state, _ = step(state, batch)
+        expected = [EMA_DECAY * e + (1 - EMA_DECAY) * p
+                    for e, p in zip(expected, leaves(state.params))]
+    moved = False
+    for got, want, p in zip(leaves(state.ema_params), expected, leaves(params)):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+        moved |= bool(np.any(np.abs(got - p) > 1e-6))
+    assert moved                                     # the steps changed the average
+    broken = _with_nan_sample(_with_nan_sample(fixed_batch, 0), 1)
+    skipped, metrics = step(state, training.shard_batch(broken, mesh))
+    assert int(jax.device_get(metrics["skipped"])) == 1
+    for got, before in zip(leaves(skipped.ema_params), leaves(state.ema_params)):
+        np.testing.assert_array_equal(got, before)
+
+
+def test_moving_average_needs_its_state():
+    step = training.make_train_step(TINY, optax.sgd(0.1), RPTHRES, ema_decay=EMA_DECAY)
+    state = training.create_train_state(jax.device_get(training.fresh_params(TINY, 0)),
+                                        optax.sgd(0.1))
+    with pytest.raises(ValueError, match="without ema_params"):
+        step(state, {})
+    with pytest.raises(ValueError, match="ema_decay=1.0"):
+        training.make_train_step(TINY, optax.sgd(0.1), RPTHRES, ema_decay=1.0)
+
+
 # ----------------------------------------------------------------- work directory
+def test_a_run_with_a_moving_average_validates_and_exports_it(tmp_path):
+    """train() with train.ema_decay: the resumed checkpoint holds the average beside the
+    parameters, the logged validation is the average's and the export is the best
+    step's average."""
+    config = tiny_experiment(4, 2)
+    config = dataclasses.replace(config, train=dataclasses.replace(config.train,
+                                                                   ema_decay=EMA_DECAY))
+    one_device = jax.devices()[:1]
+    result = training.train(config, tmp_path, progress=False, devices=one_device)
+    manager = orbax_io.make_checkpoint_manager(tmp_path / "checkpoints",
+                                               keep_best_metric="val_loss")
+    with manager:
+        template = training.create_train_state(training.fresh_params(TINY, 0),
+                                               training.make_optimizer(LR), ema=True)
+        best_tree, _ = orbax_io.restore_step(manager, result.best_step,
+                                             training.checkpoint_tree(template))
+        best_state = training.TrainState(**best_tree)
+    exported, _, _ = orbax_io.restore_params(tmp_path / "params")
+    differs = False
+    for got, ema, raw in zip(leaves(exported), leaves(best_state.ema_params),
+                             leaves(best_state.params)):
+        np.testing.assert_array_equal(got, ema)
+        differs |= not np.array_equal(ema, raw)
+    assert differs
+    # The best step's logged validation loss is that of the average.
+    _, eval_step = training.compiled_steps(TINY, LR, RPTHRES, training.data_mesh(one_device),
+                                           1, EMA_DECAY)[1:]
+    _, val_loader = training.make_loaders(config, 1)
+    scores = training.validate(eval_step, best_state.ema_params, list(val_loader),
+                               training.data_mesh(one_device), 1)
+    logged = {r["step"]: r for r in _rows(tmp_path / "metrics.jsonl")}[result.best_step]
+    assert logged["val_loss"] == pytest.approx(scores["val_loss"], rel=1e-5)
+
+
 def test_workdir_refuses_another_config_but_accepts_more_steps(tmp_path):
     config = tiny_experiment(4, 2)
     training.prepare_workdir(tmp_path, config)
@@ -355,7 +438,7 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
         with manager:
             template = training.create_train_state(training.fresh_params(TINY, 0),
                                                    training.make_optimizer(LR))
-            return orbax_io.restore_latest(manager, template)
+            return orbax_io.restore_latest(manager, training.checkpoint_tree(template))
 
     step_a, state_a, data_a = final_state(interrupted)
     step_b, state_b, data_b = final_state(straight)
@@ -595,6 +678,8 @@ def test_plain_settings_are_the_reference_adam():
     (dict(clip_grad_norm=-1.0), "clip_grad_norm"),
     (dict(warmup_steps=-1), "warmup_steps"),
     (dict(optimizer="lamb"), "optimizer"),
+    (dict(ema_decay=1.0), "ema_decay"),
+    (dict(ema_decay=-0.1), "ema_decay"),
 ])
 def test_optimizer_fields_are_checked(fields, message):
     with pytest.raises(ConfigError, match=message):
