@@ -13,10 +13,14 @@
 # other images are training samples). Checkpoints are ranked by the mean over the three
 # scenes of their AUC@5px (top-1; each scene counts the same, as in the reported means).
 # Training samples: 33 % synthetic (100 scenes of 16 queries, all kept in memory: a new
-# scene costs seconds to generate, so a larger set makes the loader the bottleneck); 67 % real, of which a third draw their database
-# image at random from the query's top 10 at outlier rates 0.5..0.9 (the weaker
-# retrievals a top-10 evaluation matches too, where the classifier must reject most
-# pairs), the rest the top-1 image at the paper's outlier rate 0.5. Real sources are
+# scene costs seconds to generate, so a larger set makes the loader the bottleneck); 67 %
+# real, of which a third draw their database image at random from the query's top 10
+# (the weaker retrievals a top-10 evaluation matches too, where the classifier must
+# reject most pairs), the rest the top-1 image. Since session 6 every source keeps each
+# side's own outlier rate clamped to 0.5..0.9 (outlier_rate: [0.5, 0.9]) instead of
+# the paper's exact 0.5: validation (and a user's query) sees every keypoint, 74-85 %
+# of them outliers, and the previous weights that localise british_museum at 0.5
+# (AUC@5 91.5) fail it at 0.75 (27.3; docs/training.md, session 6). Real sources are
 # weighted by their query counts. Real samples may have as few as 16 points (the paper's
 # minimum is 100): these sparse maps give most queries 3-80 ground-truth inliers, and at
 # the minimum of 100 two thirds of the real draws were rejected (kitchen 24 of 24,
@@ -32,12 +36,12 @@ data:
     - {kind: released, weight: 5, root: kermit_train, dataset: kermit, npts: [16, 256]}
     - {kind: released, weight: 5, root: s06_train, dataset: s06, npts: [16, 256]}
     - {kind: released, weight: 9, root: fox_all, dataset: fox, exclude_query_every: 8, npts: [16, 256]}
-    - {kind: released, weight: 3, root: statue_train, dataset: statue, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 256]}
-    - {kind: released, weight: 4, root: kitchen_train, dataset: kitchen, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 256]}
-    - {kind: released, weight: 4, root: monstree_train, dataset: monstree, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 256]}
-    - {kind: released, weight: 2, root: kermit_train, dataset: kermit, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 256]}
-    - {kind: released, weight: 2, root: s06_train, dataset: s06, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 256]}
-    - {kind: released, weight: 5, root: fox_all, dataset: fox, exclude_query_every: 8, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 256]}
+    - {kind: released, weight: 3, root: statue_train, dataset: statue, topk: 1, random_topk: true, npts: [16, 256]}
+    - {kind: released, weight: 4, root: kitchen_train, dataset: kitchen, topk: 1, random_topk: true, npts: [16, 256]}
+    - {kind: released, weight: 4, root: monstree_train, dataset: monstree, topk: 1, random_topk: true, npts: [16, 256]}
+    - {kind: released, weight: 2, root: kermit_train, dataset: kermit, topk: 1, random_topk: true, npts: [16, 256]}
+    - {kind: released, weight: 2, root: s06_train, dataset: s06, topk: 1, random_topk: true, npts: [16, 256]}
+    - {kind: released, weight: 5, root: fox_all, dataset: fox, exclude_query_every: 8, topk: 1, random_topk: true, npts: [16, 256]}
   val:
     - {kind: released, root: sceaux_castle_val, dataset: sceaux_castle, split: test}
     - {kind: released, root: british_museum_val, dataset: british_museum, split: test}
@@ -45,7 +49,8 @@ data:
   train_samples: 4000
   topk: 1
   npts: [100, 256]
-  outlier_rate: [0.5, 0.5]
+  # Each side keeps its own outlier rate, clamped to 0.5..0.9 (session 6; see the header).
+  outlier_rate: [0.5, 0.9]
   val_npts: [10, 1024]
   val_outlier_rate: [0.0, 1.0]
   inls2d_thres: 0.001
@@ -55,15 +60,15 @@ data:
   buckets: [256]
   val_buckets: [256, 512, 1024]
 train:
-  steps: 2000
+  steps: 3500
   batch_size: 4
   lr: 1.0e-3
   lr_schedule: warmup_cosine
   warmup_steps: 100
-  decay_steps: 2000
+  decay_steps: 3500
   final_lr_fraction: 0.05
   clip_grad_norm: 5.0
-  seed: 93
+  seed: 94
   rpthres: 0.01
   log_every: 10
   eval_every: 250

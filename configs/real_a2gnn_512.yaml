@@ -15,12 +15,12 @@ data:
     - {kind: released, weight: 5, root: kermit_train, dataset: kermit, npts: [16, 512]}
     - {kind: released, weight: 5, root: s06_train, dataset: s06, npts: [16, 512]}
     - {kind: released, weight: 9, root: fox_all, dataset: fox, exclude_query_every: 8, npts: [16, 512]}
-    - {kind: released, weight: 3, root: statue_train, dataset: statue, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 512]}
-    - {kind: released, weight: 4, root: kitchen_train, dataset: kitchen, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 512]}
-    - {kind: released, weight: 4, root: monstree_train, dataset: monstree, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 512]}
-    - {kind: released, weight: 2, root: kermit_train, dataset: kermit, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 512]}
-    - {kind: released, weight: 2, root: s06_train, dataset: s06, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 512]}
-    - {kind: released, weight: 5, root: fox_all, dataset: fox, exclude_query_every: 8, topk: 1, random_topk: true, outlier_rate: [0.5, 0.9], npts: [16, 512]}
+    - {kind: released, weight: 3, root: statue_train, dataset: statue, topk: 1, random_topk: true, npts: [16, 512]}
+    - {kind: released, weight: 4, root: kitchen_train, dataset: kitchen, topk: 1, random_topk: true, npts: [16, 512]}
+    - {kind: released, weight: 4, root: monstree_train, dataset: monstree, topk: 1, random_topk: true, npts: [16, 512]}
+    - {kind: released, weight: 2, root: kermit_train, dataset: kermit, topk: 1, random_topk: true, npts: [16, 512]}
+    - {kind: released, weight: 2, root: s06_train, dataset: s06, topk: 1, random_topk: true, npts: [16, 512]}
+    - {kind: released, weight: 5, root: fox_all, dataset: fox, exclude_query_every: 8, topk: 1, random_topk: true, npts: [16, 512]}
   val:
     - {kind: released, root: sceaux_castle_val, dataset: sceaux_castle, split: test}
     - {kind: released, root: british_museum_val, dataset: british_museum, split: test}
@@ -28,7 +28,8 @@ data:
   train_samples: 4000
   topk: 1
   npts: [100, 512]
-  outlier_rate: [0.5, 0.5]
+  # Each side keeps its own outlier rate, clamped to 0.5..0.9 (configs/real_a2gnn.yaml).
+  outlier_rate: [0.5, 0.9]
   val_npts: [10, 1024]
   val_outlier_rate: [0.0, 1.0]
   inls2d_thres: 0.001

@@ -112,7 +112,9 @@ data:
     exclude_query_every: 0
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts: []
   - kind: released
     weight: 5.0
@@ -202,7 +204,9 @@ data:
     exclude_query_every: 0
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts:
     - 16
     - 256
@@ -294,7 +298,9 @@ data:
     exclude_query_every: 0
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts:
     - 16
     - 256
@@ -386,7 +392,9 @@ data:
     exclude_query_every: 0
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts:
     - 16
     - 256
@@ -478,7 +486,9 @@ data:
     exclude_query_every: 0
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts:
     - 16
     - 256
@@ -570,7 +580,9 @@ data:
     exclude_query_every: 0
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts:
     - 16
     - 256
@@ -662,7 +674,9 @@ data:
     exclude_query_every: 8
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts:
     - 16
     - 256
@@ -1516,6 +1530,13 @@ data:
   - 1.0
   inls2d_thres: 0.001
   random_topk: false
+  color_jitter:
+    probability: 0.75
+    brightness: 0.35
+    contrast: 0.2
+    gamma: 0.2
+    channel_gain: 0.05
+    noise: 0.03
   buckets:
   - 256
   val_buckets:
@@ -1525,22 +1546,24 @@ data:
   train_samples: 4000
   prefetch: 2
 train:
-  steps: 2000
+  steps: 3000
   batch_size: 4
   microbatches: 1
+  optimizer: adam
   lr: 0.001
   lr_schedule: warmup_cosine
   warmup_steps: 100
-  decay_steps: 2000
+  decay_steps: 3500
   final_lr_fraction: 0.05
   clip_grad_norm: 5.0
-  seed: 93
+  ema_decay: 0.0
+  seed: 94
   rpthres: 0.01
   val_batch_size: 0
   log_every: 10
   eval_every: 250
   keep_checkpoints: 1
-  best_metric: val_auc_5px
+  best_metric: val_scene_mean_auc_5px
   best_mode: max
   init_from: weights/a2gnn
   distributed: false

@@ -112,7 +112,9 @@ data:
     exclude_query_every: 0
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts: []
   - kind: released
     weight: 5.0
@@ -202,7 +204,9 @@ data:
     exclude_query_every: 0
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts:
     - 16
     - 256
@@ -294,7 +298,9 @@ data:
     exclude_query_every: 0
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts:
     - 16
     - 256
@@ -386,7 +392,9 @@ data:
     exclude_query_every: 0
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts:
     - 16
     - 256
@@ -478,7 +486,9 @@ data:
     exclude_query_every: 0
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts:
     - 16
     - 256
@@ -570,7 +580,9 @@ data:
     exclude_query_every: 0
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts:
     - 16
     - 256
@@ -662,7 +674,9 @@ data:
     exclude_query_every: 8
     topk: 0
     random_topk: null
-    outlier_rate: []
+    outlier_rate:
+    - 0.5
+    - 0.9
     npts:
     - 16
     - 256
@@ -1542,7 +1556,8 @@ train:
   decay_steps: 2000
   final_lr_fraction: 0.05
   clip_grad_norm: 5.0
-  seed: 93
+  ema_decay: 0.0
+  seed: 94
   rpthres: 0.01
   val_batch_size: 0
   log_every: 10
