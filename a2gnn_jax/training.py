@@ -3,7 +3,7 @@
 * `TrainState`: step, parameters, Adam state, two counters (samples whose loss was
   not finite, steps skipped for a non-finite gradient) and, with `train.ema_decay`, a
   moving average of the parameters (what validation ranks and the export ships); a
-  pytree of arrays only, so orbax saves it as is.
+  pytree of arrays only, checkpointed as the dict `checkpoint_tree` makes of it.
 * `make_train_step(model_config, optimizer, rpthres)`: the pure
   `train_step(state, batch) -> (state, metrics)` with the reference losses
   (`losses.total_loss`); `compile_train_step` jits it over a `data` mesh (data
@@ -70,7 +70,7 @@ class ConfigMismatchError(ConfigError):
 # --------------------------------------------------------------------------- state
 @flax.struct.dataclass
 class TrainState:
-    """Everything a step changes. All leaves are arrays (orbax saves it directly)."""
+    """Everything a step changes. All leaves are arrays (checkpoints: `checkpoint_tree`)."""
 
     step: jax.Array                # () int32, steps taken (skipped ones included)
     params: Any

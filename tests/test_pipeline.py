@@ -87,7 +87,8 @@ def test_shares_stack_into_the_global_batch_and_read_only_their_block(num_shares
         sources[share], batch_size, seed=3, share=share, num_shares=num_shares, prefetch=2,
         threads=2, agree_sizes=agree)
     shares = run_shares(make, num_shares, count)
-    global_batches = run_batches(SampleLoader(ToySource(size=29, bad_every=0), batch_size, 3), count)
+    global_batches = run_batches(SampleLoader(ToySource(size=29, bad_every=0), batch_size, 3),
+                                 count)
     for k, expected in enumerate(global_batches):
         stacked = {key: np.concatenate([shares[s][k][key] for s in range(num_shares)])
                    for key in expected}
