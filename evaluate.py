@@ -1,7 +1,8 @@
 """Localisation benchmark of A2-GNN / GoMatch checkpoints (the reference's benchmark protocol).
 
     python evaluate.py --checkpoint CKPT [--checkpoint CKPT2 ...] --data DATASET
-        [--topk 1 10] [--merge after|mutual|before] [--outlier-rates 0 0.25 0.5 0.75 1]
+        [--topk 1 10] [--merge after|mutual|before] [--retrieval-rank 1]
+        [--outlier-rates 0 0.25 0.5 0.75 1]
         [--or-threshold 0.5] [--oracle] [--sift] [--out DIR] [--overwrite]
 
 CKPT: our orbax parameter directory or a reference `.ckpt`. DATASET: a folder in the
@@ -42,6 +43,10 @@ def parse_args(argv):
                         help="after: the union of the top-k images' matches (the reference); "
                              "mutual: only the merged table's mutual best cells (one-to-one "
                              "across the images); before: points merged, then one matching")
+    parser.add_argument("--retrieval-rank", type=cli.positive_int, default=1, metavar="R",
+                        help="match each query from its R-th retrieved database image on "
+                             "(default 1, the protocol; with --topk 1, R = 2, 3 give more "
+                             "(query, image) pairs from scenes of few photos)")
     parser.add_argument("--outlier-rates", type=cli.unit_interval, nargs="*", default=[])
     parser.add_argument("--or-threshold", type=cli.unit_interval, default=None,
                         help="outlier-classifier threshold (default: the model config's, 0.5)")
@@ -127,7 +132,8 @@ def main(argv=None) -> int:
             print(f"error: --sift: dataset {dataset.name} has no descriptors", file=sys.stderr)
             return 2
 
-    settings = evaluation.RunSettings(batch_size=args.batch_size, num_threads=args.threads)
+    settings = evaluation.RunSettings(batch_size=args.batch_size, num_threads=args.threads,
+                                      retrieval_rank=args.retrieval_rank)
     if args.seed is not None:
         settings = dataclasses.replace(settings, seed=args.seed)
     # Each finished run is written at once (a later failure keeps it); plots at the end.

@@ -48,6 +48,13 @@ class SourceConfig:
     random_topk: Optional[bool] = None   # None: data.random_topk
     outlier_rate: tuple[float, ...] = ()  # (): data.outlier_rate (training only)
     npts: tuple[int, ...] = ()      # (): data.npts (training only), else [min, max]
+    # released: r >= 1 matches each query against its retrieval list from the r-th image
+    # on (with topk 1: that image alone); 0 or 1 = the list as retrieved. Validation uses
+    # ranks 2 and 3 for more (query, image) pairs from scenes of ten photos.
+    retrieval_rank: int = 0
+    # The validation scene this source's samples are scored under (default its dataset;
+    # sources sharing a name pool into one scene of the per-scene mean).
+    name: str = ""
 
     def __post_init__(self):
         if self.kind not in ("synthetic", "released"):
@@ -58,6 +65,12 @@ class SourceConfig:
             raise ConfigError(f"data source weight={self.weight!r}: expected > 0")
         if self.cache_scenes < 1:
             raise ConfigError(f"data source cache_scenes={self.cache_scenes!r}: expected >= 1")
+        if self.retrieval_rank < 0:
+            raise ConfigError(f"data source retrieval_rank={self.retrieval_rank!r}: expected "
+                              ">= 0")
+        if self.retrieval_rank > 1 and (self.kind != "released" or self.random_topk):
+            raise ConfigError(f"data source retrieval_rank={self.retrieval_rank!r} is built for "
+                              "released sources without random_topk only")
         for name in ("only_query_every", "exclude_query_every", "topk"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"data source {name}={getattr(self, name)!r}: expected >= 0")

@@ -461,11 +461,14 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
 
 
 def validation_scene_names(source, source_configs: Sequence) -> Callable[[int], str]:
-    """Sample index of the validation source -> the name of its `data.val` entry (its
-    dataset, or "synthetic"; the entry's position appended where names repeat)."""
-    names = [config.dataset or config.kind for config in source_configs]
-    names = [f"{name}{position}" if names.count(name) > 1 else name
-             for position, name in enumerate(names)]
+    """Sample index of the validation source -> the name of its `data.val` entry: its
+    `name` where set (entries sharing a name pool into one scene), else its dataset (or
+    "synthetic") with the entry's position appended where such names repeat."""
+    defaults = [config.dataset or config.kind for config in source_configs]
+    unnamed = [default for config, default in zip(source_configs, defaults) if not config.name]
+    names = [config.name or (f"{default}{position}" if unnamed.count(default) > 1
+                             else default)
+             for position, (config, default) in enumerate(zip(source_configs, defaults))]
     if not hasattr(source, "locate"):
         return lambda index: names[0]
     return lambda index: names[source.locate(index)[0]]

@@ -21,10 +21,20 @@ data:
     - {kind: released, weight: 2, root: kermit_train, dataset: kermit, topk: 1, random_topk: true, npts: [16, 512]}
     - {kind: released, weight: 2, root: s06_train, dataset: s06, topk: 1, random_topk: true, npts: [16, 512]}
     - {kind: released, weight: 5, root: fox_all, dataset: fox, exclude_query_every: 8, topk: 1, random_topk: true, npts: [16, 512]}
+  # Each validation query is matched against its 1st, 2nd and 3rd retrieved image apart
+  # (retrieval_rank; the entries of one scene pool under its name): ~90 (query, image)
+  # pairs instead of 30, so one query that passes or fails moves a scene by ~3 points,
+  # not ~10 (session 7). evaluate.py's protocol figures are the rank-1 entries alone.
   val:
     - {kind: released, root: sceaux_castle_val, dataset: sceaux_castle, split: test}
     - {kind: released, root: british_museum_val, dataset: british_museum, split: test}
     - {kind: released, root: fox_heldout, dataset: fox, split: test}
+    - {kind: released, root: sceaux_castle_val, dataset: sceaux_castle, split: test, retrieval_rank: 2, name: sceaux_castle}
+    - {kind: released, root: british_museum_val, dataset: british_museum, split: test, retrieval_rank: 2, name: british_museum}
+    - {kind: released, root: fox_heldout, dataset: fox, split: test, retrieval_rank: 2, name: fox}
+    - {kind: released, root: sceaux_castle_val, dataset: sceaux_castle, split: test, retrieval_rank: 3, name: sceaux_castle}
+    - {kind: released, root: british_museum_val, dataset: british_museum, split: test, retrieval_rank: 3, name: british_museum}
+    - {kind: released, root: fox_heldout, dataset: fox, split: test, retrieval_rank: 3, name: fox}
   train_samples: 4000
   topk: 1
   npts: [100, 512]

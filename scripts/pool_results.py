@@ -1,6 +1,7 @@
 """One table over several `evaluate.py` outputs: AUC per scene, mean over scenes, pooled.
 
     python scripts/pool_results.py OUT_DIR [OUT_DIR ...] [--label NAME=CHECKPOINT ...]
+        [--pool-ranks]
 
 Reads each OUT_DIR/results.json and prints a markdown table, one row per (matcher, top-k,
 merge: a top-k run merged other than "after" is shown as "NAME (merge M)"):
@@ -8,6 +9,9 @@ AUC@1/5/10 px on each scene, their mean over scenes (the headline figure of
 docs/results.md) and the AUC of all queries pooled (what training validation ranks
 checkpoints by). Rows of several folders with the same checkpoint name and top-k merge;
 a scene met twice for the same row (the oracle / SIFT rows of every folder) counts once.
+Runs of `evaluate.py --retrieval-rank R` (R > 1) get rows "NAME (from rank R)";
+`--pool-ranks` pools every rank of a scene into one row instead (more (query, image)
+pairs per scene: the lower-noise figure that `configs/real_a2gnn.yaml` validates with).
 """
 from __future__ import annotations
 
@@ -24,8 +28,9 @@ sys.path.insert(0, str(REPO_ROOT))
 from a2gnn_jax import metrics  # noqa: E402
 
 
-def collect(out_dirs, labels: dict) -> dict:
-    """(matcher, topk) -> scene -> list of per-query reprojection errors (inf = failure)."""
+def collect(out_dirs, labels: dict, pool_ranks: bool = False) -> dict:
+    """(matcher, topk) -> scene -> retrieval rank -> list of per-query reprojection errors
+    (inf = failure)."""
     table: dict = {}
     for out_dir in out_dirs:
         path = pathlib.Path(out_dir) / "results.json"
@@ -35,6 +40,9 @@ def collect(out_dirs, labels: dict) -> dict:
             # top-k runs of another merge than the reference's "after" get their own rows.
             if int(run["topk"]) > 1 and run.get("merge", "after") != "after":
                 name = f"{name} (merge {run['merge']})"
+            rank = int(run.get("retrieval_rank", 1))
+            if rank != 1 and not pool_ranks:
+                name = f"{name} (from rank {rank})"
             scenes = table.setdefault((name, int(run["topk"])), {})
             errors: dict = {}
             for record in run["per_query"]:
@@ -44,7 +52,7 @@ def collect(out_dirs, labels: dict) -> dict:
             for scene, values in errors.items():
                 # The baselines repeat in every folder of a scene: keep one copy (the
                 # reference's AUC depends on the number of queries, not only on the curve).
-                scenes.setdefault(scene, values)
+                scenes.setdefault(scene, {}).setdefault(rank, values)
     return table
 
 
@@ -53,12 +61,16 @@ def main(argv=None) -> int:
     parser.add_argument("out_dirs", nargs="+")
     parser.add_argument("--label", action="append", default=[],
                         help="NAME=CHECKPOINT: show CHECKPOINT's rows as NAME")
+    parser.add_argument("--pool-ranks", action="store_true",
+                        help="one row over every retrieval rank of a scene")
     args = parser.parse_args(argv)
     labels = {}
     for item in args.label:
         name, _, checkpoint = item.partition("=")
         labels[checkpoint] = name
-    table = collect(args.out_dirs, labels)
+    table = {row: {scene: [error for rank in sorted(by_rank) for error in by_rank[rank]]
+                   for scene, by_rank in per_scene.items()}
+             for row, per_scene in collect(args.out_dirs, labels, args.pool_ranks).items()}
     scenes = sorted({scene for per_scene in table.values() for scene in per_scene})
     fmt = lambda auc: "/".join(f"{value:.1f}" for value in auc)
     print("| matcher | topk | " + " | ".join(scenes) + " | mean over scenes | pooled |")

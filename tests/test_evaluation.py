@@ -119,6 +119,29 @@ def test_fox_sift_baseline_matches_brute_force(fox):
         assert query_run["n_matches"] == len(pairs), query.name
 
 
+@pytest.mark.parametrize("matcher", [evaluation.OracleMatcher, evaluation.DescriptorMatcher])
+def test_retrieval_rank_two_is_top1_against_the_second_image(fox, matcher):
+    """--retrieval-rank 2 scores each query as top-1 on a copy of the dataset whose
+    retrieval lists were shifted by hand (the SIFT row reads the second image's
+    descriptors, not the first's)."""
+    dataset, _ = fox
+    scene = dataset.scenes[0]
+    shifted_images = dict(scene.images)
+    for query_id in scene.query_ids:
+        shifted_images[query_id] = dataclasses.replace(scene.images[query_id],
+                                                       topk=scene.images[query_id].topk[1:])
+    shifted = dataclasses.replace(dataset, scenes=[dataclasses.replace(scene, images=shifted_images)])
+    ranked = evaluation.evaluate_run(matcher(), dataset, evaluation.RunSettings(retrieval_rank=2),
+                                     progress=False)
+    by_hand = evaluation.evaluate_run(matcher(), shifted, evaluation.RunSettings(), progress=False)
+    first = evaluation.evaluate_run(matcher(), dataset, evaluation.RunSettings(), progress=False)
+    assert ranked["retrieval_rank"] == 2
+    for key in ("n3d", "n_gt", "n_matches", "reproj_err_px"):
+        assert [q[key] for q in ranked["per_query"]] == [q[key] for q in by_hand["per_query"]], key
+    assert [q["n3d"] for q in ranked["per_query"]] != [q["n3d"] for q in first["per_query"]]
+    assert "from rank 2" in evaluation.results_table({"runs": [ranked]})
+
+
 # ---------------------------------------------------------------- merging after matching
 
 def _sample(point_ids, num_2d, gt_pairs, rng):
@@ -163,6 +186,8 @@ def test_run_settings_are_checked():
         evaluation.RunSettings(outlier_rate=0.5, merge="after")
     with pytest.raises(ValueError, match="outlier_rate=1.5"):
         evaluation.RunSettings(outlier_rate=1.5, merge="before")
+    with pytest.raises(ValueError, match="retrieval_rank=0"):
+        evaluation.RunSettings(retrieval_rank=0)
 
 
 # ---------------------------------------------------------------- the network path

@@ -3,6 +3,7 @@ filters (against the --query-every rule written out here), released scenes on fo
 source roots against data.root and list-index overrides."""
 from __future__ import annotations
 
+import copy
 import pathlib
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 
 from a2gnn_jax.config import ConfigError
 from a2gnn_jax.data import gomatch_format, samples, sources
+from a2gnn_jax.data.records import BadSampleError
 from a2gnn_jax.data.samples import build_sample
 from a2gnn_jax.experiment import DataConfig, SourceConfig, load_experiment
 from conftest import REPO_ROOT, require_shared
@@ -203,6 +205,46 @@ def test_per_source_npts_replaces_data_npts_in_training(fox_root):
         assert 16 <= min(sample.num_2d, sample.num_3d) and max(sample.num_2d, sample.num_3d) <= 64
     assert samples.outlier_controlled_counts(40, 700, 200, 0.5, (16, 256)) == (40, 40, 40)
     assert samples.outlier_controlled_counts(40, 700, 200, 0.5, (100, 256)) == (0, 0, 0)
+
+
+@pytest.mark.parametrize("rank", [1, 2, 3])
+def test_retrieval_rank_matches_the_query_against_that_image(fox_scene, rank):
+    """Rank r: the sample's 3D side is built from the r-th retrieved image alone, as the
+    sample of the same query whose retrieval list holds only that image."""
+    source = sources.ReleasedSource([fox_scene], "eval", npts=(10, 1024),
+                                    outlier_rate=(0.0, 1.0), retrieval_rank=rank)
+    query_id = source.items[2][1]
+    query = fox_scene.images[query_id]
+    ranked_image = query.topk[rank - 1]
+    by_hand = copy.copy(fox_scene)
+    by_hand.images = dict(fox_scene.images)
+    by_hand.images[query_id] = copy.copy(query)
+    by_hand.images[query_id].topk = np.asarray([ranked_image])
+    got = source.get(2, np.random.default_rng(3))
+    want = build_sample(by_hand, query_id, topk=1, npts=(10, 1024), outlier_rate=(0.0, 1.0),
+                        rng=np.random.default_rng(3))
+    np.testing.assert_array_equal(got.point_ids, want.point_ids)
+    np.testing.assert_array_equal(got.matches_bin, want.matches_bin)
+    assert set(got.point_ids) <= set(fox_scene.images[ranked_image].point_ids)
+    assert fox_scene.images[query_id].topk[0] == query.topk[0]     # the scene is not changed
+
+
+def test_retrieval_rank_beyond_the_list_names_the_query(fox_scene):
+    query_id = fox_scene.query_ids[0]
+    retrieved = len(fox_scene.images[query_id].topk)
+    with pytest.raises(BadSampleError, match=rf"topk holds {retrieved} .*rank {retrieved + 1}"):
+        samples.from_retrieval_rank(fox_scene, query_id, retrieved + 1)
+
+
+@pytest.mark.parametrize("fields, message", [
+    (dict(kind="released", root="r", dataset="d", retrieval_rank=-1), "retrieval_rank"),
+    (dict(kind="synthetic", retrieval_rank=2), "retrieval_rank"),
+    (dict(kind="released", root="r", dataset="d", retrieval_rank=2, random_topk=True),
+     "retrieval_rank"),
+])
+def test_retrieval_rank_settings_are_checked(fields, message):
+    with pytest.raises(ConfigError, match=message):
+        SourceConfig(**fields)
 
 
 @pytest.mark.parametrize("fields, message", [

@@ -537,6 +537,23 @@ def test_one_step_on_two_devices_is_the_global_batch_gradient(tmp_path, fixed_ba
                                    err_msg=f"parameter leaf {i}")
 
 
+def test_validation_scene_names_pool_entries_that_share_a_name():
+    """Entries named alike pool into one scene; unnamed repeats of a dataset stay apart."""
+    entries = (SourceConfig(kind="released", root="a", dataset="castle"),
+               SourceConfig(kind="released", root="a", dataset="castle", retrieval_rank=2,
+                            name="castle"),
+               SourceConfig(kind="released", root="b", dataset="museum"),
+               SourceConfig(kind="released", root="b", dataset="museum"))
+
+    class Located:
+        def locate(self, index):
+            return index // 10, index % 10
+
+    scene_of = training.validation_scene_names(Located(), entries)
+    assert [scene_of(10 * entry) for entry in range(4)] == [
+        "castle", "castle", "museum2", "museum3"]
+
+
 def test_validation_reports_each_scene_and_their_mean():
     """Two validation entries; a stand-in eval step accepts the ground-truth pairs of the
     first entry's samples and nothing of the second's: a positive AUC@5 and exactly 0, and

@@ -23,6 +23,7 @@ the same draws as the reference, in the same order.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Optional, Sequence, Union
 
 import numpy as np
@@ -208,6 +209,33 @@ def _retrieved_images(scene: Scene, query: ImageRecord, topk: int, random_topk: 
                                  "has point_ids=None (unknown 3D points)")
         images.append(database)
     return images
+
+
+def from_retrieval_rank(scene: Scene, query_id, rank: int) -> Scene:
+    """The scene with the query's retrieval list starting at its `rank`-th image (1 = the
+    list as retrieved), so that top-1 samples match the query against that image alone.
+
+    More (query, database image) pairs from a scene with few images: a scene of ten
+    photos gives ten top-1 queries, and thirty pairs at ranks 1..3. Only the query's
+    record is copied; the rest of the scene is shared.
+
+    Raises:
+      BadSampleError: the query has fewer than `rank` retrieved images.
+    """
+    if rank < 1:
+        raise ValueError(f"retrieval rank {rank}: expected >= 1")
+    if rank == 1:
+        return scene
+    if query_id not in scene.images:
+        raise BadSampleError(f"scene {scene.name}: query id {query_id!r} is not an image")
+    query = scene.images[query_id]
+    retrieved = 0 if query.topk is None else len(query.topk)
+    if retrieved < rank:
+        raise BadSampleError(f"scene {scene.name} query {query_id!r} ({query.name}): field "
+                             f"topk holds {retrieved} image(s), no retrieval rank {rank}")
+    images = dict(scene.images)
+    images[query_id] = dataclasses.replace(query, topk=query.topk[rank - 1:])
+    return dataclasses.replace(scene, images=images)
 
 
 class _DatabasePoints:

@@ -28,7 +28,7 @@ from a2gnn_jax.config import ConfigError
 from a2gnn_jax.data import gomatch_format, scene_store
 from a2gnn_jax.data.augment import ColorJitterSource
 from a2gnn_jax.data.records import Sample, Scene
-from a2gnn_jax.data.samples import build_sample
+from a2gnn_jax.data.samples import build_sample, from_retrieval_rank
 
 MODES = ("train", "eval")
 
@@ -86,13 +86,16 @@ class ReleasedSource:
       scenes: the scenes (e.g. `gomatch_format.load_scenes`).
       mode: "train" (outlier-rate control, shuffled orders) or "eval" (all points).
       topk, npts, outlier_rate, inls2d_thres, random_topk: `build_sample` settings.
+      retrieval_rank: match each query from its retrieval list's `retrieval_rank`-th image
+        on (`samples.from_retrieval_rank`; 1 = as retrieved).
       queries: scene name -> query ids to use; default every scene's `query_ids`.
     """
 
     def __init__(self, scenes: Sequence[Scene], mode: str, *, topk: int = 1,
                  npts: Sequence[int] = (100, 1024),
                  outlier_rate: Sequence[float] = (0.5, 0.5), inls2d_thres: float = 0.001,
-                 random_topk: bool = False, queries: Optional[dict] = None):
+                 random_topk: bool = False, queries: Optional[dict] = None,
+                 retrieval_rank: int = 1):
         if mode not in MODES:
             raise ConfigError(f"ReleasedSource: mode={mode!r}: expected one of {MODES}")
         self.scenes = list(scenes)
@@ -102,6 +105,7 @@ class ReleasedSource:
         self.outlier_rate = tuple(float(r) for r in outlier_rate)
         self.inls2d_thres = float(inls2d_thres)
         self.random_topk = bool(random_topk)
+        self.retrieval_rank = max(int(retrieval_rank), 1)
         self.items: list[tuple[int, object]] = []
         for scene_index, scene in enumerate(self.scenes):
             ids = scene.query_ids if queries is None else queries.get(scene.name, [])
@@ -115,7 +119,9 @@ class ReleasedSource:
             raise IndexError(f"ReleasedSource: index {index} outside 0..{len(self.items) - 1}")
         scene_index, query_id = self.items[index]
         rng = np.random.default_rng(index) if rng is None else rng
-        return build_sample(self.query_scene(scene_index, query_id), query_id, topk=self.topk,
+        scene = from_retrieval_rank(self.query_scene(scene_index, query_id), query_id,
+                                    self.retrieval_rank)
+        return build_sample(scene, query_id, topk=self.topk,
                             merge="before",
                             npts=self.npts, outlier_rate=self.outlier_rate,
                             inls2d_thres=self.inls2d_thres, rng=rng,
@@ -273,7 +279,8 @@ def build_one_source(source_config, data_config, mode: str, where: str = "data")
     source = StoredReleasedSource(store, mode, topk=topk, npts=npts,
                                   outlier_rate=outlier_rate,
                                   inls2d_thres=data_config.inls2d_thres,
-                                  random_topk=random_topk, queries=queries)
+                                  random_topk=random_topk, queries=queries,
+                                  retrieval_rank=source_config.retrieval_rank)
     if len(source) == 0:
         raise ValueError(f"{where}: dataset {source_config.dataset!r} under "
                          f"{source_config.root}: no query left after the query filters")

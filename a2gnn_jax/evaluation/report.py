@@ -49,6 +49,8 @@ def results_table(results: dict) -> str:
                               ("encoder", "attention", "ot", "outlier_rejection"))
         merge = run["merge"] + (f", orate {run['outlier_rate']:g}"
                                 if run.get("outlier_rate") is not None else "")
+        merge += (f", from rank {run['retrieval_rank']}"
+                  if run.get("retrieval_rank", 1) != 1 else "")
         lines.append("| " + " | ".join([
             str(run["checkpoint"]), str(run["topk"]), merge, str(run["n_queries"]),
             str(run["failed"]), "/".join(_fmt(run["auc_px"][k]) for k in ("1", "5", "10")),

@@ -45,7 +45,8 @@ from a2gnn_jax import merging
 from a2gnn_jax import metrics
 from a2gnn_jax.data.batching import DEFAULT_BUCKETS, pad_batch
 from a2gnn_jax.data.records import BadSampleError
-from a2gnn_jax.data.samples import EVAL_NPTS, EVAL_OUTLIER_RATE, build_sample
+from a2gnn_jax.data.samples import (EVAL_NPTS, EVAL_OUTLIER_RATE, build_sample,
+                                     from_retrieval_rank)
 from a2gnn_jax.evaluation.datasets import Dataset, QueryItem, _sample_descriptors
 from a2gnn_jax.pose import estimate_pose
 
@@ -79,6 +80,8 @@ class RunSettings:
         `seed_everything(933)`, so the random subsampling (merge "before" with k > 1, more
         than 1024 points) picks the reference's points.
       batch_size: samples per device batch (at least `topk`: a query's samples share one).
+      retrieval_rank: r >= 1 matches each query from its r-th retrieved image on (1: the
+        protocol; with topk 1 and r = 2, 3: more (query, image) pairs from few photos).
       buckets: pad sizes of `pad_batch`.
       num_threads: PnP threads.
     """
@@ -90,6 +93,7 @@ class RunSettings:
     inls2d_thres: float = 0.001
     seed: int = EVAL_SEED
     batch_size: int = 4
+    retrieval_rank: int = 1
     buckets: tuple[int, ...] = DEFAULT_BUCKETS
     num_threads: int = 2
 
@@ -104,6 +108,8 @@ class RunSettings:
             if self.merge != "before":
                 raise ValueError("RunSettings: a controlled outlier_rate builds training-style "
                                  "samples, which need merge='before'")
+        if self.retrieval_rank < 1:
+            raise ValueError(f"RunSettings: retrieval_rank={self.retrieval_rank}: expected >= 1")
         if self.batch_size < 1 or self.num_threads < 1:
             raise ValueError(f"RunSettings: batch_size={self.batch_size}, num_threads="
                              f"{self.num_threads}: expected >= 1")
@@ -125,7 +131,8 @@ def iter_queries(dataset: Dataset, settings: RunSettings,
         for query_id in scene.query_ids:
             name = scene.images[query_id].name
             try:
-                built = build_sample(scene, query_id, topk=settings.topk,
+                ranked = from_retrieval_rank(scene, query_id, settings.retrieval_rank)
+                built = build_sample(ranked, query_id, topk=settings.topk,
                                      merge="before" if settings.merge == "before" else "after",
                                      npts=settings.npts, outlier_rate=outlier_rate,
                                      inls2d_thres=settings.inls2d_thres, rng=rng)
@@ -135,7 +142,7 @@ def iter_queries(dataset: Dataset, settings: RunSettings,
             samples = built if isinstance(built, list) else [built]
             item = QueryItem(scene.name, name, samples)
             if with_descriptors:
-                pairs = [_sample_descriptors(scene, query_id, sample) for sample in samples]
+                pairs = [_sample_descriptors(ranked, query_id, sample) for sample in samples]
                 item.desc2d = [pair[0] for pair in pairs]
                 item.desc3d = [pair[1] for pair in pairs]
             yield item
@@ -311,6 +318,7 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
         "dataset": dataset.name,
         "topk": settings.topk,
         "merge": settings.merge,
+        "retrieval_rank": settings.retrieval_rank,
         "outlier_rate": settings.outlier_rate,
         "or_threshold": getattr(matcher, "threshold", None),
         "precision": matcher.config.compute_dtype if matcher.network else None,

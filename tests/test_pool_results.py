@@ -1,0 +1,49 @@
+"""scripts/pool_results.py: per-scene AUCs, rows per retrieval rank or pooled over ranks,
+against the closed-form AUC of one- and two-query curves."""
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import pytest
+
+from conftest import REPO_ROOT
+
+_spec = importlib.util.spec_from_file_location("pool_results",
+                                               REPO_ROOT / "scripts" / "pool_results.py")
+pool_results = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(pool_results)
+
+
+def _write_run(folder, rank, errors):
+    """An evaluate.py results.json with one run of `model` on scene "castle"."""
+    folder.mkdir()
+    per_query = [{"scene": "castle", "name": f"q{i}", "success": error is not None,
+                  "reproj_err_px": error} for i, error in enumerate(errors)]
+    run = {"checkpoint": "model", "topk": 1, "merge": "after", "retrieval_rank": rank,
+           "per_query": per_query}
+    (folder / "results.json").write_text(json.dumps({"runs": [run]}))
+    return str(folder)
+
+
+def _rows(capsys):
+    lines = capsys.readouterr().out.strip().splitlines()[2:]
+    return {cells[1].strip(): [cell.strip() for cell in cells[2:-1]]
+            for cells in (line.split("|") for line in lines)}
+
+
+@pytest.mark.parametrize("pool", [False, True])
+def test_ranks_get_rows_or_pool_into_one(tmp_path, capsys, pool):
+    # One query at 1 px: the curve (0, 0) -> (1, 1), flat to 5 px: area 4.5 of 5 = 90 %;
+    # with a failed query beside it: (0, 0) -> (1, 0.5), then 0.5: 2.25 of 5 = 45 %.
+    first = _write_run(tmp_path / "rank1", 1, [1.0])
+    second = _write_run(tmp_path / "rank2", 2, [None])
+    assert pool_results.main([first, second] + (["--pool-ranks"] if pool else [])) == 0
+    rows = _rows(capsys)
+    if pool:
+        assert list(rows) == ["model"]
+        assert rows["model"][2].split("/")[1] == "45.0"
+    else:
+        assert sorted(rows) == ["model", "model (from rank 2)"]
+        assert rows["model"][2].split("/")[1] == "90.0"
+        assert rows["model (from rank 2)"][2].split("/")[1] == "0.0"
