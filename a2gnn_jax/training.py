@@ -411,7 +411,8 @@ def _accepted_matches(out: Mapping[str, np.ndarray], b: int) -> tuple[np.ndarray
 
 def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np.ndarray]],
              mesh: Mesh, pose_threads: int = 2,
-             scene_of: Optional[Callable[[int], str]] = None) -> dict:
+             scene_of: Optional[Callable[[int], str]] = None,
+             rank_of: Optional[Callable[[int], int]] = None) -> dict:
     """Validation metrics over padded host batches (with `pts2d_pix`, `K`, `index`).
 
     Returns val_loss, val_loss_m, val_loss_or, val_cls_precision, val_cls_recall (means
@@ -419,7 +420,10 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
     50,75} (deg), val_t_err_q{25,50,75}, val_failed, val_n_queries, val_n_nonfinite.
     With `scene_of` (sample index -> validation scene) naming two or more scenes, also
     val_auc_5px_<scene> per scene and val_scene_mean_auc_5px, their mean (every scene
-    counts the same, however many queries it has).
+    counts the same, however many queries it has). With `rank_of` (sample index -> the
+    retrieval rank of its entry) giving ranks above 1, also val_protocol_auc_5px_<scene>
+    and val_protocol_scene_mean_auc_5px over the rank-1 samples alone (evaluate.py's
+    top-1 protocol).
     """
     sums = {key: 0.0 for key in ("loss", "loss_m", "loss_or", "cls_precision", "cls_recall")}
     n_finite = n_nonfinite = 0
@@ -440,6 +444,8 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
         records = [_sample_record(batch, out, b, future.result(), n_matches,
                                   scene_of(int(batch["index"][b])) if scene_of else "val")
                    for batch, out, b, future, n_matches in futures]
+        ranks = [rank_of(int(batch["index"][b])) if rank_of else 1
+                 for batch, _, b, _, _ in futures]
     row = {f"val_{key}": value / max(n_finite, 1) for key, value in sums.items()}
     if n_finite == 0:
         row["val_loss"] = math.inf
@@ -457,6 +463,13 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
             "auc_px"]["5"] for scene in scenes]
         row.update({f"val_auc_5px_{scene}": value for scene, value in zip(scenes, per_scene)})
         row["val_scene_mean_auc_5px"] = float(np.mean(per_scene))
+    if any(rank > 1 for rank in ranks):
+        protocol = [record for record, rank in zip(records, ranks) if rank == 1]
+        per_scene = [metrics_lib.summarize([r for r in protocol if r["scene"] == scene])[
+            "auc_px"]["5"] for scene in scenes]
+        row.update({f"val_protocol_auc_5px_{scene}": value
+                    for scene, value in zip(scenes, per_scene)})
+        row["val_protocol_scene_mean_auc_5px"] = float(np.mean(per_scene))
     return row
 
 
@@ -472,6 +485,15 @@ def validation_scene_names(source, source_configs: Sequence) -> Callable[[int], 
     if not hasattr(source, "locate"):
         return lambda index: names[0]
     return lambda index: names[source.locate(index)[0]]
+
+
+def validation_ranks(source, source_configs: Sequence) -> Callable[[int], int]:
+    """Sample index of the validation source -> the retrieval rank of its `data.val`
+    entry (1 where the entry leaves the retrieval list as it is)."""
+    ranks = [max(config.retrieval_rank, 1) for config in source_configs]
+    if not hasattr(source, "locate"):
+        return lambda index: ranks[0]
+    return lambda index: ranks[source.locate(index)[0]]
 
 
 # ---------------------------------------------------------------------- work directory
@@ -730,7 +752,8 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
                 val_batches = list(val_loader)   # built once, reused at every validation
             return validate(eval_step, evaluated_params(state), val_batches, mesh,
                             train_config.pose_threads,
-                            validation_scene_names(val_loader.source, config.data.val))
+                            validation_scene_names(val_loader.source, config.data.val),
+                            validation_ranks(val_loader.source, config.data.val))
 
         total = train_config.steps
         last_row: dict = {}

@@ -22,9 +22,12 @@ data:
     - {kind: released, weight: 2, root: s06_train, dataset: s06, topk: 1, random_topk: true, npts: [16, 512]}
     - {kind: released, weight: 5, root: fox_all, dataset: fox, exclude_query_every: 8, topk: 1, random_topk: true, npts: [16, 512]}
   # Each validation query is matched against its 1st, 2nd and 3rd retrieved image apart
-  # (retrieval_rank; the entries of one scene pool under its name): ~90 (query, image)
-  # pairs instead of 30, so one query that passes or fails moves a scene by ~3 points,
-  # not ~10 (session 7). evaluate.py's protocol figures are the rank-1 entries alone.
+  # (retrieval_rank; the entries of one scene pool under its name): 90 (query, image)
+  # pairs instead of 30, one pair moving a scene by ~3 points where one query moved it by
+  # ~10. A query's pairs mostly pass or fail together, so they smooth the swings between
+  # checkpoints more than the choice of queries (bootstrap over the queries: standard
+  # error of the mean over scenes 5.8 against 6.5; docs/training.md, session 7).
+  # evaluate.py's protocol figures are the rank-1 entries alone.
   val:
     - {kind: released, root: sceaux_castle_val, dataset: sceaux_castle, split: test}
     - {kind: released, root: british_museum_val, dataset: british_museum, split: test}

@@ -130,7 +130,8 @@ def test_retrieval_rank_two_is_top1_against_the_second_image(fox, matcher):
     for query_id in scene.query_ids:
         shifted_images[query_id] = dataclasses.replace(scene.images[query_id],
                                                        topk=scene.images[query_id].topk[1:])
-    shifted = dataclasses.replace(dataset, scenes=[dataclasses.replace(scene, images=shifted_images)])
+    shifted = dataclasses.replace(
+        dataset, scenes=[dataclasses.replace(scene, images=shifted_images)])
     ranked = evaluation.evaluate_run(matcher(), dataset, evaluation.RunSettings(retrieval_rank=2),
                                      progress=False)
     by_hand = evaluation.evaluate_run(matcher(), shifted, evaluation.RunSettings(), progress=False)

@@ -552,6 +552,8 @@ def test_validation_scene_names_pool_entries_that_share_a_name():
     scene_of = training.validation_scene_names(Located(), entries)
     assert [scene_of(10 * entry) for entry in range(4)] == [
         "castle", "castle", "museum2", "museum3"]
+    rank_of = training.validation_ranks(Located(), entries)
+    assert [rank_of(10 * entry + 3) for entry in range(4)] == [1, 2, 1, 1]
 
 
 def test_validation_reports_each_scene_and_their_mean():
@@ -588,6 +590,18 @@ def test_validation_reports_each_scene_and_their_mean():
     assert row["val_scene_mean_auc_5px"] == pytest.approx(row["val_auc_5px_synthetic0"] / 2)
     assert row["val_auc_5px"] == pytest.approx(row["val_auc_5px_synthetic0"] / 2)
     assert row["val_n_queries"] == 4
+    assert "val_protocol_scene_mean_auc_5px" not in row     # every entry at rank 1
+
+    # The second entry's samples as rank-2 pairs: the protocol figures score the first
+    # entry's samples alone (the second scene has none: 0).
+    in_order = iter(batches)
+    ranked = training.validate(ground_truth_step, None, batches, training.data_mesh(),
+                               pose_threads=1, scene_of=scene_of,
+                               rank_of=lambda index: 1 if scene_of(index) == "synthetic0" else 2)
+    assert ranked["val_protocol_auc_5px_synthetic0"] == row["val_auc_5px_synthetic0"]
+    assert ranked["val_protocol_auc_5px_synthetic1"] == 0.0
+    assert ranked["val_protocol_scene_mean_auc_5px"] == pytest.approx(
+        row["val_scene_mean_auc_5px"])
 
 
 # ------------------------------------------------------------------ learning (slow)
