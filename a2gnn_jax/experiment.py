@@ -48,10 +48,10 @@ class SourceConfig:
     random_topk: Optional[bool] = None   # None: data.random_topk
     outlier_rate: tuple[float, ...] = ()  # (): data.outlier_rate (training only)
     npts: tuple[int, ...] = ()      # (): data.npts (training only), else [min, max]
-    # released: r >= 1 matches each query against its retrieval list from the r-th image
-    # on (with topk 1: that image alone); 0 or 1 = the list as retrieved. Validation uses
-    # ranks 2 and 3 for more (query, image) pairs from scenes of ten photos.
-    retrieval_rank: int = 0
+    # released: r matches each query against its retrieval list from the r-th image on
+    # (with topk 1: that image alone); 1 = the list as retrieved. Validation uses ranks
+    # 2 and 3 for more (query, image) pairs from scenes of ten photos.
+    retrieval_rank: int = 1
     # The validation scene this source's samples are scored under (default its dataset;
     # sources sharing a name pool into one scene of the per-scene mean).
     name: str = ""
@@ -65,9 +65,9 @@ class SourceConfig:
             raise ConfigError(f"data source weight={self.weight!r}: expected > 0")
         if self.cache_scenes < 1:
             raise ConfigError(f"data source cache_scenes={self.cache_scenes!r}: expected >= 1")
-        if self.retrieval_rank < 0:
+        if self.retrieval_rank < 1:
             raise ConfigError(f"data source retrieval_rank={self.retrieval_rank!r}: expected "
-                              ">= 0")
+                              ">= 1")
         if self.retrieval_rank > 1 and (self.kind != "released" or self.random_topk):
             raise ConfigError(f"data source retrieval_rank={self.retrieval_rank!r} is built for "
                               "released sources without random_topk only")

@@ -458,18 +458,18 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
     row.update(val_failed=summary["failed"], val_n_queries=summary["n_queries"],
                val_n_nonfinite=n_nonfinite)
     scenes = sorted({record["scene"] for record in records})
+
+    def per_scene_auc(prefix: str, chosen: list) -> None:
+        aucs = [metrics_lib.summarize([r for r in chosen if r["scene"] == scene])[
+            "auc_px"]["5"] for scene in scenes]
+        row.update({f"{prefix}auc_5px_{scene}": value for scene, value in zip(scenes, aucs)})
+        row[f"{prefix}scene_mean_auc_5px"] = float(np.mean(aucs))
+
     if len(scenes) > 1:
-        per_scene = [metrics_lib.summarize([r for r in records if r["scene"] == scene])[
-            "auc_px"]["5"] for scene in scenes]
-        row.update({f"val_auc_5px_{scene}": value for scene, value in zip(scenes, per_scene)})
-        row["val_scene_mean_auc_5px"] = float(np.mean(per_scene))
+        per_scene_auc("val_", records)
     if any(rank > 1 for rank in ranks):
-        protocol = [record for record, rank in zip(records, ranks) if rank == 1]
-        per_scene = [metrics_lib.summarize([r for r in protocol if r["scene"] == scene])[
-            "auc_px"]["5"] for scene in scenes]
-        row.update({f"val_protocol_auc_5px_{scene}": value
-                    for scene, value in zip(scenes, per_scene)})
-        row["val_protocol_scene_mean_auc_5px"] = float(np.mean(per_scene))
+        per_scene_auc("val_protocol_",
+                      [record for record, rank in zip(records, ranks) if rank == 1])
     return row
 
 
@@ -482,18 +482,20 @@ def validation_scene_names(source, source_configs: Sequence) -> Callable[[int], 
     names = [config.name or (f"{default}{position}" if unnamed.count(default) > 1
                              else default)
              for position, (config, default) in enumerate(zip(source_configs, defaults))]
-    if not hasattr(source, "locate"):
-        return lambda index: names[0]
-    return lambda index: names[source.locate(index)[0]]
+    return _per_entry(source, names)
 
 
 def validation_ranks(source, source_configs: Sequence) -> Callable[[int], int]:
-    """Sample index of the validation source -> the retrieval rank of its `data.val`
-    entry (1 where the entry leaves the retrieval list as it is)."""
-    ranks = [max(config.retrieval_rank, 1) for config in source_configs]
+    """Sample index of the validation source -> the retrieval rank of its `data.val` entry."""
+    return _per_entry(source, [config.retrieval_rank for config in source_configs])
+
+
+def _per_entry(source, values: Sequence) -> Callable[[int], Any]:
+    """Sample index -> the value of the `data.val` entry it comes from (a single entry's
+    source has no `locate`)."""
     if not hasattr(source, "locate"):
-        return lambda index: ranks[0]
-    return lambda index: ranks[source.locate(index)[0]]
+        return lambda index: values[0]
+    return lambda index: values[source.locate(index)[0]]
 
 
 # ---------------------------------------------------------------------- work directory

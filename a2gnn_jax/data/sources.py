@@ -105,7 +105,7 @@ class ReleasedSource:
         self.outlier_rate = tuple(float(r) for r in outlier_rate)
         self.inls2d_thres = float(inls2d_thres)
         self.random_topk = bool(random_topk)
-        self.retrieval_rank = max(int(retrieval_rank), 1)
+        self.retrieval_rank = int(retrieval_rank)
         self.items: list[tuple[int, object]] = []
         for scene_index, scene in enumerate(self.scenes):
             ids = scene.query_ids if queries is None else queries.get(scene.name, [])
