@@ -3,11 +3,14 @@
     python evaluate.py --checkpoint CKPT [--checkpoint CKPT2 ...] --data DATASET
         [--topk 1 10] [--merge after|mutual|before] [--retrieval-rank 1]
         [--outlier-rates 0 0.25 0.5 0.75 1]
-        [--or-threshold 0.5] [--oracle] [--sift] [--out DIR] [--overwrite]
+        [--or-threshold 0.5] [--pose-solver ap3p|colmap|poselib] [--ransac-iterations N]
+        [--oracle] [--sift] [--out DIR] [--overwrite]
 
 CKPT: our orbax parameter directory or a reference `.ckpt`. DATASET: a folder in the
 released GoMatch format holding its `datasets.yml` (all scenes of `--split`), or
 `synthetic`. `--or-threshold 0` keeps every mutual-assignment pair (no outlier rejection).
+The PnP-RANSAC is the reference's (OpenCV AP3P, 1000 iterations) unless `--pose-solver
+colmap` asks for COLMAP's LO-RANSAC with 10000 trials (what hloc localises with).
 With checkpoints, an oracle row (ground-truth matches) and, when the dataset has
 descriptors, a SIFT mutual-nearest-neighbour row are added (`--no-baselines` drops them);
 `--oracle` / `--sift` ask for them alone. Writes results.json, results.md and PNG plots
@@ -23,7 +26,7 @@ import dataclasses
 import pathlib
 import sys
 
-from a2gnn_jax import cli, merging
+from a2gnn_jax import cli, merging, pose
 
 # The shipped weights live in the repository, wherever the command is run from.
 REPO_ROOT = pathlib.Path(__file__).resolve().parent
@@ -50,6 +53,12 @@ def parse_args(argv):
     parser.add_argument("--outlier-rates", type=cli.unit_interval, nargs="*", default=[])
     parser.add_argument("--or-threshold", type=cli.unit_interval, default=None,
                         help="outlier-classifier threshold (default: the model config's, 0.5)")
+    parser.add_argument("--pose-solver", choices=pose.METHODS, default="ap3p",
+                        help="PnP-RANSAC: ap3p (OpenCV, the reference's protocol), colmap "
+                             "(pycolmap's LO-RANSAC, as hloc) or poselib (optional package)")
+    parser.add_argument("--ransac-iterations", type=cli.positive_int, default=None,
+                        help="RANSAC trials (default: 1000 for ap3p, the protocol; 10000 for "
+                             "colmap and poselib)")
     parser.add_argument("--oracle", action="store_true", help="evaluate ground-truth matches")
     parser.add_argument("--sift", action="store_true", help="evaluate SIFT mutual nearest neighbours")
     parser.add_argument("--no-baselines", action="store_true",
@@ -132,8 +141,10 @@ def main(argv=None) -> int:
             print(f"error: --sift: dataset {dataset.name} has no descriptors", file=sys.stderr)
             return 2
 
-    settings = evaluation.RunSettings(batch_size=args.batch_size, num_threads=args.threads,
-                                      retrieval_rank=args.retrieval_rank)
+    settings = evaluation.RunSettings(
+        batch_size=args.batch_size, num_threads=args.threads,
+        retrieval_rank=args.retrieval_rank,
+        ransac=pose.RansacSettings.for_method(args.pose_solver, args.ransac_iterations))
     if args.seed is not None:
         settings = dataclasses.replace(settings, seed=args.seed)
     # Each finished run is written at once (a later failure keeps it); plots at the end.

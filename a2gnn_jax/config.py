@@ -149,7 +149,14 @@ def from_dict(cls, data: dict | None, where: str = ""):
     kwargs = {}
     for name, value in data.items():
         kwargs[name] = _coerce(hints[name], value, f"{where}.{name}" if where else name)
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except ValueError as error:
+        # A nested settings class (pose.RansacSettings) checks its values without knowing
+        # where in the config it sits.
+        raise ConfigError(f"{where or cls.__name__}: {error}") from error
 
 
 def _coerce(hint, value, where: str):
@@ -169,6 +176,12 @@ def _coerce(hint, value, where: str):
         return _coerce(inner[0], value, where) if len(inner) == 1 else value
     if hint is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
+    if hint is float and isinstance(value, str):
+        # YAML 1.1 (PyYAML) reads `5e-4` without a dot as a string.
+        try:
+            return float(value)
+        except ValueError:
+            raise ConfigError(f"{where}: expected float, got {value!r}") from None
     if hint in (int, float, str, bool) and not isinstance(value, hint):
         raise ConfigError(f"{where}: expected {hint.__name__}, got {value!r}")
     return value

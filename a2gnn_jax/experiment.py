@@ -15,6 +15,7 @@ from a2gnn_jax import config as config_lib
 from a2gnn_jax.config import ConfigError, ModelConfig
 from a2gnn_jax.data.augment import ColorJitter
 from a2gnn_jax.data.synthetic import SyntheticConfig
+from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings
 
 CONFIG_DIR = pathlib.Path(__file__).resolve().parents[1] / "configs"
 
@@ -132,6 +133,9 @@ class TrainConfig:
     init_from: str = ""             # fine-tune from our orbax dir or a reference .ckpt
     distributed: bool = False       # call jax.distributed.initialize() (multi-host)
     pose_threads: int = 2           # host threads solving PnP during validation
+    # The PnP-RANSAC of validation's pose estimates (pose.RansacSettings; default the
+    # reference's protocol, AP3P with 1000 iterations).
+    validation_ransac: RansacSettings = PROTOCOL_RANSAC
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "microbatches", "log_every", "eval_every",

@@ -27,8 +27,9 @@ Per query:
    the model's `match_threshold`) merged by 3D point id over the kept images, keeping by
    default only the merged table's mutual best cells (`--merge mutual`, one-to-one across
    the images: `merging`; `--merge after` keeps every accepted cell, the reference's
-   evaluation), then PnP-RANSAC on the merged matches (`pose.estimate_pose`, the
-   reference's solver and settings);
+   evaluation), then PnP-RANSAC on the merged matches (`pose.estimate_pose`; by default
+   COLMAP's LO-RANSAC with 10000 trials as hloc localises, `--pose-solver ap3p` for the
+   reference's OpenCV protocol: `pose.RansacSettings`);
 5. the pose is accepted (`AcceptanceRule`) only with at least `--min-inliers` (12) RANSAC
    inliers making up at least `--min-inlier-ratio` (0.1) of the merged matches; below
    that the query is reported as not localised (a few inliers fit a wrong pose as well).
@@ -80,6 +81,9 @@ from a2gnn_jax.map.retrieval import rank_by_prior_pose
 
 MIN_POINTS = model_lib.MIN_POINTS_PER_SIDE
 DEFAULT_TOPK = 10
+# hloc's solver: a matcher's matches on a hard query can be under 10 % inliers, where the
+# reference's 1000 AP3P trials find the pose only by luck (docs/results.md).
+DEFAULT_RANSAC = pose_lib.LO_RANSAC
 DEFAULT_BATCH_SIZE = 8
 DEFAULT_MERGE = "mutual"
 # The detection recipe of the released GoMatch / DGC-GNN files (no record beside them).
@@ -668,13 +672,15 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                    max_points: int = EVAL_NPTS[1], seed: int = 0,
                    prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None,
                    acceptance: AcceptanceRule = AcceptanceRule(),
-                   merge: str = DEFAULT_MERGE) -> Localization:
+                   merge: str = DEFAULT_MERGE,
+                   ransac: pose_lib.RansacSettings = DEFAULT_RANSAC) -> Localization:
     """Localises one image file against the map (steps in the module docstring).
 
     `matcher(query, databases)` gives the accepted matches' scores per database image
     (`Matcher`); `merge` merges them (`merge_matches`);
-    `pairs` or `prior_poses` choose the database images (`retrieve`); a RANSAC pose
-    that `acceptance` rejects is reported as a failure (with its inliers).
+    `pairs` or `prior_poses` choose the database images (`retrieve`); `ransac` solves
+    the pose; a RANSAC pose that `acceptance` rejects is reported as a failure (with its
+    inliers).
     """
     path = pathlib.Path(path)
     unwritable = unwritable_name_reason(query_name(path, localization_map.image_root))
@@ -693,7 +699,7 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
         return Localization(name=query.name, success=False, intrinsics=query.intrinsics,
                             reason=str(failure))
     _, keypoint_index, xyz = merge_matches(databases, scores, merge)
-    estimate = pose_lib.estimate_pose(query.pts2d[keypoint_index], xyz)
+    estimate = pose_lib.estimate_pose(query.pts2d[keypoint_index], xyz, **ransac.options())
     result = Localization(name=query.name, success=estimate.success,
                           num_matches=len(keypoint_index),
                           database=tuple(image.name for image in databases),
@@ -885,6 +891,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help="classifier probability above which a match is accepted "
                              "(default: the checkpoint's model.match_threshold; 0: every "
                              "pair of the mutual assignment), as evaluate's --or-threshold")
+    parser.add_argument("--pose-solver", choices=pose_lib.METHODS, default=DEFAULT_RANSAC.method,
+                        help="PnP-RANSAC: colmap (pycolmap's LO-RANSAC, as hloc; the "
+                             "default), ap3p (OpenCV, the reference's evaluation protocol) or "
+                             "poselib (optional package)")
+    parser.add_argument("--ransac-iterations", type=positive_int, default=None,
+                        help="RANSAC trials (default: 10000 for colmap and poselib, 1000 for "
+                             "ap3p as the protocol)")
     parser.add_argument("--min-inliers", type=positive_int,
                         default=AcceptanceRule.min_inliers,
                         help="RANSAC inliers a pose needs to be reported as localised "
@@ -1068,11 +1081,12 @@ def run(args: argparse.Namespace) -> int:
     matcher = Matcher(params, config, args.batch_size, args.match_threshold,
                       database_cache=cache)
     acceptance = AcceptanceRule(args.min_inliers, args.min_inlier_ratio)
+    ransac = pose_lib.RansacSettings.for_method(args.pose_solver, args.ransac_iterations)
     results = []
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
         results.append(localize_query(path, localization_map, matcher, pairs, args.topk,
                                       args.focal, args.max_points, args.seed, prior_poses,
-                                      acceptance, args.merge))
+                                      acceptance, args.merge, ransac))
         status = write_results(out, results)     # as they come: a later crash keeps them
     if args.viz is not None:
         pictures = write_pictures(args.viz, args.queries, results, localization_map)

@@ -1,11 +1,14 @@
-"""Camera pose from 2D-3D matches, on the host, as the reference evaluates it.
+"""Camera pose from 2D-3D matches, on the host: the reference's PnP-RANSAC, or LO-RANSAC.
 
 The reference (GoMatch's `estimate_pose`, used unchanged by A2-GNN) solves PnP on
 bearing vectors, i.e. normalised image coordinates `(x/z, y/z)`, with an identity
 camera matrix: OpenCV `solvePnPRansac` with the AP3P minimal solver, a reprojection
 threshold of 0.001 in normalised units, 1000 iterations and confidence 0.99, then
 `solvePnPRefineLM` on the RANSAC inliers. Fewer than 4 matches, a RANSAC failure or a
-NaN translation count as a failed query.
+NaN translation count as a failed query. `RansacSettings` chooses the solver:
+`PROTOCOL_RANSAC` is the above, `LO_RANSAC` COLMAP's LO-RANSAC (pycolmap, what hloc
+localises with) with 10000 trials, which finds the pose where the matches are too few
+percent inliers for 1000 samples of the protocol (docs/results.md, session 8).
 
 OpenCV drops the GIL inside its solvers and seeds its RANSAC generator afresh on
 every call, so `PoseSolverPool` can run many estimates on threads while the device
@@ -21,7 +24,70 @@ import cv2
 import numpy as np
 
 MIN_MATCHES = 4
-METHODS = ("ap3p", "poselib")
+METHODS = ("ap3p", "colmap", "poselib")
+COLMAP_MIN_TRIALS = 100
+COLMAP_MIN_INLIER_RATIO = 0.01
+COLMAP_SEED = 0     # COLMAP's RANSAC draws from a seeded generator: estimates repeat
+COLMAP_VIRTUAL_FOCAL = 1000.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RansacSettings:
+    """How `estimate_pose` solves PnP-RANSAC.
+
+    The default is the reference's protocol (OpenCV AP3P, 1000 iterations, confidence
+    0.99, threshold 0.001 in normalised units, LM refinement on the inliers): the
+    figures of the papers. `LO_RANSAC` is what hloc localises with: COLMAP's
+    LO-RANSAC (P3P, local optimisation on the inliers, then a robust refinement) with
+    10000 trials. A matcher's matches on a hard query can be under 10 % inliers, where
+    1000 samples of 4 (AP3P) or 3 points (P3P) find an all-inlier one only by luck
+    (docs/results.md).
+
+    Attributes:
+      method: "ap3p" (OpenCV), "colmap" (pycolmap's LO-RANSAC) or "poselib" (optional
+        package).
+      iterations: most RANSAC trials.
+      threshold: inlier threshold in normalised image units (a reprojection of 1 px at
+        a focal length of 1000 px is 0.001).
+      confidence: RANSAC stops early once this confident of its best model.
+    """
+
+    method: str = "ap3p"
+    iterations: int = 1000
+    threshold: float = 0.001
+    confidence: float = 0.99
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"RansacSettings: method={self.method!r}: expected one of {METHODS}")
+        if not (isinstance(self.iterations, int) and self.iterations >= 1):
+            raise ValueError(f"RansacSettings: iterations={self.iterations!r}: expected an "
+                             "integer >= 1")
+        if not (np.isfinite(self.threshold) and self.threshold > 0):
+            raise ValueError(f"RansacSettings: threshold={self.threshold!r}: expected > 0")
+        if not 0.0 < self.confidence < 1.0:
+            raise ValueError(f"RansacSettings: confidence={self.confidence!r}: expected a "
+                             "value in (0, 1)")
+
+    @classmethod
+    def for_method(cls, method: str, iterations: Optional[int] = None) -> "RansacSettings":
+        """The protocol's settings for "ap3p", `LO_RANSAC`'s for the others; `iterations`
+        overrides the trial budget."""
+        base = PROTOCOL_RANSAC if method == "ap3p" else dataclasses.replace(LO_RANSAC,
+                                                                            method=method)
+        return base if iterations is None else dataclasses.replace(base, iterations=iterations)
+
+    def options(self) -> dict:
+        """The keyword arguments of `estimate_pose`."""
+        return dataclasses.asdict(self)
+
+    def describe(self) -> str:
+        """A short label: "" for the protocol, else e.g. "colmap 10000"."""
+        return "" if self == PROTOCOL_RANSAC else f"{self.method} {self.iterations}"
+
+
+PROTOCOL_RANSAC = RansacSettings()
+LO_RANSAC = RansacSettings(method="colmap", iterations=10000, confidence=0.9999)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,9 +169,43 @@ def _estimate_poselib(bvs: np.ndarray, xyz: np.ndarray, threshold: float, iterat
     pose, info = poselib.estimate_absolute_pose(list(bvs), list(xyz), camera, ransac_options, {})
     inliers = np.asarray(info["inliers"], dtype=bool)
     if inliers.sum() < MIN_MATCHES:
-        return _failure(len(bvs), f"poselib found {int(inliers.sum())} inliers, fewer than {MIN_MATCHES}")
+        return _failure(len(bvs), f"poselib found {int(inliers.sum())} inliers, fewer than "
+                                  f"{MIN_MATCHES}")
     return PoseEstimate(True, np.asarray(pose.R, dtype=np.float64),
                         np.asarray(pose.t, dtype=np.float64), inliers)
+
+
+def _estimate_colmap(bvs: np.ndarray, xyz: np.ndarray, threshold: float, iterations: int,
+                     confidence: float) -> PoseEstimate:
+    import pycolmap
+    # COLMAP's tolerances are in pixels (its refinement stops once the gradient is below
+    # 1, which the ~1e-3 residuals of normalised units always are): solve in the pixels
+    # of a virtual camera of focal COLMAP_VIRTUAL_FOCAL, the same problem scaled.
+    focal = COLMAP_VIRTUAL_FOCAL
+    camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=int(2 * focal),
+                             height=int(2 * focal), params=[focal, 0.0, 0.0])
+    bvs = bvs * focal
+    threshold = threshold * focal
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    options.ransac.max_error = threshold
+    options.ransac.max_num_trials = iterations
+    options.ransac.min_num_trials = min(COLMAP_MIN_TRIALS, iterations)
+    options.ransac.confidence = confidence
+    # COLMAP caps the trials at the count that this inlier ratio asks for at the given
+    # confidence (its default 0.1 caps a P3P RANSAC at ~14k trials at confidence 0.99);
+    # 0.01 lifts the cap so that `iterations` is the budget.
+    options.ransac.min_inlier_ratio = COLMAP_MIN_INLIER_RATIO
+    options.ransac.random_seed = COLMAP_SEED
+    try:
+        result = pycolmap.estimate_and_refine_absolute_pose(bvs, xyz, camera, options)
+    except (RuntimeError, ValueError) as error:
+        return _failure(len(bvs), f"COLMAP absolute pose raised: {error}")
+    if result is None:
+        return _failure(len(bvs), "COLMAP LO-RANSAC found no pose")
+    inliers = np.asarray(result["inlier_mask"], dtype=bool)
+    cam_from_world = np.asarray(result["cam_from_world"].matrix(), dtype=np.float64)
+    return PoseEstimate(True, cam_from_world[:, :3].copy(), cam_from_world[:, 3].copy(),
+                        inliers)
 
 
 def estimate_pose(pts2d_bvs: np.ndarray, pts3d_world: np.ndarray, threshold: float = 0.001,
@@ -121,7 +221,8 @@ def estimate_pose(pts2d_bvs: np.ndarray, pts3d_world: np.ndarray, threshold: flo
       threshold: RANSAC inlier threshold in normalised image units.
       iterations: RANSAC iterations.
       confidence: RANSAC confidence.
-      method: "ap3p" (OpenCV, the reference's solver) or "poselib" (optional package).
+      method: "ap3p" (OpenCV, the reference's solver), "colmap" (pycolmap's LO-RANSAC
+        and refinement; seeded, so estimates repeat) or "poselib" (optional package).
 
     Returns:
       PoseEstimate; `success` is False (with `reason`) for fewer than 4 matches or when
@@ -134,6 +235,8 @@ def estimate_pose(pts2d_bvs: np.ndarray, pts3d_world: np.ndarray, threshold: flo
         return _failure(len(bvs), f"fewer than {MIN_MATCHES} matches ({len(bvs)})")
     if method == "poselib":
         return _estimate_poselib(bvs, xyz, threshold, iterations, confidence)
+    if method == "colmap":
+        return _estimate_colmap(bvs, xyz, threshold, iterations, confidence)
     return _estimate_opencv(bvs, xyz, threshold, iterations, confidence)
 
 

@@ -412,7 +412,8 @@ def _accepted_matches(out: Mapping[str, np.ndarray], b: int) -> tuple[np.ndarray
 def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np.ndarray]],
              mesh: Mesh, pose_threads: int = 2,
              scene_of: Optional[Callable[[int], str]] = None,
-             rank_of: Optional[Callable[[int], int]] = None) -> dict:
+             rank_of: Optional[Callable[[int], int]] = None,
+             ransac: pose_lib.RansacSettings = pose_lib.PROTOCOL_RANSAC) -> dict:
     """Validation metrics over padded host batches (with `pts2d_pix`, `K`, `index`).
 
     Returns val_loss, val_loss_m, val_loss_or, val_cls_precision, val_cls_recall (means
@@ -423,12 +424,12 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
     counts the same, however many queries it has). With `rank_of` (sample index -> the
     retrieval rank of its entry) giving ranks above 1, also val_protocol_auc_5px_<scene>
     and val_protocol_scene_mean_auc_5px over the rank-1 samples alone (evaluate.py's
-    top-1 protocol).
+    top-1 protocol). `ransac`: the PnP-RANSAC of the pose estimates.
     """
     sums = {key: 0.0 for key in ("loss", "loss_m", "loss_or", "cls_precision", "cls_recall")}
     n_finite = n_nonfinite = 0
     futures = []
-    with pose_lib.PoseSolverPool(pose_threads) as pool:
+    with pose_lib.PoseSolverPool(pose_threads, **ransac.options()) as pool:
         for batch in batches:
             out = jax.device_get(eval_step(params, shard_batch(batch, mesh)))
             valid = np.asarray(batch["sample_valid"], bool)
@@ -755,7 +756,8 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
             return validate(eval_step, evaluated_params(state), val_batches, mesh,
                             train_config.pose_threads,
                             validation_scene_names(val_loader.source, config.data.val),
-                            validation_ranks(val_loader.source, config.data.val))
+                            validation_ranks(val_loader.source, config.data.val),
+                            train_config.validation_ransac)
 
         total = train_config.steps
         last_row: dict = {}

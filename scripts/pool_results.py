@@ -9,7 +9,8 @@ AUC@1/5/10 px on each scene, their mean over scenes (the headline figure of
 docs/results.md) and the AUC of all queries pooled (what training validation ranks
 checkpoints by). Rows of several folders with the same checkpoint name and top-k merge;
 a scene met twice for the same row (the oracle / SIFT rows of every folder) counts once.
-Runs of `evaluate.py --retrieval-rank R` (R > 1) get rows "NAME (from rank R)";
+Runs of `evaluate.py --pose-solver` other than the protocol's get rows "NAME (RANSAC
+colmap 10000)"; runs of `evaluate.py --retrieval-rank R` (R > 1) rows "NAME (from rank R)";
 `--pool-ranks` pools every rank of a scene into one row instead (more (query, image)
 pairs per scene: the lower-noise figure that `configs/real_a2gnn.yaml` validates with).
 """
@@ -26,6 +27,7 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
 from a2gnn_jax import metrics  # noqa: E402
+from a2gnn_jax.evaluation.report import ransac_label  # noqa: E402
 
 
 def collect(out_dirs, labels: dict, pool_ranks: bool = False) -> dict:
@@ -40,6 +42,8 @@ def collect(out_dirs, labels: dict, pool_ranks: bool = False) -> dict:
             # top-k runs of another merge than the reference's "after" get their own rows.
             if int(run["topk"]) > 1 and run.get("merge", "after") != "after":
                 name = f"{name} (merge {run['merge']})"
+            if ransac_label(run):
+                name = f"{name} (RANSAC {ransac_label(run)})"
             rank = int(run.get("retrieval_rank", 1))
             if rank != 1 and not pool_ranks:
                 name = f"{name} (from rank {rank})"

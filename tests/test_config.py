@@ -56,3 +56,26 @@ def test_zero_or_negative_sizes_are_config_errors_not_crashes(tmp_path, override
     path.write_text("num_neighbors: 9\nnum_groups: 3\nnum_heads: 4\n")
     with pytest.raises(ConfigError, match=named.replace(".", r"\.")):
         config_lib.load_model_config(path, [override])
+
+
+@pytest.mark.parametrize("text, expected", [("5e-4", 5e-4), ("1E3", 1000.0), ("2.5e-3", 2.5e-3)])
+def test_exponent_without_a_dot_is_a_float(text, expected):
+    # PyYAML reads `5e-4` as a string (YAML 1.1 wants a dot); a float field takes it.
+    config = load_experiment(REPO_CONFIGS / "real_a2gnn.yaml", [f"train.lr={text}"])
+    assert config.train.lr == expected
+
+
+def test_a_word_for_a_float_is_named():
+    with pytest.raises(ConfigError, match=r"train\.lr: expected float, got 'fast'"):
+        load_experiment(REPO_CONFIGS / "real_a2gnn.yaml", ["train.lr=fast"])
+
+
+def test_nested_settings_errors_name_their_place():
+    with pytest.raises(ConfigError, match=r"train\.validation_ransac: .*method='epnp'"):
+        load_experiment(REPO_CONFIGS / "real_a2gnn.yaml",
+                        ["train.validation_ransac.method=epnp"])
+    config = load_experiment(REPO_CONFIGS / "real_a2gnn.yaml",
+                             ["train.validation_ransac.method=colmap",
+                              "train.validation_ransac.iterations=10000"])
+    assert (config.train.validation_ransac.method,
+            config.train.validation_ransac.iterations) == ("colmap", 10000)

@@ -13,6 +13,7 @@ from a2gnn_jax import evaluation
 from a2gnn_jax import model as model_lib
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.data.records import BadSampleError, Sample
+from a2gnn_jax.pose import LO_RANSAC, PROTOCOL_RANSAC
 from conftest import REPO_ROOT, require_shared
 
 # evaluate.py is a top-level script, not part of the package.
@@ -47,6 +48,9 @@ def test_fox_oracle_reproduces_the_reference(fox, merge, topk):
     # Sample construction (merging, subsampling with the reference's generator) is exact.
     for key in ("n2d", "n3d", "n_gt", "n_matches"):
         assert [q[key] for q in queries] == reference[key], key
+    # The oracle's matches are the ground truth: every one is correct.
+    assert [q["n_correct"] for q in queries] == reference["n_matches"]
+    assert run["ransac"] == PROTOCOL_RANSAC.options()
     assert run["mean_n2d"] == pytest.approx(reference["mean_n2d"])
     assert run["mean_n3d"] == pytest.approx(reference["mean_n3d"])
     assert run["mean_gt_matches"] == pytest.approx(np.mean(reference["n_gt"]))
@@ -83,6 +87,15 @@ def test_cli_oracle_on_fox_writes_the_reference_numbers(fox, tmp_path):
         assert list(run["per_scene"]) == ["fox"]
     assert (out / "results.md").read_text().count("| oracle |") >= 2
     assert (out / "recall_curves.png").stat().st_size > 0
+    # --pose-solver colmap: COLMAP's LO-RANSAC with 10000 trials, or the trials asked for.
+    for extra, expected in ((["--pose-solver", "colmap"], LO_RANSAC.options()),
+                            (["--pose-solver", "colmap", "--ransac-iterations", "50"],
+                             dict(LO_RANSAC.options(), iterations=50))):
+        lo_out = tmp_path / "fox_lo"
+        assert evaluate.main(["--oracle", "--data", str(folder), "--out", str(lo_out),
+                              "--overwrite", "--no-progress"] + extra) == 0
+        (run,) = json.loads((lo_out / "results.json").read_text())["runs"]
+        assert run["ransac"] == expected
     # The same --out again is refused and leaves the results alone.
     before = (out / "results.json").read_text()
     assert evaluate.main(["--oracle", "--data", str(folder), "--out", str(out), "--no-progress"]) == 2
@@ -117,6 +130,8 @@ def test_fox_sift_baseline_matches_brute_force(fox):
         desc3d = desc3d / np.linalg.norm(desc3d, axis=1, keepdims=True)
         pairs = _reference_mutual_assignment(desc3d @ desc2d.T)
         assert query_run["n_matches"] == len(pairs), query.name
+        gt_pairs = {tuple(pair) for pair in np.argwhere(sample.matches_bin[:-1, :-1]).tolist()}
+        assert query_run["n_correct"] == len(pairs & gt_pairs), query.name
 
 
 @pytest.mark.parametrize("matcher", [evaluation.OracleMatcher, evaluation.DescriptorMatcher])
@@ -141,6 +156,31 @@ def test_retrieval_rank_two_is_top1_against_the_second_image(fox, matcher):
         assert [q[key] for q in ranked["per_query"]] == [q[key] for q in by_hand["per_query"]], key
     assert [q["n3d"] for q in ranked["per_query"]] != [q["n3d"] for q in first["per_query"]]
     assert "from rank 2" in evaluation.results_table({"runs": [ranked]})
+
+
+def test_lo_ransac_run_records_its_solver_and_keeps_the_oracle(fox, monkeypatch):
+    """RunSettings.ransac reaches every PnP call and the results; on ground-truth matches
+    (all inliers) COLMAP's LO-RANSAC lands on the reference oracle's figures too."""
+    dataset, official = fox
+    seen = []
+    solve = evaluation.run.estimate_pose
+
+    def recording(*args, **options):
+        seen.append(options)
+        return solve(*args, **options)
+
+    monkeypatch.setattr(evaluation.run, "estimate_pose", recording)
+    run = evaluation.evaluate_run(evaluation.OracleMatcher(), dataset,
+                                  evaluation.RunSettings(ransac=LO_RANSAC), progress=False)
+    assert seen and all(options == LO_RANSAC.options() for options in seen)
+    assert len(seen) == run["n_queries"] - run["failed"] == official["topk"]["1"]["n_queries"]
+    assert run["ransac"] == LO_RANSAC.options()
+    np.testing.assert_allclose([run["auc_px"][k] for k in ("1", "5", "10")],
+                               official["topk"]["1"]["reproj_auc_1_5_10_px"], atol=1.0)
+    assert ", RANSAC colmap 10000" in evaluation.results_table({"runs": [run]})
+    # Results written before the setting existed are protocol runs.
+    older = {key: value for key, value in run.items() if key != "ransac"}
+    assert "RANSAC" not in evaluation.results_table({"runs": [older]})
 
 
 # ---------------------------------------------------------------- merging after matching
@@ -333,7 +373,8 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
 
 @pytest.mark.parametrize("bad", [["--topk", "1", "0"], ["--or-threshold", "nan"],
                                  ["--outlier-rates", "2"], ["--batch-size", "0"],
-                                 ["--seed", "-1"]])
+                                 ["--seed", "-1"], ["--pose-solver", "epnp"],
+                                 ["--ransac-iterations", "0"]])
 def test_bad_arguments_are_refused_before_any_query(tmp_path, capsys, bad):
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as exit_info:

@@ -103,8 +103,9 @@ def evaluated(prepared, checkpoint):
     root, _ = prepared
     dataset = evaluation.load_released_dataset(root, "test")
     matcher = evaluation.NetworkMatcher(checkpoint[1], SMALL_MODEL, "small", MATCH_THRESHOLD)
-    # localize's default merge: the merged matches' mutual best cells.
-    settings = evaluation.RunSettings(topk=TOPK, merge="mutual", batch_size=BATCH_SIZE)
+    # localize's default merge (the merged matches' mutual best cells) and solver.
+    settings = evaluation.RunSettings(topk=TOPK, merge="mutual", batch_size=BATCH_SIZE,
+                                      ransac=localize.DEFAULT_RANSAC)
     # Stage timing compiles four more functions; it is not what is compared here.
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(evaluation.run, "TIMING_BATCHES", 0)   # read by evaluate_run there

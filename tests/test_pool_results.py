@@ -7,6 +7,7 @@ import json
 
 import pytest
 
+from a2gnn_jax.pose import LO_RANSAC, PROTOCOL_RANSAC
 from conftest import REPO_ROOT
 
 _spec = importlib.util.spec_from_file_location("pool_results",
@@ -15,13 +16,15 @@ pool_results = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(pool_results)
 
 
-def _write_run(folder, rank, errors):
+def _write_run(folder, rank, errors, ransac=None):
     """An evaluate.py results.json with one run of `model` on scene "castle"."""
     folder.mkdir()
     per_query = [{"scene": "castle", "name": f"q{i}", "success": error is not None,
                   "reproj_err_px": error} for i, error in enumerate(errors)]
     run = {"checkpoint": "model", "topk": 1, "merge": "after", "retrieval_rank": rank,
            "per_query": per_query}
+    if ransac is not None:
+        run["ransac"] = ransac
     (folder / "results.json").write_text(json.dumps({"runs": [run]}))
     return str(folder)
 
@@ -47,3 +50,14 @@ def test_ranks_get_rows_or_pool_into_one(tmp_path, capsys, pool):
         assert sorted(rows) == ["model", "model (from rank 2)"]
         assert rows["model"][2].split("/")[1] == "90.0"
         assert rows["model (from rank 2)"][2].split("/")[1] == "0.0"
+
+
+def test_runs_of_another_ransac_get_their_own_rows(tmp_path, capsys):
+    protocol = _write_run(tmp_path / "protocol", 1, [None])
+    explicit = _write_run(tmp_path / "explicit", 1, [None], PROTOCOL_RANSAC.options())
+    lo = _write_run(tmp_path / "lo", 1, [1.0], LO_RANSAC.options())
+    assert pool_results.main([protocol, explicit, lo]) == 0
+    rows = _rows(capsys)
+    assert sorted(rows) == ["model", "model (RANSAC colmap 10000)"]
+    assert rows["model"][2].split("/")[1] == "0.0"
+    assert rows["model (RANSAC colmap 10000)"][2].split("/")[1] == "90.0"

@@ -7,7 +7,11 @@ import chex
 import numpy as np
 import pytest
 
-from a2gnn_jax.pose import PoseEstimate, PoseSolverPool, estimate_pose
+from a2gnn_jax.pose import (LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate, PoseSolverPool,
+                            RansacSettings, estimate_pose)
+
+# The solvers every install has (poselib is optional and tested apart).
+BUILT_IN_METHODS = ["ap3p", "colmap"]
 
 
 def _rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
@@ -34,10 +38,11 @@ def _scene(n: int, seed: int, outlier_fraction: float = 0.0):
     return bvs, xyz_world, R, t, outliers
 
 
+@pytest.mark.parametrize("method", BUILT_IN_METHODS)
 @pytest.mark.parametrize("n", [5, 12, 200])
-def test_exact_correspondences_recover_the_pose(n):
+def test_exact_correspondences_recover_the_pose(n, method):
     bvs, xyz, R, t, _ = _scene(n, seed=n)
-    estimate = estimate_pose(bvs, xyz)
+    estimate = estimate_pose(bvs, xyz, method=method)
     assert estimate.success, estimate.reason
     chex.assert_shape(estimate.R, (3, 3))
     chex.assert_shape(estimate.t, (3,))
@@ -48,10 +53,11 @@ def test_exact_correspondences_recover_the_pose(n):
     assert estimate.reason == ""
 
 
+@pytest.mark.parametrize("method", BUILT_IN_METHODS)
 @pytest.mark.parametrize("n,outlier_fraction", [(60, 0.3), (300, 0.6)])
-def test_outliers_are_rejected(n, outlier_fraction):
+def test_outliers_are_rejected(n, outlier_fraction, method):
     bvs, xyz, R, t, outliers = _scene(n, seed=7, outlier_fraction=outlier_fraction)
-    estimate = estimate_pose(bvs, xyz)
+    estimate = estimate_pose(bvs, xyz, method=method)
     assert estimate.success, estimate.reason
     np.testing.assert_array_equal(estimate.inliers, ~outliers)
     np.testing.assert_allclose(estimate.R, R, atol=1e-6)
@@ -67,10 +73,11 @@ def test_float32_inputs_match_float64_inputs():
     np.testing.assert_array_equal(from_float32.inliers, from_float64.inliers)
 
 
+@pytest.mark.parametrize("method", BUILT_IN_METHODS)
 @pytest.mark.parametrize("n", [0, 1, 3])
-def test_fewer_than_four_matches_fail(n):
+def test_fewer_than_four_matches_fail(n, method):
     bvs, xyz, _, _, _ = _scene(max(n, 1), seed=1)
-    estimate = estimate_pose(bvs[:n], xyz[:n])
+    estimate = estimate_pose(bvs[:n], xyz[:n], method=method)
     assert not estimate.success
     assert estimate.R is None and estimate.t is None
     chex.assert_shape(estimate.inliers, (n,))
@@ -78,11 +85,12 @@ def test_fewer_than_four_matches_fail(n):
     assert "fewer than 4" in estimate.reason
 
 
-def test_pure_noise_fails_or_keeps_few_inliers():
+@pytest.mark.parametrize("method", BUILT_IN_METHODS)
+def test_pure_noise_fails_or_keeps_few_inliers(method):
     rng = np.random.default_rng(0)
     bvs = rng.uniform(-1, 1, (40, 2))
     xyz = rng.uniform(-5, 5, (40, 3)) + np.array([0, 0, 10])
-    estimate = estimate_pose(bvs, xyz)
+    estimate = estimate_pose(bvs, xyz, method=method)
     # With a 0.001 threshold random data cannot support a pose beyond a minimal sample.
     assert (not estimate.success and estimate.reason) or estimate.inliers.sum() <= 5
 
@@ -120,11 +128,64 @@ def test_poselib_recovers_the_pose():
     np.testing.assert_allclose(estimate.t, t, atol=1e-6)
 
 
+@pytest.mark.parametrize("num_inliers", [8, 10])
+def test_lo_ransac_finds_the_pose_among_few_inliers(num_inliers):
+    # 8-10 inliers among 100 matches: what a matcher gives on a hard query. A 4-point
+    # sample is all inliers with probability (k/100)^4, so the protocol's 1000 AP3P
+    # trials find one with probability 1 - (1 - 0.1^4)^1000 = 10 % at best; COLMAP's
+    # 3-point samples over 10000 trials with probability > 99 %.
+    bvs, xyz, R, t, outliers = _scene(100, seed=num_inliers,
+                                      outlier_fraction=1 - num_inliers / 100)
+    estimate = estimate_pose(bvs, xyz, **LO_RANSAC.options())
+    assert estimate.success, estimate.reason
+    np.testing.assert_array_equal(estimate.inliers, ~outliers)
+    np.testing.assert_allclose(estimate.R, R, atol=1e-6)
+    np.testing.assert_allclose(estimate.t, t, atol=1e-6)
+
+
+def test_colmap_estimates_repeat():
+    # COLMAP's generator is seeded: the same matches give the same pose (a run repeats).
+    bvs, xyz, _, _, _ = _scene(120, seed=4, outlier_fraction=0.85)
+    first, second = (estimate_pose(bvs, xyz, **LO_RANSAC.options()) for _ in range(2))
+    assert first.success == second.success
+    np.testing.assert_array_equal(first.inliers, second.inliers)
+    if first.success:
+        np.testing.assert_array_equal(first.R, second.R)
+        np.testing.assert_array_equal(first.t, second.t)
+
+
+def test_ransac_settings():
+    assert PROTOCOL_RANSAC == RansacSettings("ap3p", 1000, 0.001, 0.99)
+    assert PROTOCOL_RANSAC.describe() == ""
+    assert LO_RANSAC.describe() == "colmap 10000"
+    assert RansacSettings.for_method("ap3p") == PROTOCOL_RANSAC
+    assert RansacSettings.for_method("colmap") == LO_RANSAC
+    assert RansacSettings.for_method("poselib", 500) == RansacSettings(
+        "poselib", 500, LO_RANSAC.threshold, LO_RANSAC.confidence)
+    assert RansacSettings.for_method("ap3p", 5000).describe() == "ap3p 5000"
+    assert PROTOCOL_RANSAC.options() == {"method": "ap3p", "iterations": 1000,
+                                         "threshold": 0.001, "confidence": 0.99}
+
+
+@pytest.mark.parametrize("fields,message", [
+    ({"method": "epnp"}, "method='epnp'"),
+    ({"iterations": 0}, "iterations=0"),
+    ({"iterations": 10.5}, "iterations=10.5"),
+    ({"threshold": 0.0}, "threshold=0.0"),
+    ({"threshold": float("nan")}, "threshold=nan"),
+    ({"confidence": 1.0}, "confidence=1.0"),
+])
+def test_ransac_settings_reject_bad_values(fields, message):
+    with pytest.raises(ValueError, match=message):
+        RansacSettings(**fields)
+
+
+@pytest.mark.parametrize("method", BUILT_IN_METHODS)
 @pytest.mark.parametrize("num_threads", [1, 3])
-def test_pool_matches_serial_estimates(num_threads):
+def test_pool_matches_serial_estimates(num_threads, method):
     scenes = [_scene(n, seed=n, outlier_fraction=0.4) for n in (3, 30, 80, 150, 40, 60)]
-    serial = [estimate_pose(bvs, xyz) for bvs, xyz, *_ in scenes]
-    with PoseSolverPool(num_threads) as pool:
+    serial = [estimate_pose(bvs, xyz, method=method) for bvs, xyz, *_ in scenes]
+    with PoseSolverPool(num_threads, method=method) as pool:
         futures = [pool.submit(bvs, xyz) for bvs, xyz, *_ in scenes]
         pooled = [future.result() for future in futures]
     for expected, got in zip(serial, pooled):

@@ -30,6 +30,7 @@ import optax
 import pytest
 
 from a2gnn_jax import losses, training
+from a2gnn_jax import pose as pose_lib
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ConfigError, ModelConfig, load_model_config
 from a2gnn_jax.data.synthetic import SyntheticConfig
@@ -602,6 +603,28 @@ def test_validation_reports_each_scene_and_their_mean():
     assert ranked["val_protocol_auc_5px_synthetic1"] == 0.0
     assert ranked["val_protocol_scene_mean_auc_5px"] == pytest.approx(
         row["val_scene_mean_auc_5px"])
+
+
+def test_validation_solves_with_the_configured_ransac(tmp_path, monkeypatch):
+    """train.validation_ransac reaches every validation PnP call of a run (here COLMAP's
+    LO-RANSAC), and the figures it gives land in metrics.jsonl."""
+    seen = []
+    solve = pose_lib.estimate_pose
+
+    def recording(*args, **options):
+        seen.append(options)
+        return solve(*args, **options)
+
+    monkeypatch.setattr(pose_lib, "estimate_pose", recording)
+    base = tiny_experiment(2, 2)
+    lo = pose_lib.RansacSettings.for_method("colmap", 200)
+    config = dataclasses.replace(base, train=dataclasses.replace(base.train,
+                                                                 validation_ransac=lo))
+    training.train(config, tmp_path, progress=False)
+    assert len(seen) == 2          # the two validation samples, once
+    assert all(options == lo.options() for options in seen)
+    (row,) = [r for r in _rows(tmp_path / "metrics.jsonl") if "val_loss" in r]
+    assert "val_auc_5px" in row
 
 
 # ------------------------------------------------------------------ learning (slow)

@@ -15,6 +15,7 @@ import pathlib
 import numpy as np
 
 from a2gnn_jax.evaluation.run import TIMING_METHOD
+from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings
 
 OUTPUT_FILES = ("results.json", "results.md", "recall_curves.png", "auc_vs_outlier_rate.png")
 
@@ -37,11 +38,17 @@ def _fmt(value, digits: int = 2) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
+def ransac_label(run: dict) -> str:
+    """"colmap 10000" for a run whose PnP-RANSAC is not the protocol's, else "" (results.json
+    files from before the setting existed are protocol runs)."""
+    return (RansacSettings(**run["ransac"]) if run.get("ransac") else PROTOCOL_RANSAC).describe()
+
+
 def results_table(results: dict) -> str:
     """The runs as a markdown table (also what the terminal shows)."""
     header = ("| checkpoint | topk | merge | queries | failed | AUC 1/5/10 px | R err q25/50/75 deg "
-              "| t err q25/50/75 | recall 5cm5/25cm2/50cm5/1m10 | n2d | n3d | GT | matches "
-              "| ms/query | enc/att/OT/OR ms | PnP ms |")
+              "| t err q25/50/75 | recall 5cm5/25cm2/50cm5/1m10 | n2d | n3d | GT "
+              "| matches (correct) | ms/query | enc/att/OT/OR ms | PnP ms |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for run in results["runs"] + results.get("outlier_rate_runs", []):
         stages = run["stages_ms"]
@@ -51,6 +58,9 @@ def results_table(results: dict) -> str:
                                 if run.get("outlier_rate") is not None else "")
         merge += (f", from rank {run['retrieval_rank']}"
                   if run.get("retrieval_rank", 1) != 1 else "")
+        merge += f", RANSAC {ransac_label(run)}" if ransac_label(run) else ""
+        correct = run.get("mean_correct_matches")
+        matches = _fmt(run["mean_matches"], 1) + ("" if correct is None else f" ({correct:.1f})")
         lines.append("| " + " | ".join([
             str(run["checkpoint"]), str(run["topk"]), merge, str(run["n_queries"]),
             str(run["failed"]), "/".join(_fmt(run["auc_px"][k]) for k in ("1", "5", "10")),
@@ -58,7 +68,7 @@ def results_table(results: dict) -> str:
             "/".join(_fmt(v, 4) for v in run["trans_err_q"]),
             "/".join(_fmt(run["recall"][k], 1) for k in run["recall"]),
             _fmt(run["mean_n2d"], 1), _fmt(run["mean_n3d"], 1), _fmt(run["mean_gt_matches"], 1),
-            _fmt(run["mean_matches"], 1), _fmt(run["ms_per_query"], 1), stage_text,
+            matches, _fmt(run["ms_per_query"], 1), stage_text,
             _fmt(stages.get("pnp_ransac"), 1)]) + " |")
     return "\n".join(lines)
 

@@ -48,7 +48,7 @@ from a2gnn_jax.data.records import BadSampleError
 from a2gnn_jax.data.samples import (EVAL_NPTS, EVAL_OUTLIER_RATE, build_sample,
                                      from_retrieval_rank)
 from a2gnn_jax.evaluation.datasets import Dataset, QueryItem, _sample_descriptors
-from a2gnn_jax.pose import estimate_pose
+from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings, estimate_pose
 
 EVAL_SEED = 933                    # the reference evaluator's seed_everything(933)
 TIMING_BATCHES = 3                 # batches whose stages are timed separately
@@ -84,6 +84,7 @@ class RunSettings:
         protocol; with topk 1 and r = 2, 3: more (query, image) pairs from few photos).
       buckets: pad sizes of `pad_batch`.
       num_threads: PnP threads.
+      ransac: the PnP-RANSAC (`pose.RansacSettings`; default the reference's protocol).
     """
 
     topk: int = 1
@@ -96,6 +97,7 @@ class RunSettings:
     retrieval_rank: int = 1
     buckets: tuple[int, ...] = DEFAULT_BUCKETS
     num_threads: int = 2
+    ransac: RansacSettings = PROTOCOL_RANSAC
 
     def __post_init__(self):
         merging.check_merge(self.merge, "RunSettings: merge")
@@ -204,16 +206,25 @@ def merge_query_matches(item: QueryItem, accepted: Sequence[np.ndarray],
                          gt_i3d=gt_i3d, gt_i2d=gt_i2d, est_i3d=est_i3d, est_i2d=est_i2d)
 
 
-def score_query(query: _QueryMatches, match_ms: float) -> dict:
+def _num_correct(query: _QueryMatches) -> int:
+    """How many estimated pairs are ground-truth pairs."""
+    num_2d = len(query.pts2d)
+    return int(np.isin(query.est_i3d * num_2d + query.est_i2d,
+                       query.gt_i3d * num_2d + query.gt_i2d).sum())
+
+
+def score_query(query: _QueryMatches, match_ms: float,
+                ransac: RansacSettings = PROTOCOL_RANSAC) -> dict:
     """PnP-RANSAC on the estimated matches and the per-query record of `metrics`."""
     start = time.perf_counter()
-    pose = estimate_pose(query.pts2d[query.est_i2d], query.pts3d_world[query.est_i3d])
+    pose = estimate_pose(query.pts2d[query.est_i2d], query.pts3d_world[query.est_i3d],
+                         **ransac.options())
     pnp_ms = 1000.0 * (time.perf_counter() - start)
     record = dict(name=query.item.name, scene=query.item.scene, success=pose.success,
                   R_err=None, t_err=None, reproj_err_px=math.inf,
                   n2d=len(query.pts2d), n3d=len(query.pts3d_world), n_gt=len(query.gt_i3d),
-                  n_matches=len(query.est_i3d), reason=pose.reason,
-                  time_ms={"match": match_ms, "pnp_ransac": pnp_ms})
+                  n_matches=len(query.est_i3d), n_correct=_num_correct(query),
+                  reason=pose.reason, time_ms={"match": match_ms, "pnp_ransac": pnp_ms})
     if pose.success:
         record["R_err"] = float(metrics.rotation_error_deg(query.R, pose.R))
         record["t_err"] = float(metrics.translation_error(query.t, pose.t))
@@ -300,7 +311,8 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
                     values.append(scores[slot, :sample.num_3d, :sample.num_2d])
                     slot += 1
                 merged = merge_query_matches(item, cells, values, settings.merge)
-                futures.append(pool.submit(score_query, merged, elapsed_ms / len(group)))
+                futures.append(pool.submit(score_query, merged, elapsed_ms / len(group),
+                                           settings.ransac))
             bar.update(len(group))
         for future in futures:
             records.append(future.result())
@@ -319,6 +331,7 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
         "topk": settings.topk,
         "merge": settings.merge,
         "retrieval_rank": settings.retrieval_rank,
+        "ransac": settings.ransac.options(),
         "outlier_rate": settings.outlier_rate,
         "or_threshold": getattr(matcher, "threshold", None),
         "precision": matcher.config.compute_dtype if matcher.network else None,
@@ -332,6 +345,8 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
         "mean_n3d": summary["mean_n3d"],
         "mean_gt_matches": summary["mean_gt_matches"],
         "mean_matches": summary["mean_matches"],
+        "mean_correct_matches": (float(np.mean([r["n_correct"] for r in records]))
+                                 if records else None),
         "ms_per_query": match_ms_total / matched_queries if matched_queries else None,
         "stages_ms": stages_ms,
         "timing_method": TIMING_METHOD,
@@ -341,7 +356,8 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
         "per_query": [{"scene": r["scene"], "name": r["name"], "success": r["success"],
                        "R_err": _json_float(r["R_err"]), "t_err": _json_float(r["t_err"]),
                        "reproj_err_px": _json_float(r["reproj_err_px"]), "n2d": r["n2d"],
-                       "n3d": r["n3d"], "n_gt": r["n_gt"], "n_matches": r["n_matches"]}
+                       "n3d": r["n3d"], "n_gt": r["n_gt"], "n_matches": r["n_matches"],
+                       "n_correct": r["n_correct"]}
                       for r in records],
     }
 
