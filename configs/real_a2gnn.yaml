@@ -86,5 +86,9 @@ train:
   log_every: 10
   eval_every: 250
   best_metric: val_scene_mean_auc_5px
+  # Validation poses from COLMAP's LO-RANSAC (10000 trials, as localize and hloc): the
+  # protocol's 1000 AP3P trials find a pose from 5-10 % inlier matches only by luck, which
+  # made checkpoints' AUCs jump by whole queries (docs/results.md, session 8).
+  validation_ransac: {method: colmap, iterations: 10000, confidence: 0.9999}
   best_mode: max
   init_from: weights/a2gnn

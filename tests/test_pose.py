@@ -38,6 +38,14 @@ def _scene(n: int, seed: int, outlier_fraction: float = 0.0):
     return bvs, xyz_world, R, t, outliers
 
 
+def _assert_found(estimate: PoseEstimate, R, t, outliers) -> None:
+    """The estimate is the true pose, its inliers exactly the matches that are not outliers."""
+    assert estimate.success, estimate.reason
+    np.testing.assert_array_equal(estimate.inliers, ~outliers)
+    np.testing.assert_allclose(estimate.R, R, atol=1e-6)
+    np.testing.assert_allclose(estimate.t, t, atol=1e-6)
+
+
 @pytest.mark.parametrize("method", BUILT_IN_METHODS)
 @pytest.mark.parametrize("n", [5, 12, 200])
 def test_exact_correspondences_recover_the_pose(n, method):
@@ -58,10 +66,7 @@ def test_exact_correspondences_recover_the_pose(n, method):
 def test_outliers_are_rejected(n, outlier_fraction, method):
     bvs, xyz, R, t, outliers = _scene(n, seed=7, outlier_fraction=outlier_fraction)
     estimate = estimate_pose(bvs, xyz, method=method)
-    assert estimate.success, estimate.reason
-    np.testing.assert_array_equal(estimate.inliers, ~outliers)
-    np.testing.assert_allclose(estimate.R, R, atol=1e-6)
-    np.testing.assert_allclose(estimate.t, t, atol=1e-6)
+    _assert_found(estimate, R, t, outliers)
 
 
 def test_float32_inputs_match_float64_inputs():
@@ -122,10 +127,7 @@ def test_poselib_recovers_the_pose():
     pytest.importorskip("poselib")
     bvs, xyz, R, t, outliers = _scene(100, seed=5, outlier_fraction=0.3)
     estimate = estimate_pose(bvs, xyz, method="poselib")
-    assert estimate.success, estimate.reason
-    np.testing.assert_array_equal(estimate.inliers, ~outliers)
-    np.testing.assert_allclose(estimate.R, R, atol=1e-6)
-    np.testing.assert_allclose(estimate.t, t, atol=1e-6)
+    _assert_found(estimate, R, t, outliers)
 
 
 @pytest.mark.parametrize("num_inliers", [8, 10])
@@ -137,10 +139,7 @@ def test_lo_ransac_finds_the_pose_among_few_inliers(num_inliers):
     bvs, xyz, R, t, outliers = _scene(100, seed=num_inliers,
                                       outlier_fraction=1 - num_inliers / 100)
     estimate = estimate_pose(bvs, xyz, **LO_RANSAC.options())
-    assert estimate.success, estimate.reason
-    np.testing.assert_array_equal(estimate.inliers, ~outliers)
-    np.testing.assert_allclose(estimate.R, R, atol=1e-6)
-    np.testing.assert_allclose(estimate.t, t, atol=1e-6)
+    _assert_found(estimate, R, t, outliers)
 
 
 def test_colmap_estimates_repeat():
