@@ -30,9 +30,10 @@ Per query:
    evaluation), then PnP-RANSAC on the merged matches (`pose.estimate_pose`; by default
    COLMAP's LO-RANSAC with 10000 trials as hloc localises, `--pose-solver ap3p` for the
    reference's OpenCV protocol: `pose.RansacSettings`);
-5. the pose is accepted (`AcceptanceRule`) only with at least `--min-inliers` (12) RANSAC
-   inliers making up at least `--min-inlier-ratio` (0.1) of the merged matches; below
-   that the query is reported as not localised (a few inliers fit a wrong pose as well).
+5. the pose is accepted (`AcceptanceRule`) only with at least `--min-inliers` (8) RANSAC
+   inliers making up at least `--min-inlier-ratio` (default 0: off) of the merged
+   matches; below that the query is reported as not localised (a few inliers fit a
+   wrong pose as well).
 
 Outputs: `--out` is in hloc's format, one `name qw qx qy qz tx ty tz` line per localised
 image (world-to-camera, `x_cam = R X + t`, quaternion w first as in COLMAP) and nothing
@@ -96,12 +97,18 @@ STATUS_COLUMNS = ("name", "status", "inliers", "matches", "intrinsics", "databas
 class AcceptanceRule:
     """When a RANSAC pose is reported as a localisation (`--min-inliers`,
     `--min-inlier-ratio`): at least `min_inliers` inliers and at least `min_inlier_ratio`
-    of the merged matches. A handful of inliers fits a wrong pose as well as a right one
-    (a broken image gave one 81 degrees off with 5); below the rule the query is reported
-    as not localised, with its inliers and matches in the status table."""
+    of the merged matches; below the rule the query is reported as not localised, with
+    its inliers and matches in the status table.
 
-    min_inliers: int = 12
-    min_inlier_ratio: float = 0.1
+    A handful of inliers fits a wrong pose as well as a right one: on the validation
+    scenes (the shipped weights, LO-RANSAC, top-1 and top-10) every pose more than 5 px
+    off had 4-5 inliers (a broken image gave one 81 degrees off with 5), every right one
+    at least 6 (top-1) or 8 (top-10). The inlier ratio does not separate them: the right
+    top-10 poses of internet photos are 4-9 % of the merged matches. So the default
+    asks for 8 inliers and no ratio (docs/results.md, session 8)."""
+
+    min_inliers: int = 8
+    min_inlier_ratio: float = 0.0
 
     def rejects(self, num_inliers: int, num_matches: int) -> str:
         """Why the pose is not accepted ("" when it is)."""

@@ -273,6 +273,19 @@ def test_quaternion_matches_pycolmap(seed):
             np.testing.assert_allclose(q, np.sign(wxyz[0]) * wxyz, atol=1e-9)
 
 
+@pytest.mark.parametrize("inliers,matches,accepted", [
+    (5, 149, False),   # the most inliers a wrong pose had on the validation scenes
+    (4, 40, False),
+    (8, 185, True),    # a right top-10 pose of an internet photo: 4 % of the matches
+    (150, 215, True),
+])
+def test_default_acceptance_counts_inliers_not_their_ratio(inliers, matches, accepted):
+    reason = localize.AcceptanceRule().rejects(inliers, matches)
+    assert (reason == "") == accepted
+    if not accepted:
+        assert "fewer than --min-inliers 8" in reason
+
+
 @pytest.mark.parametrize("rule,reason", [
     (localize.AcceptanceRule(min_inliers=10**6), "fewer than --min-inliers 1000000"),
     (localize.AcceptanceRule(min_inliers=1, min_inlier_ratio=1.0), "below --min-inlier-ratio 1"),
