@@ -160,7 +160,8 @@ def test_retrieval_rank_two_is_top1_against_the_second_image(fox, matcher):
 
 def test_lo_ransac_run_records_its_solver_and_keeps_the_oracle(fox, monkeypatch):
     """RunSettings.ransac reaches every PnP call and the results; on ground-truth matches
-    (all inliers) COLMAP's LO-RANSAC lands on the reference oracle's figures too."""
+    (all inliers) COLMAP's LO-RANSAC is as good as the reference oracle's figures (at
+    1 px a little better: its refinement is not OpenCV's)."""
     dataset, official = fox
     seen = []
     solve = evaluation.run.estimate_pose
@@ -175,8 +176,10 @@ def test_lo_ransac_run_records_its_solver_and_keeps_the_oracle(fox, monkeypatch)
     assert seen and all(options == LO_RANSAC.options() for options in seen)
     assert len(seen) == run["n_queries"] - run["failed"] == official["topk"]["1"]["n_queries"]
     assert run["ransac"] == LO_RANSAC.options()
-    np.testing.assert_allclose([run["auc_px"][k] for k in ("1", "5", "10")],
-                               official["topk"]["1"]["reproj_auc_1_5_10_px"], atol=1.0)
+    reference_auc = official["topk"]["1"]["reproj_auc_1_5_10_px"]
+    np.testing.assert_allclose([run["auc_px"][k] for k in ("5", "10")], reference_auc[1:],
+                               atol=0.5)
+    assert run["auc_px"]["1"] >= reference_auc[0] - 0.5
     assert ", RANSAC colmap 10000" in evaluation.results_table({"runs": [run]})
     # Results written before the setting existed are protocol runs.
     older = {key: value for key, value in run.items() if key != "ransac"}

@@ -320,15 +320,27 @@ def test_moving_average_needs_its_state():
 
 
 # ----------------------------------------------------------------- work directory
-def test_a_run_with_a_moving_average_validates_and_exports_it(tmp_path):
+def test_a_run_with_a_moving_average_validates_and_exports_it(tmp_path, monkeypatch):
     """train() with train.ema_decay: the resumed checkpoint holds the average beside the
     parameters, the logged validation is the average's and the export is the best
-    step's average."""
+    step's average. (The same run validates with COLMAP's LO-RANSAC,
+    train.validation_ransac, which must reach every validation PnP call.)"""
+    seen = []
+    solve = pose_lib.estimate_pose
+
+    def recording(*args, **options):
+        seen.append(options)
+        return solve(*args, **options)
+
+    monkeypatch.setattr(pose_lib, "estimate_pose", recording)
+    lo = pose_lib.RansacSettings.for_method("colmap", 200)
     config = tiny_experiment(4, 2)
-    config = dataclasses.replace(config, train=dataclasses.replace(config.train,
-                                                                   ema_decay=EMA_DECAY))
+    config = dataclasses.replace(config, train=dataclasses.replace(
+        config.train, ema_decay=EMA_DECAY, validation_ransac=lo))
     one_device = jax.devices()[:1]
     result = training.train(config, tmp_path, progress=False, devices=one_device)
+    assert len(seen) == 4          # two validations of the two samples
+    assert all(options == lo.options() for options in seen)
     manager = orbax_io.make_checkpoint_manager(tmp_path / "checkpoints",
                                                keep_best_metric="val_loss")
     with manager:
@@ -603,28 +615,6 @@ def test_validation_reports_each_scene_and_their_mean():
     assert ranked["val_protocol_auc_5px_synthetic1"] == 0.0
     assert ranked["val_protocol_scene_mean_auc_5px"] == pytest.approx(
         row["val_scene_mean_auc_5px"])
-
-
-def test_validation_solves_with_the_configured_ransac(tmp_path, monkeypatch):
-    """train.validation_ransac reaches every validation PnP call of a run (here COLMAP's
-    LO-RANSAC), and the figures it gives land in metrics.jsonl."""
-    seen = []
-    solve = pose_lib.estimate_pose
-
-    def recording(*args, **options):
-        seen.append(options)
-        return solve(*args, **options)
-
-    monkeypatch.setattr(pose_lib, "estimate_pose", recording)
-    base = tiny_experiment(2, 2)
-    lo = pose_lib.RansacSettings.for_method("colmap", 200)
-    config = dataclasses.replace(base, train=dataclasses.replace(base.train,
-                                                                 validation_ransac=lo))
-    training.train(config, tmp_path, progress=False)
-    assert len(seen) == 2          # the two validation samples, once
-    assert all(options == lo.options() for options in seen)
-    (row,) = [r for r in _rows(tmp_path / "metrics.jsonl") if "val_loss" in r]
-    assert "val_auc_5px" in row
 
 
 # ------------------------------------------------------------------ learning (slow)
