@@ -418,7 +418,9 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
 
     Returns val_loss, val_loss_m, val_loss_or, val_cls_precision, val_cls_recall (means
     over the samples with a finite loss), val_auc_{1,5,10}px (percent), val_R_err_q{25,
-    50,75} (deg), val_t_err_q{25,50,75}, val_failed, val_n_queries, val_n_nonfinite.
+    50,75} (deg), val_t_err_q{25,50,75}, val_failed, val_n_queries, val_n_nonfinite,
+    val_match_precision (the share of accepted matches that are ground-truth pairs; per
+    scene as val_match_precision_<scene> with two or more scenes).
     With `scene_of` (sample index -> validation scene) naming two or more scenes, also
     val_auc_5px_<scene> per scene and val_scene_mean_auc_5px, their mean (every scene
     counts the same, however many queries it has). With `rank_of` (sample index -> the
@@ -441,12 +443,14 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
             for b in np.flatnonzero(valid):
                 i3d, i2d = _accepted_matches(out, b)
                 future = pool.submit(batch["pts2d"][b, i2d], batch["pts3d_world"][b, i3d])
-                futures.append((batch, out, b, future, len(i3d)))
-        records = [_sample_record(batch, out, b, future.result(), n_matches,
-                                  scene_of(int(batch["index"][b])) if scene_of else "val")
-                   for batch, out, b, future, n_matches in futures]
+                n_correct = int(np.asarray(batch["matches_bin"])[b, i3d, i2d].sum())
+                futures.append((batch, out, b, future, len(i3d), n_correct))
+        records = [dict(_sample_record(batch, out, b, future.result(), n_matches,
+                                       scene_of(int(batch["index"][b])) if scene_of else "val"),
+                        n_correct=n_correct)
+                   for batch, out, b, future, n_matches, n_correct in futures]
         ranks = [rank_of(int(batch["index"][b])) if rank_of else 1
-                 for batch, _, b, _, _ in futures]
+                 for batch, _, b, *_ in futures]
     row = {f"val_{key}": value / max(n_finite, 1) for key, value in sums.items()}
     if n_finite == 0:
         row["val_loss"] = math.inf
@@ -459,6 +463,16 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
     row.update(val_failed=summary["failed"], val_n_queries=summary["n_queries"],
                val_n_nonfinite=n_nonfinite)
     scenes = sorted({record["scene"] for record in records})
+
+    def match_precision(chosen: list) -> float:
+        # Accepted matches that are ground-truth pairs: what RANSAC has to work with,
+        # steadier than the AUC, which turns on a few queries.
+        return (sum(r["n_correct"] for r in chosen) / max(sum(r["n_matches"] for r in chosen), 1))
+
+    row["val_match_precision"] = match_precision(records)
+    if len(scenes) > 1:
+        row.update({f"val_match_precision_{scene}": match_precision(
+            [r for r in records if r["scene"] == scene]) for scene in scenes})
 
     def per_scene_auc(prefix: str, chosen: list) -> None:
         aucs = [metrics_lib.summarize([r for r in chosen if r["scene"] == scene])[

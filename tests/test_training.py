@@ -604,6 +604,10 @@ def test_validation_reports_each_scene_and_their_mean():
     assert row["val_auc_5px"] == pytest.approx(row["val_auc_5px_synthetic0"] / 2)
     assert row["val_n_queries"] == 4
     assert "val_protocol_scene_mean_auc_5px" not in row     # every entry at rank 1
+    # Every accepted pair is a ground-truth pair; the second scene accepts none.
+    assert row["val_match_precision"] == 1.0
+    assert row["val_match_precision_synthetic0"] == 1.0
+    assert row["val_match_precision_synthetic1"] == 0.0
 
     # The second entry's samples as rank-2 pairs: the protocol figures score the first
     # entry's samples alone (the second scene has none: 0).
