@@ -48,8 +48,13 @@ def test_fox_oracle_reproduces_the_reference(fox, merge, topk):
     # Sample construction (merging, subsampling with the reference's generator) is exact.
     for key in ("n2d", "n3d", "n_gt", "n_matches"):
         assert [q[key] for q in queries] == reference[key], key
-    # The oracle's matches are the ground truth: every one is correct.
+    # The oracle's matches are the ground truth: every one is correct, and most are RANSAC
+    # inliers (within the ground truth's threshold of the true pose, and so of the
+    # estimated one for most: 65-100 % on fox).
     assert [q["n_correct"] for q in queries] == reference["n_matches"]
+    for q in queries:
+        if q["success"]:
+            assert 0.5 * q["n_matches"] <= q["n_inliers"] <= q["n_matches"], q["name"]
     assert run["ransac"] == PROTOCOL_RANSAC.options()
     assert run["mean_n2d"] == pytest.approx(reference["mean_n2d"])
     assert run["mean_n3d"] == pytest.approx(reference["mean_n3d"])

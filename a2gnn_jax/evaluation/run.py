@@ -224,7 +224,8 @@ def score_query(query: _QueryMatches, match_ms: float,
                   R_err=None, t_err=None, reproj_err_px=math.inf,
                   n2d=len(query.pts2d), n3d=len(query.pts3d_world), n_gt=len(query.gt_i3d),
                   n_matches=len(query.est_i3d), n_correct=_num_correct(query),
-                  reason=pose.reason, time_ms={"match": match_ms, "pnp_ransac": pnp_ms})
+                  n_inliers=int(pose.inliers.sum()), reason=pose.reason,
+                  time_ms={"match": match_ms, "pnp_ransac": pnp_ms})
     if pose.success:
         record["R_err"] = float(metrics.rotation_error_deg(query.R, pose.R))
         record["t_err"] = float(metrics.translation_error(query.t, pose.t))
@@ -357,7 +358,7 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
                        "R_err": _json_float(r["R_err"]), "t_err": _json_float(r["t_err"]),
                        "reproj_err_px": _json_float(r["reproj_err_px"]), "n2d": r["n2d"],
                        "n3d": r["n3d"], "n_gt": r["n_gt"], "n_matches": r["n_matches"],
-                       "n_correct": r["n_correct"]}
+                       "n_correct": r["n_correct"], "n_inliers": r["n_inliers"]}
                       for r in records],
     }
 
