@@ -26,7 +26,7 @@ import dataclasses
 import pathlib
 import sys
 
-from a2gnn_jax import cli, merging, pose
+from a2gnn_jax import cli, merging
 
 # The shipped weights live in the repository, wherever the command is run from.
 REPO_ROOT = pathlib.Path(__file__).resolve().parent
@@ -53,12 +53,7 @@ def parse_args(argv):
     parser.add_argument("--outlier-rates", type=cli.unit_interval, nargs="*", default=[])
     parser.add_argument("--or-threshold", type=cli.unit_interval, default=None,
                         help="outlier-classifier threshold (default: the model config's, 0.5)")
-    parser.add_argument("--pose-solver", choices=pose.METHODS, default="ap3p",
-                        help="PnP-RANSAC: ap3p (OpenCV, the reference's protocol), colmap "
-                             "(pycolmap's LO-RANSAC, as hloc) or poselib (optional package)")
-    parser.add_argument("--ransac-iterations", type=cli.positive_int, default=None,
-                        help="RANSAC trials (default: 1000 for ap3p, the protocol; 10000 for "
-                             "colmap and poselib)")
+    cli.add_ransac_arguments(parser, default_method="ap3p")
     parser.add_argument("--oracle", action="store_true", help="evaluate ground-truth matches")
     parser.add_argument("--sift", action="store_true", help="evaluate SIFT mutual nearest neighbours")
     parser.add_argument("--no-baselines", action="store_true",
@@ -144,7 +139,7 @@ def main(argv=None) -> int:
     settings = evaluation.RunSettings(
         batch_size=args.batch_size, num_threads=args.threads,
         retrieval_rank=args.retrieval_rank,
-        ransac=pose.RansacSettings.for_method(args.pose_solver, args.ransac_iterations))
+        ransac=cli.ransac_settings(args))
     if args.seed is not None:
         settings = dataclasses.replace(settings, seed=args.seed)
     # Each finished run is written at once (a later failure keeps it); plots at the end.

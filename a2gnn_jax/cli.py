@@ -58,6 +58,24 @@ def unit_interval(text: str) -> float:
     return value
 
 
+def add_ransac_arguments(parser: argparse.ArgumentParser, default_method: str) -> None:
+    """`--pose-solver` and `--ransac-iterations` (read back with `ransac_settings`)."""
+    from a2gnn_jax import pose    # deferred: OpenCV
+    parser.add_argument("--pose-solver", choices=pose.METHODS, default=default_method,
+                        help="PnP-RANSAC: ap3p (OpenCV, the reference's evaluation "
+                             "protocol), colmap (pycolmap's LO-RANSAC, as hloc) or poselib "
+                             "(optional package) (default: %(default)s)")
+    parser.add_argument("--ransac-iterations", type=positive_int, default=None,
+                        help="RANSAC trials (default: 1000 for ap3p, the protocol; 10000 for "
+                             "colmap and poselib)")
+
+
+def ransac_settings(args: argparse.Namespace):
+    """The `pose.RansacSettings` of the `add_ransac_arguments` flags."""
+    from a2gnn_jax import pose
+    return pose.RansacSettings.for_method(args.pose_solver, args.ransac_iterations)
+
+
 def debug_requested(argv: Sequence[str]) -> bool:
     return DEBUG_FLAG in argv or os.environ.get(DEBUG_ENV, "") not in ("", "0")
 

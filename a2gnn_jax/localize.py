@@ -898,13 +898,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="classifier probability above which a match is accepted "
                              "(default: the checkpoint's model.match_threshold; 0: every "
                              "pair of the mutual assignment), as evaluate's --or-threshold")
-    parser.add_argument("--pose-solver", choices=pose_lib.METHODS, default=DEFAULT_RANSAC.method,
-                        help="PnP-RANSAC: colmap (pycolmap's LO-RANSAC, as hloc; the "
-                             "default), ap3p (OpenCV, the reference's evaluation protocol) or "
-                             "poselib (optional package)")
-    parser.add_argument("--ransac-iterations", type=positive_int, default=None,
-                        help="RANSAC trials (default: 10000 for colmap and poselib, 1000 for "
-                             "ap3p as the protocol)")
+    cli.add_ransac_arguments(parser, default_method=DEFAULT_RANSAC.method)
     parser.add_argument("--min-inliers", type=positive_int,
                         default=AcceptanceRule.min_inliers,
                         help="RANSAC inliers a pose needs to be reported as localised "
@@ -1088,7 +1082,7 @@ def run(args: argparse.Namespace) -> int:
     matcher = Matcher(params, config, args.batch_size, args.match_threshold,
                       database_cache=cache)
     acceptance = AcceptanceRule(args.min_inliers, args.min_inlier_ratio)
-    ransac = pose_lib.RansacSettings.for_method(args.pose_solver, args.ransac_iterations)
+    ransac = cli.ransac_settings(args)
     results = []
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
         results.append(localize_query(path, localization_map, matcher, pairs, args.topk,

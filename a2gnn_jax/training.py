@@ -469,18 +469,16 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
         # steadier than the AUC, which turns on a few queries.
         return (sum(r["n_correct"] for r in chosen) / max(sum(r["n_matches"] for r in chosen), 1))
 
-    row["val_match_precision"] = match_precision(records)
-    if len(scenes) > 1:
-        row.update({f"val_match_precision_{scene}": match_precision(
-            [r for r in records if r["scene"] == scene]) for scene in scenes})
-
     def per_scene_auc(prefix: str, chosen: list) -> None:
         aucs = [metrics_lib.summarize([r for r in chosen if r["scene"] == scene])[
             "auc_px"]["5"] for scene in scenes]
         row.update({f"{prefix}auc_5px_{scene}": value for scene, value in zip(scenes, aucs)})
         row[f"{prefix}scene_mean_auc_5px"] = float(np.mean(aucs))
 
+    row["val_match_precision"] = match_precision(records)
     if len(scenes) > 1:
+        row.update({f"val_match_precision_{scene}": match_precision(
+            [r for r in records if r["scene"] == scene]) for scene in scenes})
         per_scene_auc("val_", records)
     if any(rank > 1 for rank in ranks):
         per_scene_auc("val_protocol_",
