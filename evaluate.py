@@ -54,6 +54,7 @@ def parse_args(argv):
     parser.add_argument("--or-threshold", type=cli.unit_interval, default=None,
                         help="outlier-classifier threshold (default: the model config's, 0.5)")
     cli.add_ransac_arguments(parser, default_method="ap3p")
+    cli.add_query_rolls_argument(parser)
     parser.add_argument("--oracle", action="store_true", help="evaluate ground-truth matches")
     parser.add_argument("--sift", action="store_true", help="evaluate SIFT mutual nearest neighbours")
     parser.add_argument("--no-baselines", action="store_true",
@@ -125,7 +126,8 @@ def main(argv=None) -> int:
         label = str(checkpoint) + ("" if args.precision == "float32" else f" [{args.precision}]")
         matchers.append(evaluation.NetworkMatcher(params, config, label=label,
                                                   database_cache=cache,
-                                                  threshold=args.or_threshold))
+                                                  threshold=args.or_threshold,
+                                                  query_rolls_deg=args.query_rolls))
     baselines = bool(args.checkpoint) and not args.no_baselines
     if args.oracle or baselines:
         matchers.append(evaluation.OracleMatcher())

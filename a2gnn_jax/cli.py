@@ -76,6 +76,27 @@ def ransac_settings(args: argparse.Namespace):
     return pose.RansacSettings.for_method(args.pose_solver, args.ransac_iterations)
 
 
+class _DistinctAngles(argparse.Action):
+    """Stores a list of finite angles, refusing repeats (each would be a wasted pass)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if len(set(values)) != len(values):
+            parser.error(f"{option_string}: the angles {values} repeat one")
+        setattr(namespace, self.dest, list(values))
+
+
+def add_query_rolls_argument(parser: argparse.ArgumentParser,
+                             default: Sequence[float] = ()) -> None:
+    """`--query-rolls DEG [DEG ...]`: the network's test-time rolls of the query
+    (`evaluation.NetworkMatcher`'s `query_rolls_deg`); `--query-rolls` alone: none."""
+    shown = " ".join(f"{angle:g}" for angle in default) or "none, one plain pass"
+    parser.add_argument("--query-rolls", type=finite_float, nargs="*", default=list(default),
+                        action=_DistinctAngles, metavar="DEG",
+                        help="test-time augmentation: run the network once per angle on the "
+                             "query rolled about its optical axis by it and keep the union "
+                             f"of the matches (default: {shown})")
+
+
 def debug_requested(argv: Sequence[str]) -> bool:
     return DEBUG_FLAG in argv or os.environ.get(DEBUG_ENV, "") not in ("", "0")
 

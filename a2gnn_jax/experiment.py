@@ -100,6 +100,9 @@ class DataConfig:
     random_topk: bool = False
     # Training only: per-sample changes of the query photo's colours (data/augment.py).
     color_jitter: ColorJitter = ColorJitter()
+    # Training only: each sample's query camera rolls by up to this many degrees about
+    # its optical axis (data/query_roll.py; 0: off).
+    query_roll_deg: float = 0.0
     # Pad sizes; every (N bucket, M bucket) pair compiles the train step once, so keep
     # the training buckets few. Validation samples (all keypoints) use val_buckets.
     buckets: tuple[int, ...] = (1024,)

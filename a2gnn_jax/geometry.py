@@ -122,3 +122,22 @@ def reprojection_errors_normalized(bv2d, xyz, R, t):
     xp = array_module(bv2d, xyz, R, t)
     projected, _ = bearing_vectors_of_world_points(xyz, R, t)
     return xp.sqrt(xp.sum((bv2d - projected) ** 2, axis=-1))
+
+
+def roll_rotation(angle_deg: float) -> np.ndarray:
+    """(3, 3) float64 rotation of a camera about its optical axis by `angle_deg`.
+
+    A camera rolled by it sees the bearing vector (x, y) at `roll_rotation[:2, :2] @
+    (x, y)` (z is unchanged, so the first two components of the rotated 3-vector are
+    the new bearing vector) and has the pose `(roll @ R, roll @ t)`.
+    """
+    angle = np.radians(float(angle_deg))
+    cos, sin = np.cos(angle), np.sin(angle)
+    return np.array([[cos, -sin, 0.0], [sin, cos, 0.0], [0.0, 0.0, 1.0]])
+
+
+def roll_bearing_vectors(bearings, angle_deg: float):
+    """(..., n, 2) bearing vectors as the camera rolled by `angle_deg` sees them
+    (`roll_rotation`), in the dtype of `bearings`."""
+    rotation = roll_rotation(angle_deg)[:2, :2].astype(bearings.dtype)
+    return bearings @ rotation.T

@@ -85,6 +85,7 @@ DEFAULT_TOPK = 10
 # hloc's solver: a matcher's matches on a hard query can be under 10 % inliers, where the
 # reference's 1000 AP3P trials find the pose only by luck (docs/results.md).
 DEFAULT_RANSAC = pose_lib.LO_RANSAC
+DEFAULT_QUERY_ROLLS: tuple[float, ...] = ()
 DEFAULT_BATCH_SIZE = 8
 DEFAULT_MERGE = "mutual"
 # The detection recipe of the released GoMatch / DGC-GNN files (no record beside them).
@@ -527,11 +528,12 @@ class Matcher:
 
     def __init__(self, params, config: ModelConfig, batch_size: int = DEFAULT_BATCH_SIZE,
                  threshold: Optional[float] = None,
-                 buckets: Sequence[int] = DEFAULT_BUCKETS, database_cache=None):
+                 buckets: Sequence[int] = DEFAULT_BUCKETS, database_cache=None,
+                 query_rolls_deg: Sequence[float] = ()):
         if batch_size < 1:
             raise ValueError(f"Matcher: batch_size must be >= 1, got {batch_size}")
         self.network = evaluation.NetworkMatcher(params, config, "localize", threshold,
-                                                 database_cache)
+                                                 database_cache, query_rolls_deg)
         self.config = config
         self.threshold = self.network.threshold
         self.batch_size = batch_size
@@ -899,6 +901,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "(default: the checkpoint's model.match_threshold; 0: every "
                              "pair of the mutual assignment), as evaluate's --or-threshold")
     cli.add_ransac_arguments(parser, default_method=DEFAULT_RANSAC.method)
+    cli.add_query_rolls_argument(parser, DEFAULT_QUERY_ROLLS)
     parser.add_argument("--min-inliers", type=positive_int,
                         default=AcceptanceRule.min_inliers,
                         help="RANSAC inliers a pose needs to be reported as localised "
@@ -1080,7 +1083,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     matcher = Matcher(params, config, args.batch_size, args.match_threshold,
-                      database_cache=cache)
+                      database_cache=cache, query_rolls_deg=args.query_rolls)
     acceptance = AcceptanceRule(args.min_inliers, args.min_inlier_ratio)
     ransac = cli.ransac_settings(args)
     results = []

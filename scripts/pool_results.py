@@ -10,7 +10,8 @@ docs/results.md) and the AUC of all queries pooled (what training validation ran
 checkpoints by). Rows of several folders with the same checkpoint name and top-k merge;
 a scene met twice for the same row (the oracle / SIFT rows of every folder) counts once.
 Runs of `evaluate.py --pose-solver` other than the protocol's get rows "NAME (RANSAC
-colmap 10000)"; runs of `evaluate.py --retrieval-rank R` (R > 1) rows "NAME (from rank R)";
+colmap 10000)", runs of `evaluate.py --query-rolls` rows "NAME (rolls -12/0/12)"; runs of
+`evaluate.py --retrieval-rank R` (R > 1) rows "NAME (from rank R)";
 `--pool-ranks` pools every rank of a scene into one row instead (more (query, image)
 pairs per scene: the lower-noise figure that `configs/real_a2gnn.yaml` validates with).
 """
@@ -27,7 +28,7 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
 from a2gnn_jax import metrics  # noqa: E402
-from a2gnn_jax.evaluation.report import ransac_label  # noqa: E402
+from a2gnn_jax.evaluation.report import ransac_label, rolls_label  # noqa: E402
 
 
 def collect(out_dirs, labels: dict, pool_ranks: bool = False) -> dict:
@@ -36,6 +37,9 @@ def collect(out_dirs, labels: dict, pool_ranks: bool = False) -> dict:
     table: dict = {}
     for out_dir in out_dirs:
         path = pathlib.Path(out_dir) / "results.json"
+        if not path.is_file():
+            raise SystemExit(f"error: {out_dir}: no results.json (not an evaluate.py --out "
+                             "folder)")
         results = json.loads(path.read_text())
         for run in results["runs"]:
             name = labels.get(run["checkpoint"], run["checkpoint"])
@@ -44,6 +48,8 @@ def collect(out_dirs, labels: dict, pool_ranks: bool = False) -> dict:
                 name = f"{name} (merge {run['merge']})"
             if ransac_label(run):
                 name = f"{name} (RANSAC {ransac_label(run)})"
+            if rolls_label(run):
+                name = f"{name} (rolls {rolls_label(run)})"
             rank = int(run.get("retrieval_rank", 1))
             if rank != 1 and not pool_ranks:
                 name = f"{name} (from rank {rank})"

@@ -284,6 +284,22 @@ def test_network_run_writes_every_output(network_run):
     assert "| random_init | 1 | after |" in (out / "results.md").read_text()
 
 
+def test_query_rolls_are_recorded_and_add_matches(network_run):
+    """The same network with rolls (tests/test_matcher_rolls.py checks the union itself):
+    the run names them, the table shows them, and no query has fewer matches."""
+    params, settings = network_run["params"], network_run["settings"]
+    rolled = evaluation.evaluate_run(
+        evaluation.NetworkMatcher(params, TINY, label="rolled", query_rolls_deg=(-10.0, 0.0, 10.0)),
+        network_run["dataset"], dataclasses.replace(settings, topk=1), progress=False)
+    plain = network_run["results"]["runs"][0]
+    assert plain["query_rolls_deg"] == [] and rolled["query_rolls_deg"] == [-10.0, 0.0, 10.0]
+    counts = [(r["n_matches"], p["n_matches"]) for r, p in zip(rolled["per_query"],
+                                                               plain["per_query"])]
+    assert all(r >= p for r, p in counts) and sum(r for r, _ in counts) > sum(p for _, p in counts)
+    table = evaluation.results_table({"runs": [plain, rolled]})
+    assert "| rolled | 1 | after, rolls -10/0/10 |" in table and table.count("rolls") == 1
+
+
 @pytest.fixture(scope="module")
 def first_group(network_run):
     """The run's first top-1 batch (2 queries) and the full model's outputs on it (one compile)."""
@@ -382,7 +398,8 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
 @pytest.mark.parametrize("bad", [["--topk", "1", "0"], ["--or-threshold", "nan"],
                                  ["--outlier-rates", "2"], ["--batch-size", "0"],
                                  ["--seed", "-1"], ["--pose-solver", "epnp"],
-                                 ["--ransac-iterations", "0"]])
+                                 ["--ransac-iterations", "0"], ["--query-rolls", "nan"],
+                                 ["--query-rolls", "5", "-5", "5"]])
 def test_bad_arguments_are_refused_before_any_query(tmp_path, capsys, bad):
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as exit_info:

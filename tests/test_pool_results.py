@@ -16,7 +16,7 @@ pool_results = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(pool_results)
 
 
-def _write_run(folder, rank, errors, ransac=None):
+def _write_run(folder, rank, errors, ransac=None, rolls=None):
     """An evaluate.py results.json with one run of `model` on scene "castle"."""
     folder.mkdir()
     per_query = [{"scene": "castle", "name": f"q{i}", "success": error is not None,
@@ -25,6 +25,8 @@ def _write_run(folder, rank, errors, ransac=None):
            "per_query": per_query}
     if ransac is not None:
         run["ransac"] = ransac
+    if rolls is not None:
+        run["query_rolls_deg"] = rolls
     (folder / "results.json").write_text(json.dumps({"runs": [run]}))
     return str(folder)
 
@@ -61,3 +63,18 @@ def test_runs_of_another_ransac_get_their_own_rows(tmp_path, capsys):
     assert sorted(rows) == ["model", "model (RANSAC colmap 10000)"]
     assert rows["model"][2].split("/")[1] == "0.0"
     assert rows["model (RANSAC colmap 10000)"][2].split("/")[1] == "90.0"
+
+
+def test_runs_with_query_rolls_get_their_own_rows(tmp_path, capsys):
+    plain = _write_run(tmp_path / "plain", 1, [None], rolls=[])
+    rolled = _write_run(tmp_path / "rolled", 1, [1.0], LO_RANSAC.options(), rolls=[-12, 0, 12])
+    assert pool_results.main([plain, rolled]) == 0
+    rows = _rows(capsys)
+    assert sorted(rows) == ["model", "model (RANSAC colmap 10000) (rolls -12/0/12)"]
+    assert rows["model (RANSAC colmap 10000) (rolls -12/0/12)"][2].split("/")[1] == "90.0"
+
+
+def test_a_folder_without_results_is_a_clear_error(tmp_path):
+    (tmp_path / "run.log").write_text("not a folder")
+    with pytest.raises(SystemExit, match="run.log: no results.json"):
+        pool_results.main([str(tmp_path / "run.log")])

@@ -15,7 +15,8 @@ needs). Two kinds and their mix:
 
 `build_source(source_configs, data_config, mode, seed)` builds the source of an
 experiment's `data.train` / `data.val` list (training samples through
-`augment.ColorJitterSource` when `data.color_jitter` is on).
+`augment.ColorJitterSource` when `data.color_jitter` is on, `query_roll.QueryRollSource`
+when `data.query_roll_deg` is).
 """
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ import numpy as np
 from a2gnn_jax.config import ConfigError
 from a2gnn_jax.data import gomatch_format, scene_store
 from a2gnn_jax.data.augment import ColorJitterSource
+from a2gnn_jax.data.query_roll import QueryRollSource
 from a2gnn_jax.data.records import Sample, Scene
 from a2gnn_jax.data.samples import build_sample, from_retrieval_rank
 
@@ -307,4 +309,10 @@ def build_source(source_configs: Sequence, data_config, mode: str, seed: int,
         source = MixedSource(sources, [config.weight for config in source_configs],
                              num_samples=num_samples, seed=seed)
     jitter = data_config.color_jitter
-    return ColorJitterSource(source, jitter) if jitter.enabled else source
+    if jitter.enabled:
+        source = ColorJitterSource(source, jitter)
+    if data_config.query_roll_deg < 0:
+        raise ConfigError(f"data.query_roll_deg={data_config.query_roll_deg}: must be >= 0")
+    if data_config.query_roll_deg:
+        source = QueryRollSource(source, data_config.query_roll_deg)
+    return source

@@ -1,7 +1,8 @@
 """The matchers of the benchmark and the network's parts.
 
 Matchers: `NetworkMatcher` (our A2GNN module; accepted = outlier-classifier probability
-above a threshold, 0 meaning every pair of the mutual assignment), `OracleMatcher` (the
+above a threshold, 0 meaning every pair of the mutual assignment; optionally the union
+over copies of the query rolled about its optical axis), `OracleMatcher` (the
 ground-truth matches) and `DescriptorMatcher` (mutual nearest neighbours of L2-normalised
 SIFT descriptors, the reference's `VisDescMatcher` with its mutual assignment).
 
@@ -23,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from a2gnn_jax import matching
+from a2gnn_jax import geometry, matching
 from a2gnn_jax import model as model_lib
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.convert import load_any_checkpoint
@@ -99,9 +100,27 @@ def _accepted_cells(match_probs: jax.Array, threshold: float) -> tuple[jax.Array
     return accepted, jnp.where(accepted, jnp.maximum(inner, 1e-30), 0.0)
 
 
+def check_query_rolls(rolls_deg: Sequence[float]) -> tuple[float, ...]:
+    """The roll angles as a tuple of distinct finite degrees (empty: one plain pass)."""
+    rolls = tuple(float(angle) for angle in rolls_deg)
+    if not all(np.isfinite(rolls)) or len(set(rolls)) != len(rolls):
+        raise ValueError(f"query rolls {list(rolls_deg)}: expected distinct finite angles "
+                         "in degrees")
+    return rolls
+
+
 class NetworkMatcher:
     """Our A2GNN module with given parameters; a match = a mutual-assignment pair whose
     outlier-classifier probability exceeds `threshold` (threshold <= 0: every pair).
+
+    `query_rolls_deg` (test-time augmentation; default none, the reference's single
+    pass): the network runs once per angle on the query's bearing vectors rotated by it
+    (`geometry.roll_bearing_vectors`: what the camera rolled about its optical axis by
+    that angle would see; the ground truth and the 3D side do not change), and the
+    accepted cells are the union over the angles, each with its highest probability.
+    The network is not roll-invariant, so each pass finds partly other matches; PnP
+    still runs on the original keypoints. Costs one query-side pass per angle (the
+    database side is the same in every pass and is computed once).
 
     With a `database_cache` (`database_cache.DatabaseCache` of the same parameters and
     config) the database images' part of the network comes from the cache (computed
@@ -112,7 +131,8 @@ class NetworkMatcher:
     network = True
 
     def __init__(self, params, config: ModelConfig, label: str,
-                 threshold: Optional[float] = None, database_cache=None):
+                 threshold: Optional[float] = None, database_cache=None,
+                 query_rolls_deg: Sequence[float] = ()):
         self.params = params
         self.config = config
         self.label = label
@@ -120,12 +140,25 @@ class NetworkMatcher:
         if database_cache is not None and database_cache.config != config:
             raise ValueError(f"{label}: the database cache was made for another model config")
         self.database_cache = database_cache
+        self.query_rolls_deg = check_query_rolls(query_rolls_deg)
         module = model_lib.A2GNN(config)
         threshold_value = self.threshold
+        rolls = self.query_rolls_deg or (None,)
 
         def forward(params, inputs, database_state):
-            outputs = model_lib.apply_matcher(module, {"params": params}, inputs, database_state)
-            return _accepted_cells(outputs["match_probs"], threshold_value)
+            if len(rolls) > 1 and database_state is None:    # the same in every pass
+                database_state = module.apply({"params": params}, inputs,
+                                              method="encode_database")
+            accepted = scores = None
+            for angle in rolls:
+                rolled = inputs if angle is None else {
+                    **inputs, "pts2d": geometry.roll_bearing_vectors(inputs["pts2d"], angle)}
+                outputs = model_lib.apply_matcher(module, {"params": params}, rolled,
+                                                  database_state)
+                accepted_k, scores_k = _accepted_cells(outputs["match_probs"], threshold_value)
+                accepted = accepted_k if accepted is None else accepted | accepted_k
+                scores = scores_k if scores is None else jnp.maximum(scores, scores_k)
+            return accepted, scores
 
         self._forward = _CompiledByShape(forward)
         self.stages = stage_functions(config)
@@ -157,7 +190,8 @@ class NetworkMatcher:
         return np.asarray(accepted), np.asarray(scores)
 
     def time_stages(self, batch: dict, repeats: int = 1) -> dict[str, float]:
-        """Wall time (ms, per batch) of each network stage and of the whole network."""
+        """Wall time (ms, per batch) of each network stage and of the whole network, for
+        one pass (with query rolls, `match` makes one query-side pass per angle)."""
         inputs = self.inputs(batch)
         params = self.params
         encoder, attention, transport, rejection = self.stages

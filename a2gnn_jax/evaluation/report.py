@@ -44,6 +44,11 @@ def ransac_label(run: dict) -> str:
     return (RansacSettings(**run["ransac"]) if run.get("ransac") else PROTOCOL_RANSAC).describe()
 
 
+def rolls_label(run: dict) -> str:
+    """"-12/0/12" for a run with query rolls (evaluate.py --query-rolls), else ""."""
+    return "/".join(f"{angle:g}" for angle in run.get("query_rolls_deg") or ())
+
+
 def results_table(results: dict) -> str:
     """The runs as a markdown table (also what the terminal shows)."""
     header = ("| checkpoint | topk | merge | queries | failed | AUC 1/5/10 px | R err q25/50/75 deg "
@@ -59,6 +64,7 @@ def results_table(results: dict) -> str:
         merge += (f", from rank {run['retrieval_rank']}"
                   if run.get("retrieval_rank", 1) != 1 else "")
         merge += f", RANSAC {ransac_label(run)}" if ransac_label(run) else ""
+        merge += f", rolls {rolls_label(run)}" if rolls_label(run) else ""
         correct = run.get("mean_correct_matches")
         matches = _fmt(run["mean_matches"], 1) + ("" if correct is None else f" ({correct:.1f})")
         lines.append("| " + " | ".join([

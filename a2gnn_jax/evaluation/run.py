@@ -58,7 +58,8 @@ TIMING_METHOD = (
     "CPU). stages_ms: encoder / attention / ot / "
     "outlier_rejection from the four network stages jitted separately and timed on the first "
     f"{TIMING_BATCHES} batches (per query), network_isolated = the whole network timed the same "
-    "way; pnp_ransac = mean host PnP-RANSAC + refinement time per query (thread pool).")
+    "way, one pass even with query rolls (ms_per_query has them all); pnp_ransac = mean host "
+    "PnP-RANSAC + refinement time per query (thread pool).")
 
 
 # ----------------------------------------------------------------------------- settings
@@ -335,6 +336,7 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
         "ransac": settings.ransac.options(),
         "outlier_rate": settings.outlier_rate,
         "or_threshold": getattr(matcher, "threshold", None),
+        "query_rolls_deg": list(getattr(matcher, "query_rolls_deg", ())),
         "precision": matcher.config.compute_dtype if matcher.network else None,
         "n_queries": summary["n_queries"],
         "failed": summary["failed"],
