@@ -30,6 +30,10 @@ taken from a warm per-map cache (`database_cache`: `encode_database` computed on
 the timed runs, not timed), as localisation against a prepared map runs; the per-stage
 split is then skipped (the stages are those of the uncached network), and the result
 records the cache's size per database image (`cache_bytes_per_image`).
+`--query-rolls -12 0 12` times the test-time query rolls (`evaluation.match_with_rolls`:
+one query-side pass per angle, the database side once, the accepted cells the
+evaluation consumes); the stage split and the GFLOP/s figures (counted for one pass)
+are then skipped.
 
 `--train` times the training step instead: `training.make_train_step` (gradient of
 `losses.total_loss` over the model, Adam update), batch `--batch` (default 16) in
@@ -329,17 +333,24 @@ def measure_inference(spec: dict) -> dict:
         # What `database_cache.Entry` keeps per image: desc3d and knn_idx at n points.
         cache_bytes = n3d * (config.feature_dim + config.num_neighbors) * 4
 
+    rolls = tuple(spec.get("query_rolls") or ())
     start = time.perf_counter()
-    # What the evaluation consumes (`evaluation.NetworkMatcher`): `match_probs` only,
-    # so XLA drops the other outputs, as it does there.
-    forward = jax.jit(lambda p, b, s: model_lib.apply_matcher(module, {"params": p}, b, s)[
-        "match_probs"]).lower(params, inputs, database_state).compile()
+    if rolls:
+        from a2gnn_jax.evaluation import match_with_rolls
+        forward = jax.jit(lambda p, b, s: match_with_rolls(
+            module, p, b, s, rolls, config.match_threshold)).lower(
+                params, inputs, database_state).compile()
+    else:
+        # What the evaluation consumes (`evaluation.NetworkMatcher`): `match_probs` only,
+        # so XLA drops the other outputs, as it does there.
+        forward = jax.jit(lambda p, b, s: model_lib.apply_matcher(module, {"params": p}, b, s)[
+            "match_probs"]).lower(params, inputs, database_state).compile()
     compile_s = time.perf_counter() - start
     calls = {"forward": lambda: forward(params, inputs, database_state)}
     _timed_runs(calls["forward"], 0, max(spec["warmup"], 1))
     # Before the stage functions compile: the forward pass's own peak.
     peak_rss_mb = _peak_rss_mb()
-    if spec["stages"] and not use_cache:
+    if spec["stages"] and not use_cache and not rolls:
         calls.update(_stage_calls(config, params, inputs))
     seconds = _interleaved_runs(calls, spec["runs"], spec["warmup"])
     batch_ms = 1000.0 * statistics.median(seconds["forward"])
@@ -351,8 +362,9 @@ def measure_inference(spec: dict) -> dict:
     flops = model_flops(config, n2d, n3d)
     # XLA's cost analysis counts a loop body once: the top-k program's lax.map over
     # the database images would be undercounted k-fold.
-    xla_flops = _xla_flops(forward) if topk == 1 else None
+    xla_flops = _xla_flops(forward) if topk == 1 and not rolls else None
     seconds_per_batch = batch_ms / 1000.0
+    gflops_per_s = None if rolls else flops["total"] * samples / seconds_per_batch / 1e9
     return {
         "n2d": n2d, "n3d": n3d, "batch": batch_size, "topk": topk,
         "precision": config.compute_dtype, "database_cache": use_cache,
@@ -366,7 +378,8 @@ def measure_inference(spec: dict) -> dict:
         "min_ms_per_query": 1000.0 * min(seconds["forward"]) / batch_size,
         "runs_ms": [1000.0 * s for s in seconds["forward"]],
         "gflop_per_query": {key: value * topk / 1e9 for key, value in flops.items()},
-        "gflops_per_s": flops["total"] * samples / seconds_per_batch / 1e9,
+        "gflops_per_s": gflops_per_s,
+        "query_rolls_deg": list(rolls),
         "xla_gflop_per_query": None if xla_flops is None else xla_flops / batch_size / 1e9,
         "xla_gflops_per_s": None if xla_flops is None else xla_flops / seconds_per_batch / 1e9,
         **roofline,
@@ -529,6 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="model.compute_dtype(s) to time, each configuration in each")
     parser.add_argument("--database-cache", action="store_true",
                         help="inference with the database side from a warm per-map cache")
+    cli.add_query_rolls_argument(parser)
     parser.add_argument("--config", type=pathlib.Path, default=None,
                         help="model YAML (default: the released A2-GNN, ModelConfig())")
     parser.add_argument("--checkpoint", type=pathlib.Path, default=None,
@@ -562,10 +576,12 @@ def _optional(value: Optional[float]) -> str:
 def _format_inference(result: dict) -> str:
     stages = " ".join(f"{key}={value:.1f}" for key, value in result["stages_ms"].items())
     cache = " cached" if result["database_cache"] else ""
+    rolls = "/".join(f"{angle:g}" for angle in result.get("query_rolls_deg") or ())
+    cache += f" rolls {rolls}" if rolls else ""
     return (f"{result['precision']}{cache} n={result['n2d']:>5} batch={result['batch']:>3} "
             f"topk={result['topk']:>3}  "
             f"{result['ms_per_query']:9.1f} ms/query  compile {result['compile_s']:5.1f} s  "
-            f"rss {result['peak_rss_mb']:6.0f} MB  {result['gflops_per_s']:6.1f} GFLOP/s "
+            f"rss {result['peak_rss_mb']:6.0f} MB  {_optional(result['gflops_per_s'])} GFLOP/s "
             f"(xla {_optional(result['xla_gflops_per_s'])}; matmul {result['roofline_gflops']:5.1f})"
             f"  load {result['load_avg_1min']:.1f}  [{stages}]")
 
@@ -593,7 +609,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     common = {"runs": args.runs, "warmup": args.warmup, "seed": args.seed, "config": config,
               "checkpoint": None if args.checkpoint is None else str(args.checkpoint),
               "stages": not args.no_stages, "rpthres": args.rpthres, "lr": args.lr,
-              "database_cache": args.database_cache}
+              "database_cache": args.database_cache, "query_rolls": args.query_rolls}
     precisions = list(dict.fromkeys(args.precision))
     largest = max(args.sizes)
     if args.train:

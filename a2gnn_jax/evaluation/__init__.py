@@ -4,8 +4,9 @@ One module per concern (imports run one way: report -> run -> datasets; matchers
 
 - `datasets`: the scenes to evaluate (`Dataset`, `load_released_dataset`,
   `synthetic_dataset`), the samples of one query (`QueryItem`) and their descriptors;
-- `matchers`: `NetworkMatcher`, `OracleMatcher`, `DescriptorMatcher`, the network as four
-  stages (`stage_functions`) and `load_checkpoint`;
+- `matchers`: `NetworkMatcher`, `OracleMatcher`, `DescriptorMatcher`, the union over
+  query rolls (`match_with_rolls`), the network as four stages (`stage_functions`) and
+  `load_checkpoint`;
 - `run`: one run as the reference benchmark does it (`RunSettings`, the samples of every
   query, the merge of a query's matches, PnP-RANSAC and the metrics, `evaluate_run`) and
   `run_benchmark`; its docstring states the protocol;
@@ -20,7 +21,7 @@ from a2gnn_jax.evaluation.datasets import (Dataset, QueryItem, load_released_dat
                                            synthetic_dataset)
 from a2gnn_jax.evaluation.matchers import (DESCRIPTOR_FALLBACK_MAX, DescriptorMatcher,
                                            NetworkMatcher, OracleMatcher, load_checkpoint,
-                                           stage_functions)
+                                           match_with_rolls, stage_functions)
 from a2gnn_jax.evaluation.run import (EVAL_SEED, TIMING_BATCHES, TIMING_METHOD, RunSettings,
                                       evaluate_run, iter_queries, merge_query_matches,
                                       run_benchmark, score_query)
@@ -33,7 +34,7 @@ __all__ = [
     "Dataset", "QueryItem", "load_released_dataset", "synthetic_dataset",
     # matchers
     "DESCRIPTOR_FALLBACK_MAX", "DescriptorMatcher", "NetworkMatcher", "OracleMatcher",
-    "load_checkpoint", "stage_functions",
+    "load_checkpoint", "match_with_rolls", "stage_functions",
     # run
     "EVAL_SEED", "TIMING_BATCHES", "TIMING_METHOD", "RunSettings", "evaluate_run",
     "iter_queries", "merge_query_matches", "run_benchmark", "score_query",

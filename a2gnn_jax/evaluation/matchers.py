@@ -109,6 +109,25 @@ def check_query_rolls(rolls_deg: Sequence[float]) -> tuple[float, ...]:
     return rolls
 
 
+def match_with_rolls(module: model_lib.A2GNN, params, inputs: dict,
+                     database_state: Optional[dict], rolls_deg: Sequence[Optional[float]],
+                     threshold: float) -> tuple[jax.Array, jax.Array]:
+    """(B, N, M) accepted cells and their scores (traceable): the union over the passes
+    of the network on the query rolled by each angle (`None`: the query as it is), each
+    cell with its highest score. The database side runs once for all the passes."""
+    if len(rolls_deg) > 1 and database_state is None:
+        database_state = module.apply({"params": params}, inputs, method="encode_database")
+    accepted = scores = None
+    for angle in rolls_deg:
+        rolled = inputs if angle is None else {
+            **inputs, "pts2d": geometry.roll_bearing_vectors(inputs["pts2d"], angle)}
+        outputs = model_lib.apply_matcher(module, {"params": params}, rolled, database_state)
+        accepted_k, scores_k = _accepted_cells(outputs["match_probs"], threshold)
+        accepted = accepted_k if accepted is None else accepted | accepted_k
+        scores = scores_k if scores is None else jnp.maximum(scores, scores_k)
+    return accepted, scores
+
+
 class NetworkMatcher:
     """Our A2GNN module with given parameters; a match = a mutual-assignment pair whose
     outlier-classifier probability exceeds `threshold` (threshold <= 0: every pair).
@@ -146,19 +165,8 @@ class NetworkMatcher:
         rolls = self.query_rolls_deg or (None,)
 
         def forward(params, inputs, database_state):
-            if len(rolls) > 1 and database_state is None:    # the same in every pass
-                database_state = module.apply({"params": params}, inputs,
-                                              method="encode_database")
-            accepted = scores = None
-            for angle in rolls:
-                rolled = inputs if angle is None else {
-                    **inputs, "pts2d": geometry.roll_bearing_vectors(inputs["pts2d"], angle)}
-                outputs = model_lib.apply_matcher(module, {"params": params}, rolled,
-                                                  database_state)
-                accepted_k, scores_k = _accepted_cells(outputs["match_probs"], threshold_value)
-                accepted = accepted_k if accepted is None else accepted | accepted_k
-                scores = scores_k if scores is None else jnp.maximum(scores, scores_k)
-            return accepted, scores
+            return match_with_rolls(module, params, inputs, database_state, rolls,
+                                    threshold_value)
 
         self._forward = _CompiledByShape(forward)
         self.stages = stage_functions(config)
