@@ -575,10 +575,10 @@ def _optional(value: Optional[float]) -> str:
 
 def _format_inference(result: dict) -> str:
     stages = " ".join(f"{key}={value:.1f}" for key, value in result["stages_ms"].items())
-    cache = " cached" if result["database_cache"] else ""
-    rolls = "/".join(f"{angle:g}" for angle in result.get("query_rolls_deg") or ())
-    cache += f" rolls {rolls}" if rolls else ""
-    return (f"{result['precision']}{cache} n={result['n2d']:>5} batch={result['batch']:>3} "
+    from a2gnn_jax.evaluation.report import rolls_label
+    variant = (" cached" if result["database_cache"] else "") + (
+        f" rolls {rolls_label(result)}" if rolls_label(result) else "")
+    return (f"{result['precision']}{variant} n={result['n2d']:>5} batch={result['batch']:>3} "
             f"topk={result['topk']:>3}  "
             f"{result['ms_per_query']:9.1f} ms/query  compile {result['compile_s']:5.1f} s  "
             f"rss {result['peak_rss_mb']:6.0f} MB  {_optional(result['gflops_per_s'])} GFLOP/s "

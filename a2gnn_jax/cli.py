@@ -76,13 +76,16 @@ def ransac_settings(args: argparse.Namespace):
     return pose.RansacSettings.for_method(args.pose_solver, args.ransac_iterations)
 
 
-class _DistinctAngles(argparse.Action):
-    """Stores a list of finite angles, refusing repeats (each would be a wasted pass)."""
+class _QueryRolls(argparse.Action):
+    """Stores the angles, checked as `NetworkMatcher` checks them, at parse time (before
+    a tool creates its output)."""
 
     def __call__(self, parser, namespace, values, option_string=None):
-        if len(set(values)) != len(values):
-            parser.error(f"{option_string}: the angles {values} repeat one")
-        setattr(namespace, self.dest, list(values))
+        from a2gnn_jax.evaluation.matchers import check_query_rolls   # deferred: JAX
+        try:
+            setattr(namespace, self.dest, list(check_query_rolls(values)))
+        except ValueError as error:
+            parser.error(f"{option_string}: {error}")
 
 
 def add_query_rolls_argument(parser: argparse.ArgumentParser,
@@ -91,7 +94,7 @@ def add_query_rolls_argument(parser: argparse.ArgumentParser,
     (`evaluation.NetworkMatcher`'s `query_rolls_deg`); `--query-rolls` alone: none."""
     shown = " ".join(f"{angle:g}" for angle in default) or "none, one plain pass"
     parser.add_argument("--query-rolls", type=finite_float, nargs="*", default=list(default),
-                        action=_DistinctAngles, metavar="DEG",
+                        action=_QueryRolls, metavar="DEG",
                         help="test-time augmentation: run the network once per angle on the "
                              "query rolled about its optical axis by it and keep the union "
                              f"of the matches (default: {shown})")
