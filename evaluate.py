@@ -1,7 +1,7 @@
 """Localisation benchmark of A2-GNN / GoMatch checkpoints (the reference's benchmark protocol).
 
     python evaluate.py --checkpoint CKPT [--checkpoint CKPT2 ...] --data DATASET
-        [--topk 1 10] [--merge after|mutual|before] [--retrieval-rank 1]
+        [--topk 1 10] [--merge after|mutual|before|best] [--retrieval-rank 1]
         [--outlier-rates 0 0.25 0.5 0.75 1]
         [--or-threshold 0.5] [--pose-solver ap3p|colmap|poselib] [--ransac-iterations N]
         [--oracle] [--sift] [--out DIR] [--overwrite]
@@ -45,7 +45,10 @@ def parse_args(argv):
     parser.add_argument("--merge", choices=merging.MERGES, default="after",
                         help="after: the union of the top-k images' matches (the reference); "
                              "mutual: only the merged table's mutual best cells (one-to-one "
-                             "across the images); before: points merged, then one matching")
+                             "across the images); before: points merged, then one matching; "
+                             "best: the merged matches, their mutual best ones and each "
+                             "image's own solved apart, the pose with the most RANSAC inliers "
+                             "kept")
     parser.add_argument("--retrieval-rank", type=cli.positive_int, default=1, metavar="R",
                         help="match each query from its R-th retrieved database image on "
                              "(default 1, the protocol; with --topk 1, R = 2, 3 give more "

@@ -24,15 +24,18 @@ Per query:
    database image matched and the `--topk` with the most accepted matches kept (the
    matcher's own score ranks them: no descriptor, no global feature);
 4. each database image matched on its own, accepted matches (classifier probability above
-   the model's `match_threshold`) merged by 3D point id over the kept images, keeping by
-   default only the merged table's mutual best cells (`--merge mutual`, one-to-one across
-   the images: `merging`; `--merge after` keeps every accepted cell, the reference's
-   evaluation), then PnP-RANSAC on the merged matches (`pose.estimate_pose`; by default
-   COLMAP's LO-RANSAC with 10000 trials as hloc localises, `--pose-solver ap3p` for the
-   reference's OpenCV protocol: `pose.RansacSettings`);
+   the model's `match_threshold`) merged by 3D point id over the kept images (`merging`),
+   then PnP-RANSAC (`pose.estimate_pose`; by default COLMAP's LO-RANSAC with 10000
+   trials as hloc localises, `--pose-solver ap3p` for the reference's OpenCV protocol:
+   `pose.RansacSettings`). By default (`--merge mutual`) the pose is solved on the merged
+   table's mutual best cells (one 3D point per keypoint and one keypoint per point);
+   `--merge after` solves every accepted cell (the reference's evaluation), and
+   `--merge best` solves the merged cells, their mutual best ones and each image's own
+   apart and keeps the pose with the most inliers (`solve_pose`; its wrong poses can
+   gather 8 inliers, so use it with `--min-inliers 10`: docs/results.md, session 10);
 5. the pose is accepted (`AcceptanceRule`) only with at least `--min-inliers` (8) RANSAC
-   inliers making up at least `--min-inlier-ratio` (default 0: off) of the merged
-   matches; below that the query is reported as not localised (a few inliers fit a
+   inliers making up at least `--min-inlier-ratio` (default 0: off) of the matches it
+   was solved on; below that the query is reported as not localised (a few inliers fit a
    wrong pose as well).
 
 Outputs: `--out` is in hloc's format, one `name qw qx qy qz tx ty tz` line per localised
@@ -88,6 +91,7 @@ DEFAULT_RANSAC = pose_lib.LO_RANSAC
 DEFAULT_QUERY_ROLLS: tuple[float, ...] = ()
 DEFAULT_BATCH_SIZE = 8
 DEFAULT_MERGE = "mutual"
+DEFAULT_POSE_THREADS = 2   # merge "best" solves its k + 2 candidate sets side by side
 # The detection recipe of the released GoMatch / DGC-GNN files (no record beside them).
 RELEASED_DETECTION = dict(features="sift", max_keypoints=1024, pixel_convention="opencv",
                           undistort=False)
@@ -106,7 +110,10 @@ class AcceptanceRule:
     off had 4-5 inliers (a broken image gave one 81 degrees off with 5), every right one
     at least 6 (top-1) or 8 (top-10). The inlier ratio does not separate them: the right
     top-10 poses of internet photos are 4-9 % of the merged matches. So the default
-    asks for 8 inliers and no ratio (docs/results.md, session 8)."""
+    asks for 8 inliers and no ratio (docs/results.md, session 8). A pose kept as the
+    best of several match sets (`--merge best`), or solved on all of ten images'
+    merged cells (`--merge after`), has more chance inliers: wrong ones with 7-8 were
+    seen (session 10), so those merges want `--min-inliers 10`."""
 
     min_inliers: int = 8
     min_inlier_ratio: float = 0.0
@@ -554,8 +561,19 @@ class Matcher:
         return scores_per_image
 
 
+def _merged_points(databases: Sequence[DatabaseImage]
+                   ) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """The union of the images' points by id (`merging.union_of_points`): ids (P,),
+    each image's rows in it, and the (P, 3) float32 world coordinates."""
+    ids, rows = merging.union_of_points([image.point_ids for image in databases])
+    xyz = np.zeros((len(ids), 3), np.float32)
+    for image, image_rows in zip(databases, rows):
+        xyz[image_rows] = image.xyz
+    return ids, rows, xyz
+
+
 def merge_matches(databases: Sequence[DatabaseImage], scores: Sequence[np.ndarray],
-                  merge: str = DEFAULT_MERGE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  merge: str = "mutual") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Accepted matches of several database images merged by 3D point id (`merging`).
 
     Args:
@@ -571,13 +589,48 @@ def merge_matches(databases: Sequence[DatabaseImage], scores: Sequence[np.ndarra
         raise ValueError(f"merge={merge!r}: expected 'after' or 'mutual'")
     if not databases:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3), np.float32)
-    ids, rows = merging.union_of_points([image.point_ids for image in databases])
-    xyz = np.zeros((len(ids), 3), np.float32)
-    for image, image_rows in zip(databases, rows):
-        xyz[image_rows] = image.xyz
+    ids, rows, xyz = _merged_points(databases)
     table = merging.merged_scores(rows, scores, len(ids))
     point_rows, keypoint_index = np.nonzero(merging.merged_matches(table, merge))
     return ids[point_rows], keypoint_index.astype(np.int64), xyz[point_rows]
+
+
+def solve_pose(query: QueryImage, databases: Sequence[DatabaseImage],
+               scores: Sequence[np.ndarray], merge: str, ransac: pose_lib.RansacSettings,
+               num_threads: int = DEFAULT_POSE_THREADS
+               ) -> tuple[pose_lib.PoseEstimate, np.ndarray, np.ndarray,
+                          tuple[DatabaseImage, ...]]:
+    """The query's pose from its database images' accepted matches (`Matcher`'s scores).
+
+    merge "after" / "mutual": the images' matches merged (`merge_matches`) and solved
+    once. "best": the merged cells, their mutual best ones and each image's own solved
+    apart (`merging.candidate_matches`), the pose with the most RANSAC inliers kept
+    (`pose.most_inliers`; the earlier candidate on ties), the candidates solved on
+    `num_threads` threads (the solvers release the GIL; estimates as serial ones).
+    Returns the estimate, the (P,) keypoint index and (P, 3) points of the matches it
+    was solved on, and the database images those came from.
+    """
+    if merge != merging.BEST:
+        _, keypoint_index, xyz = merge_matches(databases, scores, merge)
+        estimate = pose_lib.estimate_pose(query.pts2d[keypoint_index], xyz, **ransac.options())
+        return estimate, keypoint_index, xyz, tuple(databases)
+    ids, rows, xyz_all = _merged_points(databases)
+    sets = []
+    for label, cells in merging.candidate_matches(rows, scores, len(ids)):
+        point_rows, keypoint_index = np.nonzero(cells)
+        used = ((databases[int(label.split()[1])],) if label.startswith("image ")
+                else tuple(databases))
+        sets.append((keypoint_index.astype(np.int64), xyz_all[point_rows], used))
+    with pose_lib.PoseSolverPool(num_threads, **ransac.options()) as pool:
+        futures = [pool.submit(query.pts2d[keypoint_index], xyz)
+                   for keypoint_index, xyz, _ in sets]
+        solved = [(future.result(), *candidate) for future, candidate in zip(futures, sets)]
+    chosen = pose_lib.most_inliers([candidate[0] for candidate in solved])
+    if chosen >= 0:
+        return solved[chosen]
+    estimate, keypoint_index, xyz, _ = solved[0]
+    reason = f"no candidate match set gave a pose (the first: {estimate.reason})"
+    return dataclasses.replace(estimate, reason=reason), keypoint_index, xyz, tuple(databases)
 
 
 # ------------------------------------------------------------------------- localisation
@@ -588,7 +641,8 @@ class Localization:
     Attributes:
       name: the query's name; success: a pose was found.
       R: (3, 3), t: (3,) world-to-camera pose, None on failure.
-      num_inliers, num_matches: RANSAC inliers among the merged matches.
+      num_inliers, num_matches: RANSAC inliers among the matches the pose was solved
+        on (with merge "best" the chosen candidate set's).
       database: names of the database images the matches came from.
       intrinsics: where the query's K came from ("" when it failed before).
       reason: why it failed (empty on success).
@@ -686,7 +740,7 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
     """Localises one image file against the map (steps in the module docstring).
 
     `matcher(query, databases)` gives the accepted matches' scores per database image
-    (`Matcher`); `merge` merges them (`merge_matches`);
+    (`Matcher`); `merge` merges them or picks an image's (`solve_pose`);
     `pairs` or `prior_poses` choose the database images (`retrieve`); `ransac` solves
     the pose; a RANSAC pose that `acceptance` rejects is reported as a failure (with its
     inliers).
@@ -707,11 +761,10 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
     except QueryFailure as failure:
         return Localization(name=query.name, success=False, intrinsics=query.intrinsics,
                             reason=str(failure))
-    _, keypoint_index, xyz = merge_matches(databases, scores, merge)
-    estimate = pose_lib.estimate_pose(query.pts2d[keypoint_index], xyz, **ransac.options())
+    estimate, keypoint_index, xyz, used = solve_pose(query, databases, scores, merge, ransac)
     result = Localization(name=query.name, success=estimate.success,
                           num_matches=len(keypoint_index),
-                          database=tuple(image.name for image in databases),
+                          database=tuple(image.name for image in used),
                           intrinsics=query.intrinsics, reason=estimate.reason, K=query.K,
                           match_pixels=(query.pts2d[keypoint_index].astype(np.float64)
                                         @ query.K[:2, :2].T + query.K[:2, 2]),
@@ -867,11 +920,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--topk", type=positive_int, default=DEFAULT_TOPK,
                         help="database images whose matches are merged (default: "
                              "%(default)s)")
-    parser.add_argument("--merge", choices=("mutual", "after"), default=DEFAULT_MERGE,
+    parser.add_argument("--merge", choices=("mutual", "after", merging.BEST),
+                        default=DEFAULT_MERGE,
                         help="mutual: of the database images' merged matches only the "
-                             "mutual best ones, one per keypoint and per 3D point (default); "
+                             "mutual best ones, one per keypoint and per 3D point; "
                              "after: every accepted match of every image (the reference's "
-                             "evaluation)")
+                             "evaluation); best: the merged matches, their mutual best ones "
+                             "and each image's own solved apart, the pose with the most RANSAC "
+                             "inliers kept (default: %(default)s)")
     parser.add_argument("--map-images", type=pathlib.Path, default=None,
                         help="images of a COLMAP map (default: an 'images' folder in the "
                              "model folder or up to two folders above it)")

@@ -7,8 +7,9 @@ image's own order for k = 1), each cell taking the maximum over the images. Then
 
 - merge "after" (the reference's evaluation): every cell with a positive merged score is
   a match. A keypoint may then be matched to a different 3D point by each image: with
-  k = 10 the wrongly retrieved images' confident mistakes outnumber the right matches
-  (measured on the validation scenes, docs/results.md);
+  k = 10 the wrongly retrieved images' confident mistakes outnumber the right matches,
+  too many for the protocol's RANSAC (AP3P, 1000 trials; LO-RANSAC finds the pose
+  among them: measured on the validation scenes, docs/results.md);
 - merge "mutual" (ours): only the cells that are the best of their row and of their
   column in the merged table are matches: one 3D point per keypoint and one keypoint per
   3D point, the one-to-one rule that each image's mutual assignment already follows on
@@ -16,6 +17,13 @@ image's own order for k = 1), each cell taking the maximum over the images. Then
 
 Merge "before" (points merged before one matching) happens when the samples are built
 (`data.samples.build_sample`); its one table's accepted cells are the matches.
+
+Merge "best" (ours) solves several match sets and keeps one pose: the merged table's
+accepted cells ("after"), its mutual best cells ("mutual") and each image's own accepted
+cells ("image i") each give a pose, and the pose with the most RANSAC inliers is the
+query's (`candidate_matches`, `pose.most_inliers`; hloc's covisibility clustering
+solves per cluster and keeps the most inliers the same way). A wrongly retrieved image
+then cannot drown the right one's matches, and the right images' matches still add up.
 """
 from __future__ import annotations
 
@@ -23,7 +31,8 @@ from typing import Sequence
 
 import numpy as np
 
-MERGES = ("after", "mutual", "before")
+MERGES = ("after", "mutual", "before", "best")
+BEST = "best"
 
 
 def check_merge(merge: str, where: str = "merge") -> str:
@@ -86,4 +95,33 @@ def merged_matches(table: np.ndarray, merge: str) -> np.ndarray:
         return mutual_best(table)
     if merge == "after":
         return table > 0
+    if merge == BEST:
+        raise ValueError("merge='best' solves several match tables (candidate_matches), "
+                         "not one")
     raise ValueError("merge='before' has one table: its accepted cells are the matches")
+
+
+def candidate_matches(rows: Sequence[np.ndarray], scores: Sequence[np.ndarray],
+                      num_points: int) -> list[tuple[str, np.ndarray]]:
+    """The match tables merge "best" solves, each on its own.
+
+    Args:
+      rows, scores: per image, its rows in the merged points and its (n_i, M) scores
+        (> 0 where accepted), as `merged_scores` takes them.
+    Returns:
+      (label, (num_points, M) bool) pairs: "after" (every accepted cell of the merged
+      table), "mutual" (its mutual best cells), then "image i" for the i-th image's own
+      cells; a table equal to an earlier one is left out (with one image the three are
+      the same, so top-1 solves once).
+    """
+    table = merged_scores(rows, scores, num_points)
+    tables = [("after", table > 0), ("mutual", mutual_best(table))]
+    for index, (image_rows, image_scores) in enumerate(zip(rows, scores)):
+        own = np.zeros(table.shape, bool)
+        own[image_rows] = np.asarray(image_scores, np.float64) > 0
+        tables.append((f"image {index}", own))
+    unique: list[tuple[str, np.ndarray]] = []
+    for label, cells in tables:
+        if not any(np.array_equal(cells, kept) for _, kept in unique):
+            unique.append((label, cells))
+    return unique

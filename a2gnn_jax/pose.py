@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-from typing import Optional
+from typing import Optional, Sequence
 
 import cv2
 import numpy as np
@@ -238,6 +238,17 @@ def estimate_pose(pts2d_bvs: np.ndarray, pts3d_world: np.ndarray, threshold: flo
     if method == "colmap":
         return _estimate_colmap(bvs, xyz, threshold, iterations, confidence)
     return _estimate_opencv(bvs, xyz, threshold, iterations, confidence)
+
+
+def most_inliers(estimates: Sequence[PoseEstimate]) -> int:
+    """Index of the successful estimate with the most RANSAC inliers, the earliest on
+    ties (candidates come in retrieval order); -1 when none succeeded."""
+    best, best_count = -1, -1
+    for index, estimate in enumerate(estimates):
+        count = int(np.sum(estimate.inliers)) if estimate.success else -1
+        if count > best_count:
+            best, best_count = index, count
+    return best if best_count >= 0 else -1
 
 
 class PoseSolverPool:

@@ -13,7 +13,7 @@ from a2gnn_jax import evaluation
 from a2gnn_jax import model as model_lib
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.data.records import BadSampleError, Sample
-from a2gnn_jax.pose import LO_RANSAC, PROTOCOL_RANSAC
+from a2gnn_jax.pose import LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate
 from conftest import REPO_ROOT, require_shared
 
 # evaluate.py is a top-level script, not part of the package.
@@ -35,10 +35,12 @@ def fox():
     return evaluation.load_released_dataset(folder), official
 
 
-@pytest.mark.parametrize("merge, topk", [("after", 1), ("after", 10), ("before", 1), ("before", 10)])
+# At top-1, merge "best" has one match set to solve: the reference's top-1 run.
+@pytest.mark.parametrize("merge, topk", [("after", 1), ("after", 10), ("before", 1), ("before", 10),
+                                         ("best", 1)])
 def test_fox_oracle_reproduces_the_reference(fox, merge, topk):
     dataset, official = fox
-    reference = official["topk" if merge == "after" else "topk_merge_before_match"][str(topk)]
+    reference = official["topk" if merge != "before" else "topk_merge_before_match"][str(topk)]
     run = evaluation.evaluate_run(evaluation.OracleMatcher(), dataset,
                                   evaluation.RunSettings(topk=topk, merge=merge), progress=False)
     assert run["n_queries"] == reference["n_queries"] and run["failed"] == reference["failed"]
@@ -69,6 +71,24 @@ def test_fox_oracle_reproduces_the_reference(fox, merge, topk):
                                reference["reproj_auc_1_5_10_px"], atol=0.05)
     np.testing.assert_allclose(run["rot_err_deg_q"], reference["R_err_deg_q25_50_75"], atol=0.025)
     np.testing.assert_allclose(run["trans_err_q"], reference["t_err_q25_50_75"], rtol=1e-3)
+
+
+def test_fox_oracle_merge_best_keeps_the_pose_of_most_inliers(fox):
+    dataset, official = fox
+    merged = official["topk"]["10"]
+    run = evaluation.evaluate_run(evaluation.OracleMatcher(), dataset,
+                                  evaluation.RunSettings(topk=10, merge="best"), progress=False)
+    queries = run["per_query"]
+    assert [q["n_gt"] for q in queries] == merged["n_gt"]   # the same ground truth as merged
+    labels = {"after", "mutual"} | {f"image {i}" for i in range(10)}
+    for q, merged_inliers in zip(queries, merged["n_matches"]):
+        assert q["success"] and q["pose_from"] in labels
+        assert q["n_correct"] == q["n_matches"] <= q["n_gt"]   # the oracle's pairs: all right
+    # The merged set is one of the candidates: the kept pose has at least its inliers.
+    after = evaluation.evaluate_run(evaluation.OracleMatcher(), dataset,
+                                    evaluation.RunSettings(topk=10, merge="after"), progress=False)
+    for q, q_after in zip(queries, after["per_query"]):
+        assert q["n_inliers"] >= q_after["n_inliers"], q["name"]
 
 
 def test_cli_oracle_on_fox_writes_the_reference_numbers(fox, tmp_path):
@@ -226,6 +246,107 @@ def test_merge_after_takes_the_max_score_over_the_union_of_points():
     single = evaluation.merge_query_matches(evaluation.QueryItem("s", "q", [first]), accepted[:1],
                                             scores[:1], "before")
     assert list(zip(single.est_i3d.tolist(), single.est_i2d.tolist())) == [(0, 1), (1, 2)]
+
+
+def _localisable_query(num_2d: int, seed: int):
+    """A query seeing world points 0..num_2d-1 (keypoint j <-> point j) from a known pose,
+    and two database images: "right" holds those points, "wrong" other points (ids 100+)."""
+    rng = np.random.default_rng(seed)
+    xyz_cam = np.column_stack([rng.uniform(-2, 2, num_2d), rng.uniform(-1.5, 1.5, num_2d),
+                               rng.uniform(3, 8, num_2d)])
+    angle = 0.3
+    R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    t = np.array([0.2, -0.1, 0.5])
+    world = (xyz_cam - t) @ R
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    bearings = (xyz_cam[:, :2] / xyz_cam[:, 2:]).astype(np.float32)
+
+    def image(point_ids, xyz, gt):
+        matches = np.zeros((num_2d + 1, num_2d + 1), bool)
+        matches[np.arange(num_2d), np.arange(num_2d)] = gt
+        return Sample(name="s/q", pts2d=bearings, pts2d_pix=(bearings @ K[:2, :2].T + K[:2, 2]).astype(np.float32),
+                      color2d=np.zeros((num_2d, 3), np.float32), pts3d=np.zeros((num_2d, 2), np.float32),
+                      pts3d_world=xyz.astype(np.float32), color3d=np.zeros((num_2d, 3), np.float32),
+                      matches_bin=matches, K=K.astype(np.float32), R=R.astype(np.float32),
+                      t=t.astype(np.float32), db_index=np.zeros(num_2d, np.int32),
+                      point_ids=np.asarray(point_ids, np.int64))
+
+    right = image(np.arange(num_2d), world, True)
+    wrong = image(100 + np.arange(num_2d), rng.normal(size=(num_2d, 3)) * 3 + [0, 0, 5], False)
+    return right, wrong
+
+
+@pytest.mark.parametrize("right_first", [True, False])
+def test_merge_best_solves_the_candidate_sets_apart(right_first):
+    num_2d = 30
+    right, wrong = _localisable_query(num_2d, seed=1)
+    samples = [right, wrong] if right_first else [wrong, right]
+    item = evaluation.QueryItem("s", "q", samples)
+    diagonal = np.eye(num_2d, dtype=bool)           # every image accepts keypoint j <-> its row j
+    accepted = [diagonal, diagonal]
+    # The wrong image is the surer one, so the merged table's mutual best cells are its.
+    scores = [diagonal * (0.6 if sample is right else 0.9) for sample in samples]
+    query = evaluation.merge_query_matches(item, accepted, scores, "best")
+    # Candidates on the union's rows (sorted ids: points 0.. first, then 100..): the
+    # merged cells (both images'), their mutual best (the wrong image's) equal to that
+    # image's own and left out, then the right image's own.
+    wrong_label = "image 1" if right_first else "image 0"
+    right_label = "image 0" if right_first else "image 1"
+    labels = [label for label, *_ in query.candidates]
+    assert labels == ["after", "mutual", right_label]
+    assert [len(i3d) for _, i3d, _ in query.candidates] == [2 * num_2d, num_2d, num_2d]
+    np.testing.assert_array_equal(query.candidates[1][1], num_2d + np.arange(num_2d))
+    np.testing.assert_array_equal(query.candidates[2][1], np.arange(num_2d))
+    assert wrong_label not in labels
+    record = evaluation.score_query(query, 0.0, LO_RANSAC)
+    # The right image's set has all of its matches as inliers, the merged set the same
+    # ones among twice as many: the tie goes to the earlier candidate, the merged set.
+    assert record["success"] and record["n_inliers"] == num_2d and record["reproj_err_px"] < 1e-3
+    assert record["pose_from"] == "after" and record["n_matches"] == 2 * num_2d
+    assert record["n_correct"] == num_2d
+    # Merged by their mutual best cells alone, the wrong image wins and no pose holds.
+    mutual = evaluation.score_query(evaluation.merge_query_matches(item, accepted, scores, "mutual"),
+                                    0.0, LO_RANSAC)
+    assert mutual["n_correct"] == 0 and "pose_from" not in mutual
+    assert not (mutual["success"] and mutual["reproj_err_px"] < 5)
+
+
+def test_merge_best_keeps_an_image_whose_set_has_more_inliers(monkeypatch):
+    num_2d = 25
+    right, wrong = _localisable_query(num_2d, seed=4)
+    R, t = right.R.astype(np.float64), right.t.astype(np.float64)
+
+    # A solver that needs half of its matches on the true pose (RANSAC with few trials):
+    # it fails on the merged 10 right + 15 wrong matches, not on the right image's 10.
+    def half_right_solver(bvs, xyz, **options):
+        cam = np.asarray(xyz, np.float64) @ R.T + t
+        inliers = np.linalg.norm(cam[:, :2] / cam[:, 2:] - bvs, axis=1) < 1e-4
+        if inliers.sum() < 4 or inliers.mean() < 0.5:
+            return PoseEstimate(False, None, None, np.zeros(len(bvs), bool), "too few")
+        return PoseEstimate(True, R, t, inliers)
+
+    monkeypatch.setattr(evaluation.run, "estimate_pose", half_right_solver)
+    first_ten = np.eye(num_2d, dtype=bool) & (np.arange(num_2d) < 10)[None, :]
+    rest = np.eye(num_2d, dtype=bool) & ~first_ten
+    item = evaluation.QueryItem("s", "q", [wrong, right])
+    query = evaluation.merge_query_matches(item, [rest, first_ten], [rest * 0.9, first_ten * 0.9],
+                                           "best")
+    assert [label for label, *_ in query.candidates] == ["after", "image 0", "image 1"]
+    record = evaluation.score_query(query, 0.0, LO_RANSAC)
+    assert record["pose_from"] == "image 1" and record["n_inliers"] == 10
+    assert record["n_matches"] == record["n_correct"] == 10 and record["reproj_err_px"] < 1e-3
+
+
+def test_merge_best_fails_when_no_candidate_gives_a_pose():
+    right, wrong = _localisable_query(10, seed=2)
+    few = np.zeros((10, 10), bool)
+    few[[0], [0]] = True                    # one match per image, two merged: below PnP's 4
+    query = evaluation.merge_query_matches(evaluation.QueryItem("s", "q", [right, wrong]),
+                                           [few, few], [few * 0.9, few * 0.9], "best")
+    record = evaluation.score_query(query, 0.0, LO_RANSAC)
+    assert not record["success"] and record["pose_from"] == ""
+    assert record["reason"].startswith("no candidate match set gave a pose (the first: "
+                                       "fewer than 4")
 
 
 def test_run_settings_are_checked():

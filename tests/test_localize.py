@@ -27,6 +27,7 @@ import pycolmap
 import pytest
 
 from a2gnn_jax import evaluation, localize, metrics
+from a2gnn_jax import pose as pose_lib
 from a2gnn_jax.convert import load_any_checkpoint
 from a2gnn_jax.data import colmap, gomatch_format
 from a2gnn_jax.data.samples import ground_truth_matches
@@ -103,8 +104,8 @@ def evaluated(prepared, checkpoint):
     root, _ = prepared
     dataset = evaluation.load_released_dataset(root, "test")
     matcher = evaluation.NetworkMatcher(checkpoint[1], SMALL_MODEL, "small", MATCH_THRESHOLD)
-    # localize's default merge (the merged matches' mutual best cells) and solver.
-    settings = evaluation.RunSettings(topk=TOPK, merge="mutual", batch_size=BATCH_SIZE,
+    # localize's default merge and solver.
+    settings = evaluation.RunSettings(topk=TOPK, merge=localize.DEFAULT_MERGE, batch_size=BATCH_SIZE,
                                       ransac=localize.DEFAULT_RANSAC)
     # Stage timing compiles four more functions; it is not what is compared here.
     with pytest.MonkeyPatch.context() as patch:
@@ -157,7 +158,10 @@ def test_cli_poses_give_the_errors_evaluate_reports(localized, evaluated, prepar
         row = status[name]
         topk = scene.images[next(q for q in scene.query_ids
                                  if scene.images[q].name == name)].topk[:TOPK]
-        assert row["database"].split(",") == [scene.images[int(i)].name for i in topk]
+        expected = [scene.images[int(i)].name for i in topk]
+        if record.get("pose_from", "").startswith("image "):   # merge "best": one image's
+            expected = [expected[int(record["pose_from"].split()[1])]]
+        assert row["database"].split(",") == expected
         assert row["intrinsics"] == "map"
         assert int(row["matches"]) == record["n_matches"]
         assert (row["status"] == "localized") == record["success"]
@@ -418,6 +422,76 @@ def test_merge_matches_is_the_union_by_point_id(num_images, num_2d):
     ids, keypoints, xyz = localize.merge_matches(databases, accepted_scores)
     assert list(zip(ids.tolist(), keypoints.tolist())) == expected_mutual
     np.testing.assert_array_equal(xyz, xyz_of[ids])
+
+
+@pytest.mark.parametrize("right_first", [True, False])
+def test_solve_pose_best_keeps_the_image_whose_matches_hold_the_pose(right_first):
+    rng = np.random.default_rng(5)
+    n = 25
+    xyz_cam = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(3, 8, n)])
+    t = np.array([0.1, 0.2, -0.3])
+    world = (xyz_cam - t).astype(np.float32)                 # R = identity
+    query = localize.QueryImage(name="q.jpg", map_name=None, K=np.eye(3), intrinsics="map",
+                                pts2d=(xyz_cam[:, :2] / xyz_cam[:, 2:]).astype(np.float32),
+                                color2d=np.zeros((n, 3), np.float32))
+
+    def image(name, ids, xyz):
+        return localize.DatabaseImage(image_id=name, name=name, point_ids=ids,
+                                      pts3d=np.zeros((n, 2), np.float32), xyz=xyz,
+                                      color3d=np.zeros((n, 3), np.float32))
+
+    right = image("right.jpg", np.arange(n), world)
+    wrong = image("wrong.jpg", 100 + np.arange(n), rng.normal(size=(n, 3)).astype(np.float32) + [0, 0, 5])
+    databases = [right, wrong] if right_first else [wrong, right]
+    # keypoint j <-> each image's point j; the wrong image surer, so the merged table's
+    # mutual best cells are all its own (and no pose).
+    scores = [np.eye(n) * (0.6 if image is right else 0.9) for image in databases]
+    _, keypoints, _, used = localize.solve_pose(query, databases, scores, "mutual",
+                                                pose_lib.LO_RANSAC)
+    assert len(keypoints) == n and len(used) == 2
+    estimate, keypoints, xyz, used = localize.solve_pose(query, databases, scores, "best",
+                                                         pose_lib.LO_RANSAC)
+    # Kept: the merged cells (the first of the candidates with all n right matches as
+    # inliers), solved on both images' matches.
+    assert estimate.success and estimate.inliers.sum() == n and len(keypoints) == 2 * n
+    assert [image.name for image in used] == [image.name for image in databases]
+    np.testing.assert_allclose(estimate.R, np.eye(3), atol=1e-6)
+    np.testing.assert_allclose(estimate.t, t, atol=1e-6)
+    # An image's own matches win where the merged sets give no pose: a solver that needs
+    # half of its matches on the true pose (as RANSAC with few trials does) fails on the
+    # merged 10 right + 15 wrong matches and succeeds on the right image's 10.
+    def half_right_solver(bvs, xyz, **options):
+        cam = np.asarray(xyz, np.float64) + t
+        inliers = np.linalg.norm(cam[:, :2] / cam[:, 2:] - bvs, axis=1) < 1e-5
+        if inliers.sum() < 4 or inliers.mean() < 0.5:
+            return pose_lib.PoseEstimate(False, None, None, np.zeros(len(bvs), bool), "too few")
+        return pose_lib.PoseEstimate(True, np.eye(3), t.copy(), inliers)
+
+    disjoint = [np.where(np.arange(n)[None, :] < 10, np.eye(n), 0.0) * 0.9 if image is right
+                else np.where(np.arange(n)[None, :] >= 10, np.eye(n), 0.0) * 0.9
+                for image in databases]
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(pose_lib, "estimate_pose", half_right_solver)
+        estimate, keypoints, xyz, used = localize.solve_pose(query, databases, disjoint, "best",
+                                                             pose_lib.LO_RANSAC)
+    assert estimate.success and estimate.inliers.sum() == 10
+    assert [image.name for image in used] == ["right.jpg"]
+    np.testing.assert_array_equal(keypoints, np.arange(10))
+    np.testing.assert_array_equal(xyz, world[:10])
+    # No candidate with enough matches: a failure that says so.
+    none = [np.zeros((n, n)), np.zeros((n, n))]
+    estimate, *_ = localize.solve_pose(query, databases, none, "best", pose_lib.LO_RANSAC)
+    assert not estimate.success
+    assert estimate.reason.startswith("no candidate match set gave a pose")
+
+
+def test_merge_flag_takes_the_merges_localize_can_solve(tmp_path):
+    base = ["--map", str(tmp_path), "--queries", "a.jpg", "--checkpoint", str(tmp_path),
+            "--out", str(tmp_path / "poses.txt")]
+    assert localize.build_parser().parse_args(base).merge == localize.DEFAULT_MERGE == "mutual"
+    assert localize.build_parser().parse_args(base + ["--merge", "best"]).merge == "best"
+    with pytest.raises(SystemExit):   # "before" merges the points before matching: evaluate's
+        localize.build_parser().parse_args(base + ["--merge", "before"])
 
 
 @pytest.mark.parametrize("width,height,focal", [(576, 1024, None), (640, 480, None),

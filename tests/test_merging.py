@@ -74,3 +74,31 @@ def test_unknown_merge_is_refused():
         merging.check_merge("sideways")
     with pytest.raises(ValueError, match="before"):
         merging.merged_matches(np.ones((2, 2)), "before")
+    # "best" solves several tables apart (candidate_matches), not one merged table.
+    assert merging.check_merge("best") == merging.BEST
+    with pytest.raises(ValueError, match="candidate_matches"):
+        merging.merged_matches(np.ones((2, 2)), "best")
+
+
+def test_candidate_matches_of_merge_best():
+    # The two images of the test above: the merged cells, their mutual best cells, then
+    # each image's own, on the merged rows.
+    union, rows = merging.union_of_points([np.array([10, 11]), np.array([20, 11])])
+    scores = [np.array([[0.9, 0.0, 0.0], [0.0, 0.8, 0.0]]),
+              np.array([[0.6, 0.0, 0.0], [0.0, 0.0, 0.7]])]
+    candidates = merging.candidate_matches(rows, scores, len(union))
+    # Image 0's own cells are the mutual best ones: the repeat is left out.
+    assert [label for label, _ in candidates] == ["after", "mutual", "image 1"]
+    cells = {label: sorted(zip(*np.nonzero(table))) for label, table in candidates}
+    assert cells["after"] == [(0, 0), (1, 1), (1, 2), (2, 0)]
+    assert cells["mutual"] == [(0, 0), (1, 1)]
+    assert cells["image 1"] == [(1, 2), (2, 0)]
+
+
+@pytest.mark.parametrize("num_2d", [1, 4])
+def test_candidate_matches_of_one_image_is_one_set(num_2d):
+    rng = np.random.default_rng(num_2d)
+    scores = [np.where(np.eye(3, num_2d, dtype=bool), rng.uniform(0.5, 1, (3, num_2d)), 0.0)]
+    candidates = merging.candidate_matches([np.arange(3)], scores, 3)
+    assert len(candidates) == 1 and candidates[0][0] == "after"
+    np.testing.assert_array_equal(candidates[0][1], scores[0] > 0)

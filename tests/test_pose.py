@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from a2gnn_jax.pose import (LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate, PoseSolverPool,
-                            RansacSettings, estimate_pose)
+                            RansacSettings, estimate_pose, most_inliers)
 
 # The solvers every install has (poselib is optional and tested apart).
 BUILT_IN_METHODS = ["ap3p", "colmap"]
@@ -220,3 +220,31 @@ def test_pool_rejects_bad_arguments():
         PoseSolverPool(0)
     with pytest.raises(TypeError, match="unknown estimate_pose options"):
         PoseSolverPool(1, iterationsCount=10)
+
+
+def _estimate(success: bool, num_inliers: int, num_matches: int = 20) -> PoseEstimate:
+    inliers = np.zeros(num_matches, bool)
+    inliers[:num_inliers] = True
+    if not success:
+        return PoseEstimate(False, None, None, np.zeros(num_matches, bool), "none")
+    return PoseEstimate(True, np.eye(3), np.zeros(3), inliers)
+
+
+@pytest.mark.parametrize("candidates, expected", [
+    ([(True, 5), (True, 9), (True, 7)], 1),
+    ([(True, 9), (True, 9)], 0),                 # ties: the best-retrieved image
+    ([(False, 0), (True, 4)], 1),
+    ([(False, 0), (False, 0)], -1),
+    ([(True, 0), (False, 0)], 0),                # a pose with no inlier still beats no pose
+    ([], -1),
+])
+def test_most_inliers_picks_the_successful_estimate_with_most_inliers(candidates, expected):
+    assert most_inliers([_estimate(*candidate) for candidate in candidates]) == expected
+
+
+def test_most_inliers_prefers_the_image_whose_matches_hold_the_pose():
+    bvs, xyz, R, t, _ = _scene(40, seed=3)
+    rng = np.random.default_rng(3)
+    wrong = estimate_pose(bvs, xyz[rng.permutation(40)], **LO_RANSAC.options())
+    right = estimate_pose(bvs, xyz, **LO_RANSAC.options())
+    assert most_inliers([wrong, right]) == 1 and most_inliers([right, wrong]) == 0

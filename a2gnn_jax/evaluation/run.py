@@ -13,6 +13,10 @@ reference benchmark does (a2gnn_eval/benchmark.py, `MatcherEvaluator`):
   cells are matches (one-to-one across the images). Merge "before": the k images' points
   are merged (and subsampled to 1024) before one matching, whose accepted cells are the
   matches;
+  Merge "best" (ours, `merging`): the merged table's cells, its mutual best cells and
+  each image's own cells are solved apart (`merging.candidate_matches`), and the pose
+  with the most RANSAC inliers is the query's (`pose.most_inliers`); its error is
+  measured on the same ground truth as the other modes' (the union of the points);
 - the matches, in row-major order over (3D, 2D), go to `pose.estimate_pose` on the host;
   the metrics are `metrics.summarize` over the per-query records, a query whose sample
   cannot be built counting as a failure.
@@ -48,6 +52,7 @@ from a2gnn_jax.data.records import BadSampleError
 from a2gnn_jax.data.samples import (EVAL_NPTS, EVAL_OUTLIER_RATE, build_sample,
                                      from_retrieval_rank)
 from a2gnn_jax.evaluation.datasets import Dataset, QueryItem, _sample_descriptors
+from a2gnn_jax import pose as pose_lib
 from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings, estimate_pose
 
 EVAL_SEED = 933                    # the reference evaluator's seed_everything(933)
@@ -70,8 +75,10 @@ class RunSettings:
     Attributes:
       topk: database images per query.
       merge: "after" (each image matched on its own, matches merged by max score),
-        "mutual" (the same, then only the merged table's mutual best cells: `merging`)
-        or "before" (points merged by id, then one matching).
+        "mutual" (the same, then only the merged table's mutual best cells: `merging`),
+        "before" (points merged by id, then one matching) or "best" (the merged cells,
+        their mutual best ones and each image's own solved apart, the pose with the most
+        inliers kept).
       outlier_rate: None for the evaluation protocol; a rate r in [0, 1] builds every
         sample with exactly r outliers per side as the training data (merge "before").
       npts: (min, max) points per side.
@@ -167,6 +174,9 @@ class _QueryMatches:
     gt_i2d: np.ndarray
     est_i3d: np.ndarray        # estimated pairs, row-major (the order RANSAC sees)
     est_i2d: np.ndarray
+    # merge "best": the candidate match sets solved apart, (label, est_i3d, est_i2d) each
+    # (`merging.candidate_matches`); est_i3d / est_i2d are then the merged cells.
+    candidates: Optional[list[tuple[str, np.ndarray, np.ndarray]]] = None
 
 
 def merge_query_matches(item: QueryItem, accepted: Sequence[np.ndarray],
@@ -178,7 +188,8 @@ def merge_query_matches(item: QueryItem, accepted: Sequence[np.ndarray],
       accepted, scores: per sample, (N_i, M) accepted cells and their scores.
       merge: "before": one sample, its accepted cells are the matches. "after" /
         "mutual": the samples' score tables merged over the union of their points
-        (`merging.merged_scores`), the matches `merging.merged_matches`.
+        (`merging.merged_scores`), the matches `merging.merged_matches`. "best": the
+        candidate tables of `merging.candidate_matches`, kept apart (`candidates`).
     """
     samples = item.samples
     first = samples[0]
@@ -193,40 +204,59 @@ def merge_query_matches(item: QueryItem, accepted: Sequence[np.ndarray],
                              "their keypoints")
         world[sample_rows] = sample.pts3d_world
         gt[sample_rows] |= sample.matches_bin[:-1, :-1]
+    candidates = None
+    accepted_scores = [np.where(cells, values, 0.0) for cells, values in zip(accepted, scores)]
     if merge == "before":
         estimated = np.asarray(accepted[0], bool)
+    elif merge == merging.BEST:
+        candidates = [(label, *np.nonzero(cells)) for label, cells in
+                      merging.candidate_matches(rows, accepted_scores, len(point_ids))]
+        estimated = merging.merged_scores(rows, accepted_scores, len(point_ids)) > 0
     else:
-        table = merging.merged_scores(
-            rows, [np.where(cells, values, 0.0) for cells, values in zip(accepted, scores)],
-            len(point_ids))
+        table = merging.merged_scores(rows, accepted_scores, len(point_ids))
         estimated = merging.merged_matches(table, merge)
     gt_i3d, gt_i2d = np.nonzero(gt)
     est_i3d, est_i2d = np.nonzero(estimated)
     return _QueryMatches(item=item, pts2d=first.pts2d, pts2d_pix=first.pts2d_pix,
                          pts3d_world=world, K=first.K, R=first.R, t=first.t,
-                         gt_i3d=gt_i3d, gt_i2d=gt_i2d, est_i3d=est_i3d, est_i2d=est_i2d)
+                         gt_i3d=gt_i3d, gt_i2d=gt_i2d, est_i3d=est_i3d, est_i2d=est_i2d,
+                         candidates=candidates)
 
 
-def _num_correct(query: _QueryMatches) -> int:
-    """How many estimated pairs are ground-truth pairs."""
+def _num_correct(query: _QueryMatches, est_i3d: np.ndarray, est_i2d: np.ndarray) -> int:
+    """How many of the pairs (est_i3d, est_i2d) are ground-truth pairs."""
     num_2d = len(query.pts2d)
-    return int(np.isin(query.est_i3d * num_2d + query.est_i2d,
-                       query.gt_i3d * num_2d + query.gt_i2d).sum())
+    return int(np.isin(est_i3d * num_2d + est_i2d, query.gt_i3d * num_2d + query.gt_i2d).sum())
 
 
 def score_query(query: _QueryMatches, match_ms: float,
                 ransac: RansacSettings = PROTOCOL_RANSAC) -> dict:
-    """PnP-RANSAC on the estimated matches and the per-query record of `metrics`."""
+    """PnP-RANSAC on the estimated matches and the per-query record of `metrics`.
+
+    With `candidates` (merge "best") every candidate set is solved and the pose with the
+    most inliers is kept (`pose_from`: its label, "" when none gave a pose; n_matches /
+    n_correct / n_inliers are its set's).
+    """
     start = time.perf_counter()
-    pose = estimate_pose(query.pts2d[query.est_i2d], query.pts3d_world[query.est_i3d],
-                         **ransac.options())
+    candidates = (query.candidates if query.candidates is not None
+                  else [("", query.est_i3d, query.est_i2d)])
+    estimates = [estimate_pose(query.pts2d[i2d], query.pts3d_world[i3d], **ransac.options())
+                 for _, i3d, i2d in candidates]
+    chosen = pose_lib.most_inliers(estimates)
     pnp_ms = 1000.0 * (time.perf_counter() - start)
+    pose = estimates[max(chosen, 0)]
+    label, i3d, i2d = candidates[max(chosen, 0)]
+    if chosen < 0 and len(estimates) > 1:
+        pose = dataclasses.replace(pose, reason="no candidate match set gave a pose (the "
+                                   f"first: {pose.reason})")
     record = dict(name=query.item.name, scene=query.item.scene, success=pose.success,
                   R_err=None, t_err=None, reproj_err_px=math.inf,
                   n2d=len(query.pts2d), n3d=len(query.pts3d_world), n_gt=len(query.gt_i3d),
-                  n_matches=len(query.est_i3d), n_correct=_num_correct(query),
+                  n_matches=len(i3d), n_correct=_num_correct(query, i3d, i2d),
                   n_inliers=int(pose.inliers.sum()), reason=pose.reason,
                   time_ms={"match": match_ms, "pnp_ransac": pnp_ms})
+    if query.candidates is not None:
+        record["pose_from"] = label if chosen >= 0 else ""
     if pose.success:
         record["R_err"] = float(metrics.rotation_error_deg(query.R, pose.R))
         record["t_err"] = float(metrics.translation_error(query.t, pose.t))
@@ -360,7 +390,8 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
                        "R_err": _json_float(r["R_err"]), "t_err": _json_float(r["t_err"]),
                        "reproj_err_px": _json_float(r["reproj_err_px"]), "n2d": r["n2d"],
                        "n3d": r["n3d"], "n_gt": r["n_gt"], "n_matches": r["n_matches"],
-                       "n_correct": r["n_correct"], "n_inliers": r["n_inliers"]}
+                       "n_correct": r["n_correct"], "n_inliers": r["n_inliers"],
+                       **({"pose_from": r["pose_from"]} if "pose_from" in r else {})}
                       for r in records],
     }
 
