@@ -31,11 +31,11 @@ Per query:
    table's mutual best cells (one 3D point per keypoint and one keypoint per point);
    `--merge after` solves every accepted cell (the reference's evaluation), and
    `--merge best` solves the merged cells, their mutual best ones and each image's own
-   apart and keeps the pose with the most inliers (`solve_pose`; its wrong poses can
-   gather 8 inliers, so use it with `--min-inliers 10`: docs/results.md, session 10);
-5. the pose is accepted (`AcceptanceRule`) only with at least `--min-inliers` (8) RANSAC
-   inliers making up at least `--min-inlier-ratio` (default 0: off) of the matches it
-   was solved on; below that the query is reported as not localised (a few inliers fit a
+   apart and keeps the pose with the most inliers (`solve_pose`);
+5. the pose is accepted (`AcceptanceRule`) only with at least `--min-inliers` RANSAC
+   inliers (8; 10 with `--merge after` or `best` over several images, whose wrong poses
+   gather up to 8: docs/results.md, session 10) making up at least `--min-inlier-ratio`
+   (default 0: off) of the matches it was solved on; below that the query is reported as not localised (a few inliers fit a
    wrong pose as well).
 
 Outputs: `--out` is in hloc's format, one `name qw qx qy qz tx ty tz` line per localised
@@ -91,6 +91,8 @@ DEFAULT_RANSAC = pose_lib.LO_RANSAC
 DEFAULT_QUERY_ROLLS: tuple[float, ...] = ()
 DEFAULT_BATCH_SIZE = 8
 DEFAULT_MERGE = "mutual"
+MIN_INLIERS = 8           # the default acceptance rule (`AcceptanceRule`)
+MIN_INLIERS_MERGED = 10   # ... for merge "after" / "best" over several images
 DEFAULT_POSE_THREADS = 2   # merge "best" solves its k + 2 candidate sets side by side
 # The detection recipe of the released GoMatch / DGC-GNN files (no record beside them).
 RELEASED_DETECTION = dict(features="sift", max_keypoints=1024, pixel_convention="opencv",
@@ -102,27 +104,38 @@ STATUS_COLUMNS = ("name", "status", "inliers", "matches", "intrinsics", "databas
 class AcceptanceRule:
     """When a RANSAC pose is reported as a localisation (`--min-inliers`,
     `--min-inlier-ratio`): at least `min_inliers` inliers and at least `min_inlier_ratio`
-    of the merged matches; below the rule the query is reported as not localised, with
-    its inliers and matches in the status table.
+    of the matches it was solved on; below the rule the query is reported as not
+    localised, with its inliers and matches in the status table.
 
     A handful of inliers fits a wrong pose as well as a right one: on the validation
     scenes (the shipped weights, LO-RANSAC, top-1 and top-10) every pose more than 5 px
     off had 4-5 inliers (a broken image gave one 81 degrees off with 5), every right one
     at least 6 (top-1) or 8 (top-10). The inlier ratio does not separate them: the right
     top-10 poses of internet photos are 4-9 % of the merged matches. So the default
-    asks for 8 inliers and no ratio (docs/results.md, session 8). A pose kept as the
-    best of several match sets (`--merge best`), or solved on all of ten images'
-    merged cells (`--merge after`), has more chance inliers: wrong ones with 7-8 were
-    seen (session 10), so those merges want `--min-inliers 10`."""
+    asks for 8 inliers and no ratio (docs/results.md, session 8). A pose solved on all
+    of several images' merged cells (`--merge after`) or kept as the best of several
+    match sets (`--merge best`) has more chance inliers: wrong ones with 7-8 were seen
+    (session 10), so with those merges over more than one image the default
+    (`min_inliers` None) asks for 10."""
 
-    min_inliers: int = 8
+    min_inliers: Optional[int] = None
     min_inlier_ratio: float = 0.0
 
-    def rejects(self, num_inliers: int, num_matches: int) -> str:
+    def needed_inliers(self, merge: str = DEFAULT_MERGE, num_images: int = 1) -> int:
+        """The inliers a pose needs: `min_inliers`, or by default MIN_INLIERS, and
+        MIN_INLIERS_MERGED for merge "after" / "best" over several images."""
+        if self.min_inliers is not None:
+            return self.min_inliers
+        several = num_images > 1 and merge in ("after", merging.BEST)
+        return MIN_INLIERS_MERGED if several else MIN_INLIERS
+
+    def rejects(self, num_inliers: int, num_matches: int, merge: str = DEFAULT_MERGE,
+                num_images: int = 1) -> str:
         """Why the pose is not accepted ("" when it is)."""
-        if num_inliers < self.min_inliers:
+        needed = self.needed_inliers(merge, num_images)
+        if num_inliers < needed:
             return (f"pose not accepted: {num_inliers} RANSAC inliers, fewer than "
-                    f"--min-inliers {self.min_inliers}")
+                    f"--min-inliers {needed}")
         ratio = num_inliers / max(num_matches, 1)
         if ratio < self.min_inlier_ratio:
             return (f"pose not accepted: inlier ratio {ratio:.3f} ({num_inliers} / "
@@ -771,7 +784,8 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                           match_xyz=xyz, inlier_mask=estimate.inliers)
     if estimate.success:
         result.num_inliers = int(estimate.inliers.sum())
-        result.reason = acceptance.rejects(result.num_inliers, result.num_matches)
+        result.reason = acceptance.rejects(result.num_inliers, result.num_matches, merge,
+                                           len(databases))
         result.success = not result.reason
     if result.success:
         result.R, result.t = estimate.R, estimate.t
@@ -958,13 +972,14 @@ def build_parser() -> argparse.ArgumentParser:
                              "pair of the mutual assignment), as evaluate's --or-threshold")
     cli.add_ransac_arguments(parser, default_method=DEFAULT_RANSAC.method)
     cli.add_query_rolls_argument(parser, DEFAULT_QUERY_ROLLS)
-    parser.add_argument("--min-inliers", type=positive_int,
-                        default=AcceptanceRule.min_inliers,
+    parser.add_argument("--min-inliers", type=positive_int, default=None,
                         help="RANSAC inliers a pose needs to be reported as localised "
-                             "(default: %(default)s)")
+                             f"(default: {MIN_INLIERS}; {MIN_INLIERS_MERGED} with --merge after "
+                             "or best over several images, whose wrong poses gather more "
+                             "chance inliers)")
     parser.add_argument("--min-inlier-ratio", type=cli.unit_interval,
                         default=AcceptanceRule.min_inlier_ratio,
-                        help="inliers / merged matches a pose needs to be reported as "
+                        help="inliers / matches a pose needs to be reported as "
                              "localised (default: %(default)s)")
     parser.add_argument("--batch-size", type=positive_int, default=DEFAULT_BATCH_SIZE,
                         help="query-database pairs per network call (default: %(default)s)")

@@ -290,6 +290,22 @@ def test_default_acceptance_counts_inliers_not_their_ratio(inliers, matches, acc
         assert "fewer than --min-inliers 8" in reason
 
 
+@pytest.mark.parametrize("merge,num_images,needed", [
+    ("mutual", 10, 8), ("after", 1, 8), ("best", 1, 8),    # one set solved: 8
+    ("after", 10, 10), ("best", 2, 10),                    # wrong poses with 8 were seen
+])
+def test_default_acceptance_asks_more_of_merges_with_more_chance_inliers(merge, num_images,
+                                                                          needed):
+    rule = localize.AcceptanceRule()
+    assert rule.rejects(needed, 500, merge, num_images) == ""
+    assert f"fewer than --min-inliers {needed}" in rule.rejects(needed - 1, 500, merge, num_images)
+    # A rule the user set holds for every merge.
+    assert localize.AcceptanceRule(min_inliers=5).rejects(5, 500, merge, num_images) == ""
+    args = localize.build_parser().parse_args(["--map", "m", "--queries", "q.jpg",
+                                               "--checkpoint", "c", "--out", "o.txt"])
+    assert args.min_inliers is None
+
+
 @pytest.mark.parametrize("rule,reason", [
     (localize.AcceptanceRule(min_inliers=10**6), "fewer than --min-inliers 1000000"),
     (localize.AcceptanceRule(min_inliers=1, min_inlier_ratio=1.0), "below --min-inlier-ratio 1"),
