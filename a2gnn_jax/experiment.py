@@ -139,6 +139,10 @@ class TrainConfig:
     # The PnP-RANSAC of validation's pose estimates (pose.RansacSettings; default the
     # reference's protocol, AP3P with 1000 iterations).
     validation_ransac: RansacSettings = PROTOCOL_RANSAC
+    # Test-time query rolls of validation's matching, as evaluate.py's --query-rolls
+    # (one pass per angle, the accepted pairs united; losses from the plain pass), so
+    # checkpoints are ranked as they will be used; () one plain pass.
+    validation_query_rolls: tuple[float, ...] = ()
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "microbatches", "log_every", "eval_every",
@@ -169,6 +173,12 @@ class TrainConfig:
             raise ConfigError(f"train.clip_grad_norm={self.clip_grad_norm!r}: expected >= 0")
         if self.best_mode not in ("min", "max"):
             raise ConfigError(f"train.best_mode={self.best_mode!r}: expected 'min' or 'max'")
+        from a2gnn_jax.evaluation.matchers import check_query_rolls   # deferred: JAX
+        try:
+            check_query_rolls(self.validation_query_rolls)
+        except (TypeError, ValueError) as error:
+            raise ConfigError(f"train.validation_query_rolls={list(self.validation_query_rolls)!r}: "
+                              "expected distinct finite angles in degrees") from error
         if not self.best_metric.startswith("val_"):
             raise ConfigError(f"train.best_metric={self.best_metric!r}: expected a validation "
                               "metric (val_loss, val_auc_5px, ...)")

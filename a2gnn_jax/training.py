@@ -41,6 +41,7 @@ import optax
 import yaml
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from a2gnn_jax import geometry
 from a2gnn_jax import losses
 from a2gnn_jax import metrics as metrics_lib
 from a2gnn_jax import pose as pose_lib
@@ -409,11 +410,28 @@ def _accepted_matches(out: Mapping[str, np.ndarray], b: int) -> tuple[np.ndarray
     return i3d[order], i2d[order]
 
 
+def _united_matches(outs: Sequence[Mapping[str, np.ndarray]], b: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(i3d, i2d) of the pairs accepted by any of the passes `outs`, each pair once,
+    row-major over (3D, 2D) as `_accepted_matches`."""
+    pairs = [np.stack(_accepted_matches(out, b), axis=1) for out in outs]
+    united = np.unique(np.concatenate(pairs).reshape(-1, 2), axis=0)
+    return united[:, 0], united[:, 1]
+
+
+def _rolled_batch(batch: Mapping[str, np.ndarray], angle_deg: float) -> dict:
+    """The batch as the query camera rolled by `angle_deg` sees it (its bearing vectors
+    rotated; padded zeros stay zero); the rest, the PnP inputs included, unchanged."""
+    return {**batch, "pts2d": geometry.roll_bearing_vectors(np.asarray(batch["pts2d"]),
+                                                            angle_deg)}
+
+
 def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np.ndarray]],
              mesh: Mesh, pose_threads: int = 2,
              scene_of: Optional[Callable[[int], str]] = None,
              rank_of: Optional[Callable[[int], int]] = None,
-             ransac: pose_lib.RansacSettings = pose_lib.PROTOCOL_RANSAC) -> dict:
+             ransac: pose_lib.RansacSettings = pose_lib.PROTOCOL_RANSAC,
+             query_rolls_deg: Sequence[float] = ()) -> dict:
     """Validation metrics over padded host batches (with `pts2d_pix`, `K`, `index`).
 
     Returns val_loss, val_loss_m, val_loss_or, val_cls_precision, val_cls_recall (means
@@ -426,7 +444,10 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
     counts the same, however many queries it has). With `rank_of` (sample index -> the
     retrieval rank of its entry) giving ranks above 1, also val_protocol_auc_5px_<scene>
     and val_protocol_scene_mean_auc_5px over the rank-1 samples alone (evaluate.py's
-    top-1 protocol). `ransac`: the PnP-RANSAC of the pose estimates.
+    top-1 protocol). `ransac`: the PnP-RANSAC of the pose estimates. `query_rolls_deg`
+    (evaluate.py's --query-rolls): the matches are the union of the pairs accepted on
+    the query rolled by each angle (`_rolled_batch`); the losses and classifier figures
+    stay the plain pass's; PnP runs on the original bearing vectors.
     """
     sums = {key: 0.0 for key in ("loss", "loss_m", "loss_or", "cls_precision", "cls_recall")}
     n_finite = n_nonfinite = 0
@@ -434,6 +455,10 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
     with pose_lib.PoseSolverPool(pose_threads, **ransac.options()) as pool:
         for batch in batches:
             out = jax.device_get(eval_step(params, shard_batch(batch, mesh)))
+            passes = [out if angle == 0 else
+                      jax.device_get(eval_step(params, shard_batch(_rolled_batch(batch, angle),
+                                                                   mesh)))
+                      for angle in query_rolls_deg]
             valid = np.asarray(batch["sample_valid"], bool)
             finite = np.asarray(out["finite"], bool)
             for key in sums:
@@ -441,7 +466,7 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
             n_finite += int(finite.sum())
             n_nonfinite += int((valid & ~finite).sum())
             for b in np.flatnonzero(valid):
-                i3d, i2d = _accepted_matches(out, b)
+                i3d, i2d = _united_matches(passes, b) if passes else _accepted_matches(out, b)
                 future = pool.submit(batch["pts2d"][b, i2d], batch["pts3d_world"][b, i3d])
                 n_correct = int(np.asarray(batch["matches_bin"])[b, i3d, i2d].sum())
                 futures.append((batch, out, b, future, len(i3d), n_correct))
@@ -769,7 +794,8 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
                             train_config.pose_threads,
                             validation_scene_names(val_loader.source, config.data.val),
                             validation_ranks(val_loader.source, config.data.val),
-                            train_config.validation_ransac)
+                            train_config.validation_ransac,
+                            train_config.validation_query_rolls)
 
         total = train_config.steps
         last_row: dict = {}

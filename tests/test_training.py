@@ -29,7 +29,7 @@ import numpy as np
 import optax
 import pytest
 
-from a2gnn_jax import losses, training
+from a2gnn_jax import geometry, losses, training
 from a2gnn_jax import pose as pose_lib
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ConfigError, ModelConfig, load_model_config
@@ -493,7 +493,7 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
 # sign depends on the summation order.
 TWO_DEVICE_SCRIPT = textwrap.dedent("""
     import jax, numpy as np, optax
-    from a2gnn_jax import training
+    from a2gnn_jax import geometry, training
     from a2gnn_jax.config import ModelConfig
     from a2gnn_jax.model import init_params
     assert len(jax.devices()) == 2, jax.devices()
@@ -621,6 +621,55 @@ def test_validation_reports_each_scene_and_their_mean():
         row["val_scene_mean_auc_5px"])
 
 
+def test_united_matches_are_each_pair_once_row_major():
+    def out(pairs, size=4):
+        i3d = np.zeros((1, size), np.int32)
+        i2d = np.zeros((1, size), np.int32)
+        accepted = np.zeros((1, size), bool)
+        for slot, (row, column) in enumerate(pairs):
+            i3d[0, slot], i2d[0, slot], accepted[0, slot] = row, column, True
+        return {"pair_i3d": i3d, "pair_i2d": i2d, "accepted": accepted}
+
+    first, second = out([(3, 1), (0, 2)]), out([(0, 2), (1, 5), (0, 0)])
+    i3d, i2d = training._united_matches([first, second], 0)
+    assert list(zip(i3d.tolist(), i2d.tolist())) == [(0, 0), (0, 2), (1, 5), (3, 1)]
+    i3d, i2d = training._united_matches([first], 0)
+    assert list(zip(i3d.tolist(), i2d.tolist())) == [(0, 2), (3, 1)]
+
+
+def test_validation_with_query_rolls_unites_the_rolled_passes():
+    """A stand-in eval step that accepts the ground-truth pairs only when it sees the
+    query rolled by 10 deg (its bearing vectors rotated as geometry.roll_rotation
+    says): no pose from the plain pass, the ground truth's with the rolls (0, 10),
+    losses from the plain pass either way."""
+    config = tiny_experiment(1, 1)
+    _, val_loader = training.make_loaders(config, 1)
+    batches = list(val_loader)
+    rotation = geometry.roll_rotation(10.0)[:2, :2]
+
+    def step(params, batch):
+        pts2d = np.asarray(batch["pts2d"])
+        host = next(b for b in batches if b["pts2d"].shape == pts2d.shape
+                    and (np.allclose(b["pts2d"], pts2d)
+                         or np.allclose(b["pts2d"] @ rotation.T, pts2d, atol=1e-6)))
+        rolled = not np.allclose(host["pts2d"], pts2d)
+        matches = np.asarray(host["matches_bin"])[:, :-1, :-1]
+        count = len(matches)
+        loss = np.full(count, 2.0 if rolled else 1.0, np.float32)
+        return dict(loss=loss, loss_m=loss, loss_or=loss, cls_precision=loss,
+                    cls_recall=loss, finite=np.ones(count, bool),
+                    accepted=matches.any(axis=2) & rolled,
+                    pair_i3d=np.broadcast_to(np.arange(matches.shape[1]), matches.shape[:2]),
+                    pair_i2d=matches.argmax(axis=2))
+
+    plain = training.validate(step, None, batches, training.data_mesh(), pose_threads=1)
+    rolled = training.validate(step, None, batches, training.data_mesh(), pose_threads=1,
+                               query_rolls_deg=(0.0, 10.0))
+    assert plain["val_auc_5px"] == 0.0 and rolled["val_auc_5px"] > 10.0
+    assert rolled["val_match_precision"] == 1.0
+    assert plain["val_loss"] == rolled["val_loss"] == pytest.approx(1.0)
+
+
 # ------------------------------------------------------------------ learning (slow)
 @pytest.mark.slow
 def test_synthetic_quick_lowers_val_loss_and_raises_precision(tmp_path):
@@ -728,6 +777,8 @@ def test_plain_settings_are_the_reference_adam():
     (dict(optimizer="lamb"), "optimizer"),
     (dict(ema_decay=1.0), "ema_decay"),
     (dict(ema_decay=-0.1), "ema_decay"),
+    (dict(validation_query_rolls=(12.0, 12.0)), "validation_query_rolls"),
+    (dict(validation_query_rolls=(float("nan"),)), "validation_query_rolls"),
 ])
 def test_optimizer_fields_are_checked(fields, message):
     with pytest.raises(ConfigError, match=message):
