@@ -35,8 +35,8 @@ Per query:
 5. the pose is accepted (`AcceptanceRule`) only with at least `--min-inliers` RANSAC
    inliers (8; 10 with `--merge after` or `best` over several images, whose wrong poses
    gather up to 8: docs/results.md, session 10) making up at least `--min-inlier-ratio`
-   (default 0: off) of the matches it was solved on; below that the query is reported as not localised (a few inliers fit a
-   wrong pose as well).
+   (default 0: off) of the matches it was solved on; below that the query is reported
+   as not localised (a few inliers fit a wrong pose as well).
 
 Outputs: `--out` is in hloc's format, one `name qw qx qy qz tx ty tz` line per localised
 image (world-to-camera, `x_cam = R X + t`, quaternion w first as in COLMAP) and nothing
@@ -629,21 +629,16 @@ def solve_pose(query: QueryImage, databases: Sequence[DatabaseImage],
         return estimate, keypoint_index, xyz, tuple(databases)
     ids, rows, xyz_all = _merged_points(databases)
     sets = []
-    for label, cells in merging.candidate_matches(rows, scores, len(ids)):
+    for _, images, cells in merging.candidate_matches(rows, scores, len(ids)):
         point_rows, keypoint_index = np.nonzero(cells)
-        used = ((databases[int(label.split()[1])],) if label.startswith("image ")
-                else tuple(databases))
-        sets.append((keypoint_index.astype(np.int64), xyz_all[point_rows], used))
+        sets.append((keypoint_index.astype(np.int64), xyz_all[point_rows],
+                     tuple(databases[index] for index in images)))
     with pose_lib.PoseSolverPool(num_threads, **ransac.options()) as pool:
         futures = [pool.submit(query.pts2d[keypoint_index], xyz)
                    for keypoint_index, xyz, _ in sets]
-        solved = [(future.result(), *candidate) for future, candidate in zip(futures, sets)]
-    chosen = pose_lib.most_inliers([candidate[0] for candidate in solved])
-    if chosen >= 0:
-        return solved[chosen]
-    estimate, keypoint_index, xyz, _ = solved[0]
-    reason = f"no candidate match set gave a pose (the first: {estimate.reason})"
-    return dataclasses.replace(estimate, reason=reason), keypoint_index, xyz, tuple(databases)
+        chosen, estimate = pose_lib.best_estimate([future.result() for future in futures])
+    keypoint_index, xyz, used = sets[max(chosen, 0)]
+    return estimate, keypoint_index, xyz, used if chosen >= 0 else tuple(databases)
 
 
 # ------------------------------------------------------------------------- localisation

@@ -102,26 +102,28 @@ def merged_matches(table: np.ndarray, merge: str) -> np.ndarray:
 
 
 def candidate_matches(rows: Sequence[np.ndarray], scores: Sequence[np.ndarray],
-                      num_points: int) -> list[tuple[str, np.ndarray]]:
+                      num_points: int) -> list[tuple[str, tuple[int, ...], np.ndarray]]:
     """The match tables merge "best" solves, each on its own.
 
     Args:
       rows, scores: per image, its rows in the merged points and its (n_i, M) scores
         (> 0 where accepted), as `merged_scores` takes them.
     Returns:
-      (label, (num_points, M) bool) pairs: "after" (every accepted cell of the merged
-      table), "mutual" (its mutual best cells), then "image i" for the i-th image's own
-      cells; a table equal to an earlier one is left out (with one image the three are
-      the same, so top-1 solves once).
+      (label, images, (num_points, M) bool) triples: "after" (every accepted cell of the
+      merged table) and "mutual" (its mutual best cells), drawn from all the images,
+      then "image i", the i-th image's own cells (images (i,)); a table equal to an
+      earlier one is left out (with one image the three are the same, so top-1 solves
+      once).
     """
     table = merged_scores(rows, scores, num_points)
-    tables = [("after", table > 0), ("mutual", mutual_best(table))]
+    every = tuple(range(len(rows)))
+    tables = [("after", every, table > 0), ("mutual", every, mutual_best(table))]
     for index, (image_rows, image_scores) in enumerate(zip(rows, scores)):
         own = np.zeros(table.shape, bool)
         own[image_rows] = np.asarray(image_scores, np.float64) > 0
-        tables.append((f"image {index}", own))
-    unique: list[tuple[str, np.ndarray]] = []
-    for label, cells in tables:
-        if not any(np.array_equal(cells, kept) for _, kept in unique):
-            unique.append((label, cells))
+        tables.append((f"image {index}", (index,), own))
+    unique: list[tuple[str, tuple[int, ...], np.ndarray]] = []
+    for label, images, cells in tables:
+        if not any(np.array_equal(cells, kept) for *_, kept in unique):
+            unique.append((label, images, cells))
     return unique

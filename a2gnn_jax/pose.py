@@ -251,6 +251,20 @@ def most_inliers(estimates: Sequence[PoseEstimate]) -> int:
     return best if best_count >= 0 else -1
 
 
+def best_estimate(estimates: Sequence[PoseEstimate]) -> tuple[int, PoseEstimate]:
+    """`most_inliers`' pick and its estimate. When none succeeded: -1 and the first
+    estimate, its reason saying that no candidate gave a pose (one estimate keeps its
+    own reason)."""
+    chosen = most_inliers(estimates)
+    if chosen >= 0:
+        return chosen, estimates[chosen]
+    first = estimates[0]
+    if len(estimates) > 1:
+        first = dataclasses.replace(first, reason="no candidate match set gave a pose (the "
+                                    f"first: {first.reason})")
+    return -1, first
+
+
 class PoseSolverPool:
     """Runs `estimate_pose` calls on a pool of threads.
 

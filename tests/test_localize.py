@@ -495,7 +495,8 @@ def test_solve_pose_best_keeps_the_image_whose_matches_hold_the_pose(right_first
     np.testing.assert_array_equal(keypoints, np.arange(10))
     np.testing.assert_array_equal(xyz, world[:10])
     # No candidate with enough matches: a failure that says so.
-    none = [np.zeros((n, n)), np.zeros((n, n))]
+    # One match per image: three distinct sets (merged, each image's), none with PnP's 4.
+    none = [np.eye(n)[:, ::-1] * (np.arange(n) == 0) * 0.9, np.eye(n) * (np.arange(n) == 1) * 0.9]
     estimate, *_ = localize.solve_pose(query, databases, none, "best", pose_lib.LO_RANSAC)
     assert not estimate.success
     assert estimate.reason.startswith("no candidate match set gave a pose")

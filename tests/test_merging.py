@@ -88,8 +88,9 @@ def test_candidate_matches_of_merge_best():
               np.array([[0.6, 0.0, 0.0], [0.0, 0.0, 0.7]])]
     candidates = merging.candidate_matches(rows, scores, len(union))
     # Image 0's own cells are the mutual best ones: the repeat is left out.
-    assert [label for label, _ in candidates] == ["after", "mutual", "image 1"]
-    cells = {label: sorted(zip(*np.nonzero(table))) for label, table in candidates}
+    assert [label for label, _, _ in candidates] == ["after", "mutual", "image 1"]
+    assert [images for _, images, _ in candidates] == [(0, 1), (0, 1), (1,)]
+    cells = {label: sorted(zip(*np.nonzero(table))) for label, _, table in candidates}
     assert cells["after"] == [(0, 0), (1, 1), (1, 2), (2, 0)]
     assert cells["mutual"] == [(0, 0), (1, 1)]
     assert cells["image 1"] == [(1, 2), (2, 0)]
@@ -101,4 +102,4 @@ def test_candidate_matches_of_one_image_is_one_set(num_2d):
     scores = [np.where(np.eye(3, num_2d, dtype=bool), rng.uniform(0.5, 1, (3, num_2d)), 0.0)]
     candidates = merging.candidate_matches([np.arange(3)], scores, 3)
     assert len(candidates) == 1 and candidates[0][0] == "after"
-    np.testing.assert_array_equal(candidates[0][1], scores[0] > 0)
+    np.testing.assert_array_equal(candidates[0][2], scores[0] > 0)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from a2gnn_jax.pose import (LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate, PoseSolverPool,
-                            RansacSettings, estimate_pose, most_inliers)
+                            RansacSettings, best_estimate, estimate_pose, most_inliers)
 
 # The solvers every install has (poselib is optional and tested apart).
 BUILT_IN_METHODS = ["ap3p", "colmap"]
@@ -248,3 +248,13 @@ def test_most_inliers_prefers_the_image_whose_matches_hold_the_pose():
     wrong = estimate_pose(bvs, xyz[rng.permutation(40)], **LO_RANSAC.options())
     right = estimate_pose(bvs, xyz, **LO_RANSAC.options())
     assert most_inliers([wrong, right]) == 1 and most_inliers([right, wrong]) == 0
+
+
+def test_best_estimate_returns_the_pick_or_says_none_gave_a_pose():
+    chosen, estimate = best_estimate([_estimate(True, 3), _estimate(True, 6)])
+    assert chosen == 1 and estimate.inliers.sum() == 6
+    chosen, estimate = best_estimate([_estimate(False, 0), _estimate(False, 0)])
+    assert chosen == -1 and not estimate.success
+    assert estimate.reason == "no candidate match set gave a pose (the first: none)"
+    chosen, estimate = best_estimate([_estimate(False, 0)])       # one set: its own reason
+    assert chosen == -1 and estimate.reason == "none"

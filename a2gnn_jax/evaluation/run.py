@@ -209,9 +209,9 @@ def merge_query_matches(item: QueryItem, accepted: Sequence[np.ndarray],
     if merge == "before":
         estimated = np.asarray(accepted[0], bool)
     elif merge == merging.BEST:
-        candidates = [(label, *np.nonzero(cells)) for label, cells in
-                      merging.candidate_matches(rows, accepted_scores, len(point_ids))]
-        estimated = merging.merged_scores(rows, accepted_scores, len(point_ids)) > 0
+        tables = merging.candidate_matches(rows, accepted_scores, len(point_ids))
+        candidates = [(label, *np.nonzero(cells)) for label, _, cells in tables]
+        estimated = tables[0][2]          # the first set: the merged cells ("after")
     else:
         table = merging.merged_scores(rows, accepted_scores, len(point_ids))
         estimated = merging.merged_matches(table, merge)
@@ -242,13 +242,9 @@ def score_query(query: _QueryMatches, match_ms: float,
                   else [("", query.est_i3d, query.est_i2d)])
     estimates = [estimate_pose(query.pts2d[i2d], query.pts3d_world[i3d], **ransac.options())
                  for _, i3d, i2d in candidates]
-    chosen = pose_lib.most_inliers(estimates)
+    chosen, pose = pose_lib.best_estimate(estimates)
     pnp_ms = 1000.0 * (time.perf_counter() - start)
-    pose = estimates[max(chosen, 0)]
     label, i3d, i2d = candidates[max(chosen, 0)]
-    if chosen < 0 and len(estimates) > 1:
-        pose = dataclasses.replace(pose, reason="no candidate match set gave a pose (the "
-                                   f"first: {pose.reason})")
     record = dict(name=query.item.name, scene=query.item.scene, success=pose.success,
                   R_err=None, t_err=None, reproj_err_px=math.inf,
                   n2d=len(query.pts2d), n3d=len(query.pts3d_world), n_gt=len(query.gt_i3d),
