@@ -58,6 +58,7 @@ def parse_args(argv):
                         help="outlier-classifier threshold (default: the model config's, 0.5)")
     cli.add_ransac_arguments(parser, default_method="ap3p")
     cli.add_query_rolls_argument(parser)
+    cli.add_prune_query_argument(parser)
     parser.add_argument("--oracle", action="store_true", help="evaluate ground-truth matches")
     parser.add_argument("--sift", action="store_true", help="evaluate SIFT mutual nearest neighbours")
     parser.add_argument("--no-baselines", action="store_true",
@@ -130,7 +131,8 @@ def main(argv=None) -> int:
         matchers.append(evaluation.NetworkMatcher(params, config, label=label,
                                                   database_cache=cache,
                                                   threshold=args.or_threshold,
-                                                  query_rolls_deg=args.query_rolls))
+                                                  query_rolls_deg=args.query_rolls,
+                                                  prune_query=args.prune_query))
     baselines = bool(args.checkpoint) and not args.no_baselines
     if args.oracle or baselines:
         matchers.append(evaluation.OracleMatcher())

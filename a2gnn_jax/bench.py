@@ -32,8 +32,9 @@ split is then skipped (the stages are those of the uncached network), and the re
 records the cache's size per database image (`cache_bytes_per_image`).
 `--query-rolls -12 0 12` times the test-time query rolls (`evaluation.match_with_rolls`:
 one query-side pass per angle, the database side once, the accepted cells the
-evaluation consumes); the stage split and the GFLOP/s figures (counted for one pass)
-are then skipped.
+evaluation consumes); `--prune-query K` times each pass followed by its pruned one at K
+query keypoints (`pruning`); with either the stage split and the GFLOP/s figures
+(counted for one pass) are skipped.
 
 `--train` times the training step instead: `training.make_train_step` (gradient of
 `losses.total_loss` over the model, Adam update), batch `--batch` (default 16) in
@@ -334,11 +335,13 @@ def measure_inference(spec: dict) -> dict:
         cache_bytes = n3d * (config.feature_dim + config.num_neighbors) * 4
 
     rolls = tuple(spec.get("query_rolls") or ())
+    prune = int(spec.get("prune_query") or 0)
+    several_passes = bool(rolls) or prune > 0
     start = time.perf_counter()
-    if rolls:
+    if several_passes:
         from a2gnn_jax.evaluation import match_with_rolls
         forward = jax.jit(lambda p, b, s: match_with_rolls(
-            module, p, b, s, rolls, config.match_threshold)).lower(
+            module, p, b, s, rolls or (None,), config.match_threshold, prune)).lower(
                 params, inputs, database_state).compile()
     else:
         # What the evaluation consumes (`evaluation.NetworkMatcher`): `match_probs` only,
@@ -350,7 +353,7 @@ def measure_inference(spec: dict) -> dict:
     _timed_runs(calls["forward"], 0, max(spec["warmup"], 1))
     # Before the stage functions compile: the forward pass's own peak.
     peak_rss_mb = _peak_rss_mb()
-    if spec["stages"] and not use_cache and not rolls:
+    if spec["stages"] and not use_cache and not several_passes:
         calls.update(_stage_calls(config, params, inputs))
     seconds = _interleaved_runs(calls, spec["runs"], spec["warmup"])
     batch_ms = 1000.0 * statistics.median(seconds["forward"])
@@ -362,9 +365,9 @@ def measure_inference(spec: dict) -> dict:
     flops = model_flops(config, n2d, n3d)
     # XLA's cost analysis counts a loop body once: the top-k program's lax.map over
     # the database images would be undercounted k-fold.
-    xla_flops = _xla_flops(forward) if topk == 1 and not rolls else None
+    xla_flops = _xla_flops(forward) if topk == 1 and not several_passes else None
     seconds_per_batch = batch_ms / 1000.0
-    gflops_per_s = None if rolls else flops["total"] * samples / seconds_per_batch / 1e9
+    gflops_per_s = None if several_passes else flops["total"] * samples / seconds_per_batch / 1e9
     return {
         "n2d": n2d, "n3d": n3d, "batch": batch_size, "topk": topk,
         "precision": config.compute_dtype, "database_cache": use_cache,
@@ -380,6 +383,7 @@ def measure_inference(spec: dict) -> dict:
         "gflop_per_query": {key: value * topk / 1e9 for key, value in flops.items()},
         "gflops_per_s": gflops_per_s,
         "query_rolls_deg": list(rolls),
+        "prune_query": prune,
         "xla_gflop_per_query": None if xla_flops is None else xla_flops / batch_size / 1e9,
         "xla_gflops_per_s": None if xla_flops is None else xla_flops / seconds_per_batch / 1e9,
         **roofline,
@@ -543,6 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--database-cache", action="store_true",
                         help="inference with the database side from a warm per-map cache")
     cli.add_query_rolls_argument(parser)
+    cli.add_prune_query_argument(parser)
     parser.add_argument("--config", type=pathlib.Path, default=None,
                         help="model YAML (default: the released A2-GNN, ModelConfig())")
     parser.add_argument("--checkpoint", type=pathlib.Path, default=None,
@@ -575,9 +580,9 @@ def _optional(value: Optional[float]) -> str:
 
 def _format_inference(result: dict) -> str:
     stages = " ".join(f"{key}={value:.1f}" for key, value in result["stages_ms"].items())
-    from a2gnn_jax.evaluation.report import rolls_label
+    from a2gnn_jax.evaluation.report import passes_label
     variant = (" cached" if result["database_cache"] else "") + (
-        f" rolls {rolls_label(result)}" if rolls_label(result) else "")
+        f" {passes_label(result)}" if passes_label(result) else "")
     return (f"{result['precision']}{variant} n={result['n2d']:>5} batch={result['batch']:>3} "
             f"topk={result['topk']:>3}  "
             f"{result['ms_per_query']:9.1f} ms/query  compile {result['compile_s']:5.1f} s  "
@@ -609,7 +614,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     common = {"runs": args.runs, "warmup": args.warmup, "seed": args.seed, "config": config,
               "checkpoint": None if args.checkpoint is None else str(args.checkpoint),
               "stages": not args.no_stages, "rpthres": args.rpthres, "lr": args.lr,
-              "database_cache": args.database_cache, "query_rolls": args.query_rolls}
+              "database_cache": args.database_cache, "query_rolls": args.query_rolls,
+              "prune_query": args.prune_query}
     precisions = list(dict.fromkeys(args.precision))
     largest = max(args.sizes)
     if args.train:

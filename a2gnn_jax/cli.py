@@ -100,6 +100,25 @@ def add_query_rolls_argument(parser: argparse.ArgumentParser,
                              f"of the matches (default: {shown})")
 
 
+def prune_query_keep(text: str) -> int:
+    """argparse type of `--prune-query`: 0 (off) or a keypoint count the model can run."""
+    from a2gnn_jax.pruning import check_keep   # deferred: JAX
+    try:
+        return check_keep(int(text))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def add_prune_query_argument(parser: argparse.ArgumentParser, default: int = 0) -> None:
+    """`--prune-query K`: after each network pass, one more on the K query keypoints it
+    finds most matchable, united with it (`evaluation.NetworkMatcher`'s `prune_query`)."""
+    parser.add_argument("--prune-query", type=prune_query_keep, default=default, metavar="K",
+                        help="test-time pruning: after each pass, match again on the K query "
+                             "keypoints whose transport-plan column lies most outside the "
+                             "dustbin, and keep the union of the matches (0: off; default "
+                             f"{default or 'off'})")
+
+
 def debug_requested(argv: Sequence[str]) -> bool:
     return DEBUG_FLAG in argv or os.environ.get(DEBUG_ENV, "") not in ("", "0")
 

@@ -89,6 +89,7 @@ DEFAULT_TOPK = 10
 # reference's 1000 AP3P trials find the pose only by luck (docs/results.md).
 DEFAULT_RANSAC = pose_lib.LO_RANSAC
 DEFAULT_QUERY_ROLLS: tuple[float, ...] = ()
+DEFAULT_PRUNE_QUERY = 0
 DEFAULT_BATCH_SIZE = 8
 DEFAULT_MERGE = "mutual"
 MIN_INLIERS = 8           # the default acceptance rule (`AcceptanceRule`)
@@ -549,11 +550,12 @@ class Matcher:
     def __init__(self, params, config: ModelConfig, batch_size: int = DEFAULT_BATCH_SIZE,
                  threshold: Optional[float] = None,
                  buckets: Sequence[int] = DEFAULT_BUCKETS, database_cache=None,
-                 query_rolls_deg: Sequence[float] = ()):
+                 query_rolls_deg: Sequence[float] = (), prune_query: int = 0):
         if batch_size < 1:
             raise ValueError(f"Matcher: batch_size must be >= 1, got {batch_size}")
         self.network = evaluation.NetworkMatcher(params, config, "localize", threshold,
-                                                 database_cache, query_rolls_deg)
+                                                 database_cache, query_rolls_deg,
+                                                 prune_query)
         self.config = config
         self.threshold = self.network.threshold
         self.batch_size = batch_size
@@ -967,6 +969,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "pair of the mutual assignment), as evaluate's --or-threshold")
     cli.add_ransac_arguments(parser, default_method=DEFAULT_RANSAC.method)
     cli.add_query_rolls_argument(parser, DEFAULT_QUERY_ROLLS)
+    cli.add_prune_query_argument(parser, DEFAULT_PRUNE_QUERY)
     parser.add_argument("--min-inliers", type=positive_int, default=None,
                         help="RANSAC inliers a pose needs to be reported as localised "
                              f"(default: {MIN_INLIERS}; {MIN_INLIERS_MERGED} with --merge after "
@@ -1149,7 +1152,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     matcher = Matcher(params, config, args.batch_size, args.match_threshold,
-                      database_cache=cache, query_rolls_deg=args.query_rolls)
+                      database_cache=cache, query_rolls_deg=args.query_rolls,
+                      prune_query=args.prune_query)
     acceptance = AcceptanceRule(args.min_inliers, args.min_inlier_ratio)
     ransac = cli.ransac_settings(args)
     results = []

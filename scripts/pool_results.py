@@ -28,7 +28,7 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
 from a2gnn_jax import metrics  # noqa: E402
-from a2gnn_jax.evaluation.report import ransac_label, rolls_label  # noqa: E402
+from a2gnn_jax.evaluation.report import passes_label, ransac_label  # noqa: E402
 
 
 def collect(out_dirs, labels: dict, pool_ranks: bool = False) -> dict:
@@ -48,8 +48,8 @@ def collect(out_dirs, labels: dict, pool_ranks: bool = False) -> dict:
                 name = f"{name} (merge {run['merge']})"
             if ransac_label(run):
                 name = f"{name} (RANSAC {ransac_label(run)})"
-            if rolls_label(run):
-                name = f"{name} (rolls {rolls_label(run)})"
+            if passes_label(run):
+                name = f"{name} ({passes_label(run)})"
             rank = int(run.get("retrieval_rank", 1))
             if rank != 1 and not pool_ranks:
                 name = f"{name} (from rank {rank})"

@@ -117,17 +117,20 @@ def test_cli_smoke_run(tmp_path):
     assert result["gflop_per_query"]["total"] == pytest.approx(
         bench.model_flops(small, 64, 64)["total"] / GIGA)
     assert (result["precision"], result["database_cache"]) == ("float32", False)
-    assert result["query_rolls_deg"] == [] and result["gflops_per_s"] > 0
+    assert result["query_rolls_deg"] == [] and result["prune_query"] == 0
+    assert result["gflops_per_s"] > 0
 
 
-def test_cli_both_precisions_with_database_cache_and_query_rolls(tmp_path):
+def test_cli_both_precisions_with_database_cache_query_rolls_and_pruning(tmp_path):
     """Each configuration in each precision, the database side from a warm cache, three
-    query passes (the GFLOP/s figures, counted for one pass, are left out)."""
+    query passes each followed by a pruned one (the GFLOP/s figures, counted for one
+    pass, are left out)."""
     out = tmp_path / "bench.json"
     command = [sys.executable, "-m", "a2gnn_jax.bench", "--sizes", "32", "--batch", "1",
                "--topk", "1", "--runs", "1", "--warmup", "0", "--json", str(out),
                "--precision", "float32", "bfloat16", "--database-cache",
-               "--query-rolls", "-10", "0", "10", "--set", "encoder_blocks=1", "classifier_blocks=1", "feature_dim=32"]
+               "--query-rolls", "-10", "0", "10", "--prune-query", "16",
+               "--set", "encoder_blocks=1", "classifier_blocks=1", "feature_dim=32"]
     completed = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert completed.returncode == 0, completed.stderr[-3000:]
     results = json.loads(out.read_text())["results"]
@@ -135,6 +138,7 @@ def test_cli_both_precisions_with_database_cache_and_query_rolls(tmp_path):
     for result in results:
         assert result["database_cache"] and result["stages_ms"] == {}
         assert result["query_rolls_deg"] == [-10.0, 0.0, 10.0] and result["gflops_per_s"] is None
+        assert result["prune_query"] == 16
         assert result["ms_per_query"] > 0
         assert result["cache_bytes_per_image"] == 32 * (32 + 9) * 4   # desc3d + knn_idx
 

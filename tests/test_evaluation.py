@@ -421,6 +421,22 @@ def test_query_rolls_are_recorded_and_add_matches(network_run):
     assert "| rolled | 1 | after, rolls -10/0/10 |" in table and table.count("rolls") == 1
 
 
+def test_query_pruning_is_recorded_and_adds_matches(network_run):
+    """The same network with a pruned second pass (tests/test_pruning.py checks the pass
+    itself): the run records K, the table shows it, and no query has fewer matches."""
+    params, settings = network_run["params"], network_run["settings"]
+    pruned = evaluation.evaluate_run(
+        evaluation.NetworkMatcher(params, TINY, label="pruned", prune_query=10),
+        network_run["dataset"], dataclasses.replace(settings, topk=1), progress=False)
+    plain = network_run["results"]["runs"][0]
+    assert plain["prune_query"] == 0 and pruned["prune_query"] == 10
+    counts = [(q["n_matches"], p["n_matches"]) for q, p in zip(pruned["per_query"],
+                                                               plain["per_query"])]
+    assert all(q >= p for q, p in counts) and sum(q for q, _ in counts) > sum(p for _, p in counts)
+    table = evaluation.results_table({"runs": [plain, pruned]})
+    assert "| pruned | 1 | after, pruned to 10 |" in table and table.count("pruned to") == 1
+
+
 @pytest.fixture(scope="module")
 def first_group(network_run):
     """The run's first top-1 batch (2 queries) and the full model's outputs on it (one compile)."""
@@ -520,7 +536,7 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
                                  ["--outlier-rates", "2"], ["--batch-size", "0"],
                                  ["--seed", "-1"], ["--pose-solver", "epnp"],
                                  ["--ransac-iterations", "0"], ["--query-rolls", "nan"],
-                                 ["--query-rolls", "5", "-5", "5"]])
+                                 ["--query-rolls", "5", "-5", "5"], ["--prune-query", "4"]])
 def test_bad_arguments_are_refused_before_any_query(tmp_path, capsys, bad):
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as exit_info:

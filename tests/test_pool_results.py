@@ -16,7 +16,7 @@ pool_results = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(pool_results)
 
 
-def _write_run(folder, rank, errors, ransac=None, rolls=None):
+def _write_run(folder, rank, errors, ransac=None, rolls=None, prune_query=None):
     """An evaluate.py results.json with one run of `model` on scene "castle"."""
     folder.mkdir()
     per_query = [{"scene": "castle", "name": f"q{i}", "success": error is not None,
@@ -27,6 +27,8 @@ def _write_run(folder, rank, errors, ransac=None, rolls=None):
         run["ransac"] = ransac
     if rolls is not None:
         run["query_rolls_deg"] = rolls
+    if prune_query is not None:
+        run["prune_query"] = prune_query
     (folder / "results.json").write_text(json.dumps({"runs": [run]}))
     return str(folder)
 
@@ -72,6 +74,18 @@ def test_runs_with_query_rolls_get_their_own_rows(tmp_path, capsys):
     rows = _rows(capsys)
     assert sorted(rows) == ["model", "model (RANSAC colmap 10000) (rolls -12/0/12)"]
     assert rows["model (RANSAC colmap 10000) (rolls -12/0/12)"][2].split("/")[1] == "90.0"
+
+
+def test_runs_with_query_pruning_get_their_own_rows(tmp_path, capsys):
+    plain = _write_run(tmp_path / "plain", 1, [None], rolls=[], prune_query=0)
+    pruned = _write_run(tmp_path / "pruned", 1, [1.0], prune_query=256)
+    both = _write_run(tmp_path / "both", 1, [1.0, None], rolls=[-12, 0, 12], prune_query=256)
+    assert pool_results.main([plain, pruned, both]) == 0
+    rows = _rows(capsys)
+    assert sorted(rows) == ["model", "model (pruned to 256)",
+                            "model (rolls -12/0/12, pruned to 256)"]
+    assert rows["model (pruned to 256)"][2].split("/")[1] == "90.0"
+    assert rows["model (rolls -12/0/12, pruned to 256)"][2].split("/")[1] == "45.0"
 
 
 def test_a_folder_without_results_is_a_clear_error(tmp_path):

@@ -2,7 +2,8 @@
 
 Matchers: `NetworkMatcher` (our A2GNN module; accepted = outlier-classifier probability
 above a threshold, 0 meaning every pair of the mutual assignment; optionally the union
-over copies of the query rolled about its optical axis), `OracleMatcher` (the
+over copies of the query rolled about its optical axis, and over second passes on the
+query's most matchable keypoints, `pruning`), `OracleMatcher` (the
 ground-truth matches) and `DescriptorMatcher` (mutual nearest neighbours of L2-normalised
 SIFT descriptors, the reference's `VisDescMatcher` with its mutual assignment).
 
@@ -24,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from a2gnn_jax import geometry, matching
+from a2gnn_jax import geometry, matching, pruning
 from a2gnn_jax import model as model_lib
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.convert import load_any_checkpoint
@@ -111,20 +112,39 @@ def check_query_rolls(rolls_deg: Sequence[float]) -> tuple[float, ...]:
 
 def match_with_rolls(module: model_lib.A2GNN, params, inputs: dict,
                      database_state: Optional[dict], rolls_deg: Sequence[Optional[float]],
-                     threshold: float) -> tuple[jax.Array, jax.Array]:
+                     threshold: float, prune_query: int = 0) -> tuple[jax.Array, jax.Array]:
     """(B, N, M) accepted cells and their scores (traceable): the union over the passes
     of the network on the query rolled by each angle (`None`: the query as it is), each
-    cell with its highest score. The database side runs once for all the passes."""
-    if len(rolls_deg) > 1 and database_state is None:
+    cell with its highest score. The database side runs once for all the passes.
+
+    `prune_query` = K > 0 (and below the query's padded size M): after each pass, a
+    second one on the K keypoints with the largest matchable share in its transport
+    plan (`pruning`), its accepted cells mapped back to the query's keypoints and
+    united with the first pass's."""
+    num_keypoints = np.shape(inputs["pts2d"])[1]
+    prune = 0 < prune_query < num_keypoints
+    if (len(rolls_deg) > 1 or prune) and database_state is None:
         database_state = module.apply({"params": params}, inputs, method="encode_database")
     accepted = scores = None
+
+    def unite(accepted_k, scores_k):
+        nonlocal accepted, scores
+        accepted = accepted_k if accepted is None else accepted | accepted_k
+        scores = scores_k if scores is None else jnp.maximum(scores, scores_k)
+
     for angle in rolls_deg:
         rolled = inputs if angle is None else {
             **inputs, "pts2d": geometry.roll_bearing_vectors(inputs["pts2d"], angle)}
         outputs = model_lib.apply_matcher(module, {"params": params}, rolled, database_state)
-        accepted_k, scores_k = _accepted_cells(outputs["match_probs"], threshold)
-        accepted = accepted_k if accepted is None else accepted | accepted_k
-        scores = scores_k if scores is None else jnp.maximum(scores, scores_k)
+        unite(*_accepted_cells(outputs["match_probs"], threshold))
+        if prune:
+            share = pruning.matchable_share(outputs["scores"], rolled["mask2d"])
+            kept, valid = pruning.most_matchable(share, rolled["mask2d"], prune_query)
+            second = module.apply({"params": params}, pruning.take_query(rolled, kept, valid),
+                                  database_state=database_state)
+            accepted_k, scores_k = _accepted_cells(second["match_probs"], threshold)
+            unite(pruning.cells_to_query(accepted_k, kept, valid, num_keypoints),
+                  pruning.cells_to_query(scores_k, kept, valid, num_keypoints))
     return accepted, scores
 
 
@@ -141,6 +161,11 @@ class NetworkMatcher:
     still runs on the original keypoints. Costs one query-side pass per angle (the
     database side is the same in every pass and is computed once).
 
+    `prune_query` = K (default 0: off): each pass is followed by one on the K query
+    keypoints its transport plan finds most matchable (`pruning`), united with it:
+    nearer the density and outlier rate the network was trained at. Costs a second
+    pass at K keypoints per pass.
+
     With a `database_cache` (`database_cache.DatabaseCache` of the same parameters and
     config) the database images' part of the network comes from the cache (computed
     there on a miss); same outputs up to float32 round-off.
@@ -151,7 +176,7 @@ class NetworkMatcher:
 
     def __init__(self, params, config: ModelConfig, label: str,
                  threshold: Optional[float] = None, database_cache=None,
-                 query_rolls_deg: Sequence[float] = ()):
+                 query_rolls_deg: Sequence[float] = (), prune_query: int = 0):
         self.params = params
         self.config = config
         self.label = label
@@ -160,13 +185,14 @@ class NetworkMatcher:
             raise ValueError(f"{label}: the database cache was made for another model config")
         self.database_cache = database_cache
         self.query_rolls_deg = check_query_rolls(query_rolls_deg)
+        self.prune_query = pruning.check_keep(prune_query)
         module = model_lib.A2GNN(config)
-        threshold_value = self.threshold
+        threshold_value, keep = self.threshold, self.prune_query
         rolls = self.query_rolls_deg or (None,)
 
         def forward(params, inputs, database_state):
             return match_with_rolls(module, params, inputs, database_state, rolls,
-                                    threshold_value)
+                                    threshold_value, keep)
 
         self._forward = _CompiledByShape(forward)
         self.stages = stage_functions(config)
@@ -199,7 +225,8 @@ class NetworkMatcher:
 
     def time_stages(self, batch: dict, repeats: int = 1) -> dict[str, float]:
         """Wall time (ms, per batch) of each network stage and of the whole network, for
-        one pass (with query rolls, `match` makes one query-side pass per angle)."""
+        one pass (with query rolls or pruning, `match` makes more: one query-side pass
+        per angle, each followed by its pruned pass)."""
         inputs = self.inputs(batch)
         params = self.params
         encoder, attention, transport, rejection = self.stages

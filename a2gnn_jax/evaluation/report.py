@@ -49,6 +49,15 @@ def rolls_label(run: dict) -> str:
     return "/".join(f"{angle:g}" for angle in run.get("query_rolls_deg") or ())
 
 
+def passes_label(run: dict) -> str:
+    """The network's test-time passes when not the one plain pass: "rolls -12/0/12",
+    "pruned to 256" (evaluate.py --prune-query), both joined by ", "; else ""."""
+    parts = [f"rolls {rolls_label(run)}"] if rolls_label(run) else []
+    if run.get("prune_query"):
+        parts.append(f"pruned to {run['prune_query']}")
+    return ", ".join(parts)
+
+
 def results_table(results: dict) -> str:
     """The runs as a markdown table (also what the terminal shows)."""
     header = ("| checkpoint | topk | merge | queries | failed | AUC 1/5/10 px | R err q25/50/75 deg "
@@ -64,7 +73,7 @@ def results_table(results: dict) -> str:
         merge += (f", from rank {run['retrieval_rank']}"
                   if run.get("retrieval_rank", 1) != 1 else "")
         merge += f", RANSAC {ransac_label(run)}" if ransac_label(run) else ""
-        merge += f", rolls {rolls_label(run)}" if rolls_label(run) else ""
+        merge += f", {passes_label(run)}" if passes_label(run) else ""
         correct = run.get("mean_correct_matches")
         matches = _fmt(run["mean_matches"], 1) + ("" if correct is None else f" ({correct:.1f})")
         lines.append("| " + " | ".join([

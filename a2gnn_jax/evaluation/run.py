@@ -363,6 +363,7 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
         "outlier_rate": settings.outlier_rate,
         "or_threshold": getattr(matcher, "threshold", None),
         "query_rolls_deg": list(getattr(matcher, "query_rolls_deg", ())),
+        "prune_query": int(getattr(matcher, "prune_query", 0)),
         "precision": matcher.config.compute_dtype if matcher.network else None,
         "n_queries": summary["n_queries"],
         "failed": summary["failed"],
