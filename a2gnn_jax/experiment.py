@@ -143,6 +143,9 @@ class TrainConfig:
     # (one pass per angle, the accepted pairs united; losses from the plain pass), so
     # checkpoints are ranked as they will be used; () one plain pass.
     validation_query_rolls: tuple[float, ...] = ()
+    # Test-time query pruning of validation's matching, as evaluate.py's --prune-query
+    # (each pass followed by one on the K most matchable query keypoints); 0 off.
+    validation_prune_query: int = 0
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "microbatches", "log_every", "eval_every",
@@ -179,6 +182,12 @@ class TrainConfig:
         except (TypeError, ValueError) as error:
             raise ConfigError(f"train.validation_query_rolls={list(self.validation_query_rolls)!r}: "
                               "expected distinct finite angles in degrees") from error
+        from a2gnn_jax.pruning import check_keep   # deferred: JAX
+        try:
+            check_keep(self.validation_prune_query)
+        except (TypeError, ValueError) as error:
+            raise ConfigError(f"train.validation_prune_query={self.validation_prune_query!r}: "
+                              f"{error}") from error
         if not self.best_metric.startswith("val_"):
             raise ConfigError(f"train.best_metric={self.best_metric!r}: expected a validation "
                               "metric (val_loss, val_auc_5px, ...)")

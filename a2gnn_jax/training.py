@@ -41,7 +41,6 @@ import optax
 import yaml
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from a2gnn_jax import geometry
 from a2gnn_jax import losses
 from a2gnn_jax import metrics as metrics_lib
 from a2gnn_jax import pose as pose_lib
@@ -52,7 +51,7 @@ from a2gnn_jax.data.pipeline import TrainPipeline, process_sum
 from a2gnn_jax.data.gomatch_format import SkipCounter
 from a2gnn_jax.data.sources import build_source
 from a2gnn_jax.experiment import ExperimentConfig, load_experiment
-from a2gnn_jax.model import A2GNN, init_params
+from a2gnn_jax.model import A2GNN, init_params, required_keys
 
 CONFIG_FILE = "config.yaml"
 METRICS_FILE = "metrics.jsonl"
@@ -410,20 +409,26 @@ def _accepted_matches(out: Mapping[str, np.ndarray], b: int) -> tuple[np.ndarray
     return i3d[order], i2d[order]
 
 
-def _united_matches(outs: Sequence[Mapping[str, np.ndarray]], b: int
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """(i3d, i2d) of the pairs accepted by any of the passes `outs`, each pair once,
-    row-major over (3D, 2D) as `_accepted_matches`."""
-    pairs = [np.stack(_accepted_matches(out, b), axis=1) for out in outs]
-    united = np.unique(np.concatenate(pairs).reshape(-1, 2), axis=0)
-    return united[:, 0], united[:, 1]
+def validation_matcher(model_config: ModelConfig, rolls_deg: Sequence[float] = (),
+                       prune_query: int = 0) -> Optional[Callable[[Any, Mapping], np.ndarray]]:
+    """Validation's test-time passes as evaluate.py runs them (`evaluation.match_with_rolls`:
+    one pass per roll angle, each followed by one on the query pruned to `prune_query`
+    keypoints, the accepted cells united): `(params, host batch) -> (B, N, M)` accepted
+    cells. None when neither is asked for: validation then takes the eval step's pairs."""
+    if not rolls_deg and not prune_query:
+        return None
+    # Deferred: the evaluation package (tables, plots) loads only when validation needs it.
+    from a2gnn_jax.evaluation.matchers import match_with_rolls
+    module = A2GNN(model_config)
+    keys = required_keys(model_config)
+    views = tuple(rolls_deg) or (None,)
+    forward = jax.jit(lambda params, inputs: match_with_rolls(
+        module, params, inputs, None, views, model_config.match_threshold, prune_query)[0])
 
+    def accepted_cells(params, batch: Mapping) -> np.ndarray:
+        return np.asarray(forward(params, {key: np.asarray(batch[key]) for key in keys}))
 
-def _rolled_batch(batch: Mapping[str, np.ndarray], angle_deg: float) -> dict:
-    """The batch as the query camera rolled by `angle_deg` sees it (its bearing vectors
-    rotated; padded zeros stay zero); the rest, the PnP inputs included, unchanged."""
-    return {**batch, "pts2d": geometry.roll_bearing_vectors(np.asarray(batch["pts2d"]),
-                                                            angle_deg)}
+    return accepted_cells
 
 
 def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np.ndarray]],
@@ -431,7 +436,7 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
              scene_of: Optional[Callable[[int], str]] = None,
              rank_of: Optional[Callable[[int], int]] = None,
              ransac: pose_lib.RansacSettings = pose_lib.PROTOCOL_RANSAC,
-             query_rolls_deg: Sequence[float] = ()) -> dict:
+             matcher: Optional[Callable[[Any, Mapping], np.ndarray]] = None) -> dict:
     """Validation metrics over padded host batches (with `pts2d_pix`, `K`, `index`).
 
     Returns val_loss, val_loss_m, val_loss_or, val_cls_precision, val_cls_recall (means
@@ -444,10 +449,10 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
     counts the same, however many queries it has). With `rank_of` (sample index -> the
     retrieval rank of its entry) giving ranks above 1, also val_protocol_auc_5px_<scene>
     and val_protocol_scene_mean_auc_5px over the rank-1 samples alone (evaluate.py's
-    top-1 protocol). `ransac`: the PnP-RANSAC of the pose estimates. `query_rolls_deg`
-    (evaluate.py's --query-rolls): the matches are the union of the pairs accepted on
-    the query rolled by each angle (`_rolled_batch`); the losses and classifier figures
-    stay the plain pass's; PnP runs on the original bearing vectors.
+    top-1 protocol). `ransac`: the PnP-RANSAC of the pose estimates. `matcher`
+    (`validation_matcher`: evaluate.py's --query-rolls / --prune-query): the matches are
+    its accepted cells instead of the eval step's pairs; the losses and classifier
+    figures stay the plain pass's; PnP runs on the original bearing vectors.
     """
     sums = {key: 0.0 for key in ("loss", "loss_m", "loss_or", "cls_precision", "cls_recall")}
     n_finite = n_nonfinite = 0
@@ -455,10 +460,7 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
     with pose_lib.PoseSolverPool(pose_threads, **ransac.options()) as pool:
         for batch in batches:
             out = jax.device_get(eval_step(params, shard_batch(batch, mesh)))
-            passes = [out if angle == 0 else
-                      jax.device_get(eval_step(params, shard_batch(_rolled_batch(batch, angle),
-                                                                   mesh)))
-                      for angle in query_rolls_deg]
+            cells = None if matcher is None else matcher(params, batch)
             valid = np.asarray(batch["sample_valid"], bool)
             finite = np.asarray(out["finite"], bool)
             for key in sums:
@@ -466,7 +468,8 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
             n_finite += int(finite.sum())
             n_nonfinite += int((valid & ~finite).sum())
             for b in np.flatnonzero(valid):
-                i3d, i2d = _united_matches(passes, b) if passes else _accepted_matches(out, b)
+                # np.nonzero is row-major over (3D, 2D), as `_accepted_matches`.
+                i3d, i2d = _accepted_matches(out, b) if cells is None else np.nonzero(cells[b])
                 future = pool.submit(batch["pts2d"][b, i2d], batch["pts3d_world"][b, i3d])
                 n_correct = int(np.asarray(batch["matches_bin"])[b, i3d, i2d].sum())
                 futures.append((batch, out, b, future, len(i3d), n_correct))
@@ -785,6 +788,8 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
             bad_samples = int(data_state.get("bad_samples", 0))
         start = int(jax.device_get(state.step))
         val_batches: Optional[list] = None
+        val_matcher = validation_matcher(config.model, train_config.validation_query_rolls,
+                                         train_config.validation_prune_query)
 
         def run_validation() -> dict:
             nonlocal val_batches
@@ -794,8 +799,7 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
                             train_config.pose_threads,
                             validation_scene_names(val_loader.source, config.data.val),
                             validation_ranks(val_loader.source, config.data.val),
-                            train_config.validation_ransac,
-                            train_config.validation_query_rolls)
+                            train_config.validation_ransac, val_matcher)
 
         total = train_config.steps
         last_row: dict = {}

@@ -29,7 +29,7 @@ import numpy as np
 import optax
 import pytest
 
-from a2gnn_jax import geometry, losses, training
+from a2gnn_jax import evaluation, losses, training
 from a2gnn_jax import pose as pose_lib
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ConfigError, ModelConfig, load_model_config
@@ -621,53 +621,53 @@ def test_validation_reports_each_scene_and_their_mean():
         row["val_scene_mean_auc_5px"])
 
 
-def test_united_matches_are_each_pair_once_row_major():
-    def out(pairs, size=4):
-        i3d = np.zeros((1, size), np.int32)
-        i2d = np.zeros((1, size), np.int32)
-        accepted = np.zeros((1, size), bool)
-        for slot, (row, column) in enumerate(pairs):
-            i3d[0, slot], i2d[0, slot], accepted[0, slot] = row, column, True
-        return {"pair_i3d": i3d, "pair_i2d": i2d, "accepted": accepted}
-
-    first, second = out([(3, 1), (0, 2)]), out([(0, 2), (1, 5), (0, 0)])
-    i3d, i2d = training._united_matches([first, second], 0)
-    assert list(zip(i3d.tolist(), i2d.tolist())) == [(0, 0), (0, 2), (1, 5), (3, 1)]
-    i3d, i2d = training._united_matches([first], 0)
-    assert list(zip(i3d.tolist(), i2d.tolist())) == [(0, 2), (3, 1)]
-
-
-def test_validation_with_query_rolls_unites_the_rolled_passes():
-    """A stand-in eval step that accepts the ground-truth pairs only when it sees the
-    query rolled by 10 deg (its bearing vectors rotated as geometry.roll_rotation
-    says): no pose from the plain pass, the ground truth's with the rolls (0, 10),
-    losses from the plain pass either way."""
+def test_validation_takes_the_matchers_cells_and_the_plain_pass_losses():
+    """A stand-in eval step that accepts nothing, and a stand-in matcher (validation's
+    test-time passes) whose cells are the ground-truth pairs: the poses come from the
+    matcher's cells (every accepted match right), the losses from the eval step."""
     config = tiny_experiment(1, 1)
     _, val_loader = training.make_loaders(config, 1)
     batches = list(val_loader)
-    rotation = geometry.roll_rotation(10.0)[:2, :2]
 
     def step(params, batch):
-        pts2d = np.asarray(batch["pts2d"])
-        host = next(b for b in batches if b["pts2d"].shape == pts2d.shape
-                    and (np.allclose(b["pts2d"], pts2d)
-                         or np.allclose(b["pts2d"] @ rotation.T, pts2d, atol=1e-6)))
-        rolled = not np.allclose(host["pts2d"], pts2d)
-        matches = np.asarray(host["matches_bin"])[:, :-1, :-1]
+        matches = np.asarray(batch["matches_bin"])[:, :-1, :-1]
         count = len(matches)
-        loss = np.full(count, 2.0 if rolled else 1.0, np.float32)
+        loss = np.ones(count, np.float32)
         return dict(loss=loss, loss_m=loss, loss_or=loss, cls_precision=loss,
                     cls_recall=loss, finite=np.ones(count, bool),
-                    accepted=matches.any(axis=2) & rolled,
+                    accepted=np.zeros(matches.shape[:2], bool),
                     pair_i3d=np.broadcast_to(np.arange(matches.shape[1]), matches.shape[:2]),
                     pair_i2d=matches.argmax(axis=2))
 
+    def ground_truth_cells(params, batch):
+        return np.asarray(batch["matches_bin"])[:, :-1, :-1].astype(bool)
+
     plain = training.validate(step, None, batches, training.data_mesh(), pose_threads=1)
-    rolled = training.validate(step, None, batches, training.data_mesh(), pose_threads=1,
-                               query_rolls_deg=(0.0, 10.0))
-    assert plain["val_auc_5px"] == 0.0 and rolled["val_auc_5px"] > 10.0
-    assert rolled["val_match_precision"] == 1.0
-    assert plain["val_loss"] == rolled["val_loss"] == pytest.approx(1.0)
+    passes = training.validate(step, None, batches, training.data_mesh(), pose_threads=1,
+                               matcher=ground_truth_cells)
+    assert plain["val_auc_5px"] == 0.0 and passes["val_auc_5px"] > 10.0
+    assert passes["val_match_precision"] == 1.0
+    assert plain["val_loss"] == passes["val_loss"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("rolls, prune", [((), 0), ((10.0,), 10)])
+def test_validation_matcher_is_evaluate_pys_matcher(rolls, prune):
+    """train.validation_query_rolls / validation_prune_query give the cells of
+    evaluate.py's NetworkMatcher with the same --query-rolls / --prune-query (tested
+    against closed forms and numpy in test_matcher_rolls.py and test_pruning.py)."""
+    config = tiny_experiment(1, 1)
+    _, val_loader = training.make_loaders(config, 1)
+    batch = next(iter(val_loader))
+    params = training.fresh_params(TINY, 0)
+    matcher = training.validation_matcher(TINY, rolls, prune)
+    if not rolls and not prune:
+        assert matcher is None
+        return
+    expected, _ = evaluation.NetworkMatcher(params, TINY, "x", query_rolls_deg=rolls,
+                                            prune_query=prune).match(batch)
+    cells = matcher(params, batch)
+    valid = np.asarray(batch["sample_valid"], bool)
+    np.testing.assert_array_equal(cells[valid], expected[valid])
 
 
 # ------------------------------------------------------------------ learning (slow)
@@ -779,6 +779,7 @@ def test_plain_settings_are_the_reference_adam():
     (dict(ema_decay=-0.1), "ema_decay"),
     (dict(validation_query_rolls=(12.0, 12.0)), "validation_query_rolls"),
     (dict(validation_query_rolls=(float("nan"),)), "validation_query_rolls"),
+    (dict(validation_prune_query=4), "validation_prune_query"),
 ])
 def test_optimizer_fields_are_checked(fields, message):
     with pytest.raises(ConfigError, match=message):
