@@ -121,16 +121,14 @@ def test_cli_smoke_run(tmp_path):
     assert result["gflops_per_s"] > 0
 
 
-def test_cli_both_precisions_with_database_cache_query_rolls_and_pruning(tmp_path):
+def test_cli_both_precisions_with_database_cache_and_query_rolls(tmp_path):
     """Each configuration in each precision, the database side from a warm cache, three
-    query passes each followed by a pruned one (the GFLOP/s figures, counted for one
-    pass, are left out)."""
+    query passes (the GFLOP/s figures, counted for one pass, are left out)."""
     out = tmp_path / "bench.json"
     command = [sys.executable, "-m", "a2gnn_jax.bench", "--sizes", "32", "--batch", "1",
                "--topk", "1", "--runs", "1", "--warmup", "0", "--json", str(out),
                "--precision", "float32", "bfloat16", "--database-cache",
-               "--query-rolls", "-10", "0", "10", "--prune-query", "16",
-               "--set", "encoder_blocks=1", "classifier_blocks=1", "feature_dim=32"]
+               "--query-rolls", "-10", "0", "10", "--set", "encoder_blocks=1", "classifier_blocks=1", "feature_dim=32"]
     completed = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert completed.returncode == 0, completed.stderr[-3000:]
     results = json.loads(out.read_text())["results"]
@@ -138,9 +136,22 @@ def test_cli_both_precisions_with_database_cache_query_rolls_and_pruning(tmp_pat
     for result in results:
         assert result["database_cache"] and result["stages_ms"] == {}
         assert result["query_rolls_deg"] == [-10.0, 0.0, 10.0] and result["gflops_per_s"] is None
-        assert result["prune_query"] == 16
+        assert result["prune_query"] == 0
         assert result["ms_per_query"] > 0
         assert result["cache_bytes_per_image"] == 32 * (32 + 9) * 4   # desc3d + knn_idx
+
+
+def test_inference_with_query_pruning_records_it():
+    """`--prune-query`'s path, in this process: one pass and its pruned one timed, the
+    GFLOP/s figures (counted for one pass) and the stage split left out."""
+    from a2gnn_jax.config import to_dict
+    small = ModelConfig(encoder_blocks=1, classifier_blocks=1, feature_dim=32)
+    result = bench.measure_inference({
+        "n2d": 32, "n3d": 32, "batch": 1, "topk": 1, "runs": 1, "warmup": 0, "seed": 0,
+        "stages": True, "config": to_dict(small), "prune_query": 16})
+    assert result["prune_query"] == 16 and result["query_rolls_deg"] == []
+    assert result["gflops_per_s"] is None and result["stages_ms"] == {}
+    assert result["ms_per_query"] > 0
 
 
 def test_cli_training_smoke_run(tmp_path):

@@ -1,7 +1,7 @@
 """Multi-process data parallelism: two processes on 127.0.0.1 (CPU devices, gloo
 collectives), a tiny model, four steps with a checkpoint at step 2.
 
-Checked: both processes killed after step 2 and the command re-run, the run ends at
+Checked: the run (and, marked slow, the run killed after step 2 and re-run) ends at
 the parameters of a one-process run on two devices over the same global batches (SGD;
 measured against a one-device run instead, 7 entries of a classifier kernel ended
 6.8e-5 apart after 4 steps: another summation order tips near-ties of the mutual
@@ -20,6 +20,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import yaml
 
 from a2gnn_jax import training
@@ -87,18 +88,18 @@ def final_state(workdir, config):
         return step, training.TrainState(**tree), data_state
 
 
-def test_two_processes_resume_after_kill_and_equal_one_process(tmp_path):
+def _write_config(tmp_path):
     config = experiment()
     config_path = tmp_path / "config.yaml"
     config_path.write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
-    workdir, reads_dir = tmp_path / "two", tmp_path / "reads"
+    reads_dir = tmp_path / "reads"
     reads_dir.mkdir()
+    return config, config_path, reads_dir
 
-    first = run_processes(config_path, workdir, reads_dir, stop_after=EVAL_EVERY)
-    assert sorted(int(p.name) for p in (workdir / "checkpoints").iterdir()
-                  if p.name.isdigit()) == [EVAL_EVERY]
-    second = run_processes(config_path, workdir, reads_dir)
 
+def _assert_equals_one_process(tmp_path, config, config_path, workdir, reads):
+    """The two-process run in `workdir` ended where one process on two devices ends, and
+    each process built only its block of every global batch (`reads` per process)."""
     # The reference: one process with two CPU devices, i.e. the same partitioned program
     # on the same two shards of each global batch; only the sum of the two shards'
     # gradients crosses processes, and a sum of two numbers is exact in either order.
@@ -120,16 +121,38 @@ def test_two_processes_resume_after_kill_and_equal_one_process(tmp_path):
     # Each process built only its block of each global batch (prefetch reads ahead).
     num_samples, block = config.data.train[0].num_samples, BATCH // PROCESSES
     for process_id in range(PROCESSES):
-        reads = first[process_id] + second[process_id]
-        assert reads
-        for epoch, index in reads:
+        assert reads[process_id]
+        for epoch, index in reads[process_id]:
             order = np.random.default_rng([config.train.seed, epoch]).permutation(num_samples)
             position = int(np.flatnonzero(order == index)[0])
             assert (position % BATCH) // block == process_id, (process_id, epoch, index)
-    # Together the first launch's processes built every sample of its 2 steps.
-    needed = set(np.random.default_rng([config.train.seed, 0]).permutation(num_samples)[
-        :EVAL_EVERY * BATCH].tolist())
-    assert needed <= {index for reads in first for epoch, index in reads if epoch == 0}
 
     rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
     assert [row["step"] for row in rows] == list(range(1, STEPS + 1))
+
+
+def test_two_processes_equal_one_process(tmp_path):
+    config, config_path, reads_dir = _write_config(tmp_path)
+    workdir = tmp_path / "two"
+    reads = run_processes(config_path, workdir, reads_dir)
+    _assert_equals_one_process(tmp_path, config, config_path, workdir, reads)
+
+
+@pytest.mark.slow
+def test_two_processes_resume_after_kill_and_equal_one_process(tmp_path):
+    """Both processes killed after step 2 and the command re-run (resuming is covered in
+    one process by test_training's kill-and-resume tests; this adds the processes' data
+    positions on resume)."""
+    config, config_path, reads_dir = _write_config(tmp_path)
+    workdir = tmp_path / "two"
+    first = run_processes(config_path, workdir, reads_dir, stop_after=EVAL_EVERY)
+    assert sorted(int(p.name) for p in (workdir / "checkpoints").iterdir()
+                  if p.name.isdigit()) == [EVAL_EVERY]
+    second = run_processes(config_path, workdir, reads_dir)
+    _assert_equals_one_process(tmp_path, config, config_path, workdir,
+                               [a + b for a, b in zip(first, second)])
+    # Together the first launch's processes built every sample of its 2 steps.
+    num_samples = config.data.train[0].num_samples
+    needed = set(np.random.default_rng([config.train.seed, 0]).permutation(num_samples)[
+        :EVAL_EVERY * BATCH].tolist())
+    assert needed <= {index for reads in first for epoch, index in reads if epoch == 0}

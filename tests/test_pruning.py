@@ -1,7 +1,7 @@
 """Query pruning (`pruning`, NetworkMatcher's `prune_query`): the matchable share, the
 kept keypoints and the mapping back against numpy loops; the pruned matcher against a
 second pass built here in numpy on the keypoints numpy picks, in the plain and the
-shared-query (top-k) layouts, both model kinds; no pruning when K covers the bucket;
+shared-query (top-k) layouts; no pruning when K covers the bucket;
 bad K refused."""
 import argparse
 
@@ -146,10 +146,14 @@ def test_pruned_matcher_unites_a_second_pass_on_the_kept_keypoints(network):
     assert not cells[:, :, SIZES[0][0]:].any() and not cells[1, :, SIZES[1][0]:].any()
 
 
-def test_pruning_in_the_shared_query_layout(network):
+def test_pruning_in_the_shared_query_layout():
     """One query against three database images (the matcher runs the query side once,
-    then prunes per image): each image's cells as the numpy reference's."""
-    config, params, single = network
+    then prunes per image): each image's cells as the numpy reference's. A2-GNN only:
+    the pruning does not depend on the model kind (both are checked above), the layout
+    for both in test_matcher_rolls.py."""
+    config = CONFIGS["a2gnn"]
+    params = random_params(config)
+    single = evaluation.NetworkMatcher(params, config, "single", threshold=0.0)
     repeated, _ = one_query_against_three(7, 12)
     for key in ("pts2d", "color2d", "mask2d"):      # the same padding too, as evaluation's
         repeated[key][:] = repeated[key][:1]
