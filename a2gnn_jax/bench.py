@@ -341,7 +341,7 @@ def measure_inference(spec: dict) -> dict:
     if several_passes:
         from a2gnn_jax.evaluation import match_with_rolls
         forward = jax.jit(lambda p, b, s: match_with_rolls(
-            module, p, b, s, rolls or (None,), config.match_threshold, prune)).lower(
+            module, p, b, s, rolls, config.match_threshold, prune)).lower(
                 params, inputs, database_state).compile()
     else:
         # What the evaluation consumes (`evaluation.NetworkMatcher`): `match_probs` only,

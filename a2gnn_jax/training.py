@@ -421,9 +421,9 @@ def validation_matcher(model_config: ModelConfig, rolls_deg: Sequence[float] = (
     from a2gnn_jax.evaluation.matchers import match_with_rolls
     module = A2GNN(model_config)
     keys = required_keys(model_config)
-    views = tuple(rolls_deg) or (None,)
     forward = jax.jit(lambda params, inputs: match_with_rolls(
-        module, params, inputs, None, views, model_config.match_threshold, prune_query)[0])
+        module, params, inputs, None, tuple(rolls_deg), model_config.match_threshold,
+        prune_query)[0])
 
     def accepted_cells(params, batch: Mapping) -> np.ndarray:
         return np.asarray(forward(params, {key: np.asarray(batch[key]) for key in keys}))

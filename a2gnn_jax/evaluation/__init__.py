@@ -5,8 +5,8 @@ One module per concern (imports run one way: report -> run -> datasets; matchers
 - `datasets`: the scenes to evaluate (`Dataset`, `load_released_dataset`,
   `synthetic_dataset`), the samples of one query (`QueryItem`) and their descriptors;
 - `matchers`: `NetworkMatcher`, `OracleMatcher`, `DescriptorMatcher`, the union over
-  query rolls and pruned second passes (`match_with_rolls`, `pruning`), the network as four stages (`stage_functions`) and
-  `load_checkpoint`;
+  query rolls and pruned second passes (`match_with_rolls`, `pruning`), the network as
+  four stages (`stage_functions`) and `load_checkpoint`;
 - `run`: one run as the reference benchmark does it (`RunSettings`, the samples of every
   query, the merge of a query's matches, PnP-RANSAC and the metrics, `evaluate_run`) and
   `run_benchmark`; its docstring states the protocol;

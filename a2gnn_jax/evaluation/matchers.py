@@ -114,16 +114,18 @@ def match_with_rolls(module: model_lib.A2GNN, params, inputs: dict,
                      database_state: Optional[dict], rolls_deg: Sequence[Optional[float]],
                      threshold: float, prune_query: int = 0) -> tuple[jax.Array, jax.Array]:
     """(B, N, M) accepted cells and their scores (traceable): the union over the passes
-    of the network on the query rolled by each angle (`None`: the query as it is), each
-    cell with its highest score. The database side runs once for all the passes.
+    of the network on the query rolled by each angle (`None`, or no angle at all: the
+    query as it is), each cell with its highest score. The database side runs once for
+    all the passes.
 
     `prune_query` = K > 0 (and below the query's padded size M): after each pass, a
     second one on the K keypoints with the largest matchable share in its transport
     plan (`pruning`), its accepted cells mapped back to the query's keypoints and
     united with the first pass's."""
+    views = tuple(rolls_deg) or (None,)
     num_keypoints = np.shape(inputs["pts2d"])[1]
     prune = 0 < prune_query < num_keypoints
-    if (len(rolls_deg) > 1 or prune) and database_state is None:
+    if (len(views) > 1 or prune) and database_state is None:
         database_state = module.apply({"params": params}, inputs, method="encode_database")
     accepted = scores = None
 
@@ -132,7 +134,7 @@ def match_with_rolls(module: model_lib.A2GNN, params, inputs: dict,
         accepted = accepted_k if accepted is None else accepted | accepted_k
         scores = scores_k if scores is None else jnp.maximum(scores, scores_k)
 
-    for angle in rolls_deg:
+    for angle in views:
         rolled = inputs if angle is None else {
             **inputs, "pts2d": geometry.roll_bearing_vectors(inputs["pts2d"], angle)}
         outputs = model_lib.apply_matcher(module, {"params": params}, rolled, database_state)
@@ -142,9 +144,10 @@ def match_with_rolls(module: model_lib.A2GNN, params, inputs: dict,
             kept, valid = pruning.most_matchable(share, rolled["mask2d"], prune_query)
             second = module.apply({"params": params}, pruning.take_query(rolled, kept, valid),
                                   database_state=database_state)
-            accepted_k, scores_k = _accepted_cells(second["match_probs"], threshold)
-            unite(pruning.cells_to_query(accepted_k, kept, valid, num_keypoints),
-                  pruning.cells_to_query(scores_k, kept, valid, num_keypoints))
+            _, scores_k = _accepted_cells(second["match_probs"], threshold)
+            # An accepted cell's score is positive, every other one 0: one scatter.
+            scores_k = pruning.cells_to_query(scores_k, kept, valid, num_keypoints)
+            unite(scores_k > 0, scores_k)
     return accepted, scores
 
 
@@ -187,8 +190,7 @@ class NetworkMatcher:
         self.query_rolls_deg = check_query_rolls(query_rolls_deg)
         self.prune_query = pruning.check_keep(prune_query)
         module = model_lib.A2GNN(config)
-        threshold_value, keep = self.threshold, self.prune_query
-        rolls = self.query_rolls_deg or (None,)
+        threshold_value, keep, rolls = self.threshold, self.prune_query, self.query_rolls_deg
 
         def forward(params, inputs, database_state):
             return match_with_rolls(module, params, inputs, database_state, rolls,
