@@ -78,7 +78,9 @@ def parse_args(argv):
     parser.add_argument("--database-cache", type=pathlib.Path, default=None, metavar="DIR",
                         help="keep the database images' part of the network (per checkpoint, "
                              "precision and image data) in DIR and reuse it (default: none)")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    cli.check_ransac_arguments(parser, args)
+    return args
 
 
 def shipped_args() -> list[str]:
@@ -146,7 +148,7 @@ def main(argv=None) -> int:
     settings = evaluation.RunSettings(
         batch_size=args.batch_size, num_threads=args.threads,
         retrieval_rank=args.retrieval_rank,
-        ransac=cli.ransac_settings(args))
+        ransac=cli.ransac_settings(args, united_passes=bool(args.query_rolls or args.prune_query)))
     if args.seed is not None:
         settings = dataclasses.replace(settings, seed=args.seed)
     # Each finished run is written at once (a later failure keeps it); plots at the end.

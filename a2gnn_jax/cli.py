@@ -9,6 +9,7 @@ traceback. Anything else (a bug) always shows its traceback.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import math
 import os
@@ -67,13 +68,29 @@ def add_ransac_arguments(parser: argparse.ArgumentParser, default_method: str) -
                              "(optional package) (default: %(default)s)")
     parser.add_argument("--ransac-iterations", type=positive_int, default=None,
                         help="RANSAC trials (default: 1000 for ap3p, the protocol; 10000 for "
-                             "colmap and poselib)")
+                             "colmap and poselib, 100000 when --query-rolls or --prune-query "
+                             "unite several passes' matches)")
+    parser.add_argument("--ransac-seed", type=seed, default=pose.COLMAP_SEED,
+                        help="seed of the colmap / poselib sampling (default %(default)s; "
+                             "another one shows how much a figure owes to the draw)")
 
 
-def ransac_settings(args: argparse.Namespace):
-    """The `pose.RansacSettings` of the `add_ransac_arguments` flags."""
+def ransac_settings(args: argparse.Namespace, united_passes: bool = False):
+    """The `pose.RansacSettings` of the `add_ransac_arguments` flags; `united_passes`: the
+    matches unite several network passes (`pose.RansacSettings.for_method`)."""
     from a2gnn_jax import pose
-    return pose.RansacSettings.for_method(args.pose_solver, args.ransac_iterations)
+    settings = pose.RansacSettings.for_method(args.pose_solver, args.ransac_iterations,
+                                              united_passes)
+    return dataclasses.replace(settings, seed=args.ransac_seed)
+
+
+def check_ransac_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuses, at parse time, flags that `ransac_settings` cannot combine (a seed for
+    OpenCV's AP3P)."""
+    try:
+        ransac_settings(args)
+    except ValueError as error:
+        parser.error(f"--ransac-seed: {error}")
 
 
 class _QueryRolls(argparse.Action):

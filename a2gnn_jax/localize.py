@@ -1155,7 +1155,7 @@ def run(args: argparse.Namespace) -> int:
                       database_cache=cache, query_rolls_deg=args.query_rolls,
                       prune_query=args.prune_query)
     acceptance = AcceptanceRule(args.min_inliers, args.min_inlier_ratio)
-    ransac = cli.ransac_settings(args)
+    ransac = cli.ransac_settings(args, united_passes=bool(args.query_rolls or args.prune_query))
     results = []
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
         results.append(localize_query(path, localization_map, matcher, pairs, args.topk,
@@ -1176,7 +1176,10 @@ def run(args: argparse.Namespace) -> int:
 
 @cli.tool
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    return run(build_parser().parse_args(argv))
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    cli.check_ransac_arguments(parser, args)
+    return run(args)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,10 @@ threshold of 0.001 in normalised units, 1000 iterations and confidence 0.99, the
 NaN translation count as a failed query. `RansacSettings` chooses the solver:
 `PROTOCOL_RANSAC` is the above, `LO_RANSAC` COLMAP's LO-RANSAC (pycolmap, what hloc
 localises with) with 10000 trials, which finds the pose where the matches are too few
-percent inliers for 1000 samples of the protocol (docs/results.md, session 8).
+percent inliers for 1000 samples of the protocol (docs/results.md, session 8). Where the
+matches are the union of several network passes (query rolls, pruning) the right ones
+are diluted further (british_museum: 8 right of 174), and LO-RANSAC's default budget is
+`UNITED_PASSES_TRIALS`, COLMAP's own default (docs/results.md, session 13).
 
 OpenCV drops the GIL inside its solvers and seeds its RANSAC generator afresh on
 every call, so `PoseSolverPool` can run many estimates on threads while the device
@@ -29,6 +32,10 @@ COLMAP_MIN_TRIALS = 100
 COLMAP_MIN_INLIER_RATIO = 0.01
 COLMAP_SEED = 0     # COLMAP's RANSAC draws from a seeded generator: estimates repeat
 COLMAP_VIRTUAL_FOCAL = 1000.0
+# Trials of LO-RANSAC (colmap, poselib) on the united matches of several network passes:
+# top-1 with rolls and pruning +3.7 points over the validation pairs, +3.0 on the training
+# scenes against 10000 trials, mean of 5 RANSAC seeds; one pass and top-10 gain nothing.
+UNITED_PASSES_TRIALS = 100000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,12 +57,16 @@ class RansacSettings:
       threshold: inlier threshold in normalised image units (a reprojection of 1 px at
         a focal length of 1000 px is 0.001).
       confidence: RANSAC stops early once this confident of its best model.
+      seed: the seed of COLMAP's and poselib's sampling (a run repeats; another seed
+        shows how much a figure owes to the draw). OpenCV seeds its own generator on
+        every call, so "ap3p" takes seed 0 only.
     """
 
     method: str = "ap3p"
     iterations: int = 1000
     threshold: float = 0.001
     confidence: float = 0.99
+    seed: int = COLMAP_SEED
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -68,13 +79,21 @@ class RansacSettings:
         if not 0.0 < self.confidence < 1.0:
             raise ValueError(f"RansacSettings: confidence={self.confidence!r}: expected a "
                              "value in (0, 1)")
+        _check_seed(self.seed, self.method, "RansacSettings")
 
     @classmethod
-    def for_method(cls, method: str, iterations: Optional[int] = None) -> "RansacSettings":
+    def for_method(cls, method: str, iterations: Optional[int] = None,
+                   united_passes: bool = False) -> "RansacSettings":
         """The protocol's settings for "ap3p", `LO_RANSAC`'s for the others; `iterations`
-        overrides the trial budget."""
-        base = PROTOCOL_RANSAC if method == "ap3p" else dataclasses.replace(LO_RANSAC,
-                                                                            method=method)
+        overrides the trial budget. `united_passes` (the matches unite several network
+        passes: query rolls, pruning) raises the others' default budget to
+        `UNITED_PASSES_TRIALS`; the protocol stays the protocol."""
+        if method == "ap3p":
+            base = PROTOCOL_RANSAC
+        else:
+            base = dataclasses.replace(LO_RANSAC, method=method)
+            if united_passes:
+                base = dataclasses.replace(base, iterations=UNITED_PASSES_TRIALS)
         return base if iterations is None else dataclasses.replace(base, iterations=iterations)
 
     def options(self) -> dict:
@@ -82,8 +101,20 @@ class RansacSettings:
         return dataclasses.asdict(self)
 
     def describe(self) -> str:
-        """A short label: "" for the protocol, else e.g. "colmap 10000"."""
-        return "" if self == PROTOCOL_RANSAC else f"{self.method} {self.iterations}"
+        """A short label: "" for the protocol, else e.g. "colmap 10000" ("colmap 10000
+        seed 3" with another seed)."""
+        if self == PROTOCOL_RANSAC:
+            return ""
+        label = f"{self.method} {self.iterations}"
+        return label if self.seed == COLMAP_SEED else f"{label} seed {self.seed}"
+
+
+def _check_seed(seed, method: str, where: str) -> None:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**31:
+        raise ValueError(f"{where}: seed={seed!r}: expected an integer in [0, 2**31)")
+    if method == "ap3p" and seed != COLMAP_SEED:
+        raise ValueError(f"{where}: seed={seed!r}: OpenCV's AP3P RANSAC seeds its own generator "
+                         "on every call; another seed needs method 'colmap' or 'poselib'")
 
 
 PROTOCOL_RANSAC = RansacSettings()
@@ -154,7 +185,7 @@ def _estimate_opencv(bvs: np.ndarray, xyz: np.ndarray, threshold: float, iterati
 
 
 def _estimate_poselib(bvs: np.ndarray, xyz: np.ndarray, threshold: float, iterations: int,
-                      confidence: float) -> PoseEstimate:
+                      confidence: float, seed: int) -> PoseEstimate:
     try:
         import poselib
     except ImportError as error:
@@ -165,7 +196,7 @@ def _estimate_poselib(bvs: np.ndarray, xyz: np.ndarray, threshold: float, iterat
     # A unit pinhole camera makes poselib's pixel threshold a threshold in normalised units.
     camera = {"model": "PINHOLE", "width": 1, "height": 1, "params": [1.0, 1.0, 0.0, 0.0]}
     ransac_options = {"max_reproj_error": threshold, "max_iterations": iterations,
-                      "success_prob": confidence}
+                      "success_prob": confidence, "seed": seed}
     pose, info = poselib.estimate_absolute_pose(list(bvs), list(xyz), camera, ransac_options, {})
     inliers = np.asarray(info["inliers"], dtype=bool)
     if inliers.sum() < MIN_MATCHES:
@@ -176,7 +207,7 @@ def _estimate_poselib(bvs: np.ndarray, xyz: np.ndarray, threshold: float, iterat
 
 
 def _estimate_colmap(bvs: np.ndarray, xyz: np.ndarray, threshold: float, iterations: int,
-                     confidence: float) -> PoseEstimate:
+                     confidence: float, seed: int) -> PoseEstimate:
     import pycolmap
     # COLMAP's tolerances are in pixels (its refinement stops once the gradient is below
     # 1, which the ~1e-3 residuals of normalised units always are): solve in the pixels
@@ -195,7 +226,7 @@ def _estimate_colmap(bvs: np.ndarray, xyz: np.ndarray, threshold: float, iterati
     # confidence (its default 0.1 caps a P3P RANSAC at ~14k trials at confidence 0.99);
     # 0.01 lifts the cap so that `iterations` is the budget.
     options.ransac.min_inlier_ratio = COLMAP_MIN_INLIER_RATIO
-    options.ransac.random_seed = COLMAP_SEED
+    options.ransac.random_seed = seed
     try:
         result = pycolmap.estimate_and_refine_absolute_pose(bvs, xyz, camera, options)
     except (RuntimeError, ValueError) as error:
@@ -210,7 +241,7 @@ def _estimate_colmap(bvs: np.ndarray, xyz: np.ndarray, threshold: float, iterati
 
 def estimate_pose(pts2d_bvs: np.ndarray, pts3d_world: np.ndarray, threshold: float = 0.001,
                   iterations: int = 1000, confidence: float = 0.99,
-                  method: str = "ap3p") -> PoseEstimate:
+                  method: str = "ap3p", seed: int = COLMAP_SEED) -> PoseEstimate:
     """World-to-camera pose from n matched bearing vectors and 3D points.
 
     Args:
@@ -223,6 +254,7 @@ def estimate_pose(pts2d_bvs: np.ndarray, pts3d_world: np.ndarray, threshold: flo
       confidence: RANSAC confidence.
       method: "ap3p" (OpenCV, the reference's solver), "colmap" (pycolmap's LO-RANSAC
         and refinement; seeded, so estimates repeat) or "poselib" (optional package).
+      seed: the seed of COLMAP's and poselib's sampling (0 only for "ap3p").
 
     Returns:
       PoseEstimate; `success` is False (with `reason`) for fewer than 4 matches or when
@@ -230,13 +262,14 @@ def estimate_pose(pts2d_bvs: np.ndarray, pts3d_world: np.ndarray, threshold: flo
     """
     if method not in METHODS:
         raise ValueError(f"estimate_pose: method must be one of {METHODS}, got {method!r}")
+    _check_seed(seed, method, "estimate_pose")
     bvs, xyz = _check_inputs(pts2d_bvs, pts3d_world)
     if len(bvs) < MIN_MATCHES:
         return _failure(len(bvs), f"fewer than {MIN_MATCHES} matches ({len(bvs)})")
     if method == "poselib":
-        return _estimate_poselib(bvs, xyz, threshold, iterations, confidence)
+        return _estimate_poselib(bvs, xyz, threshold, iterations, confidence, seed)
     if method == "colmap":
-        return _estimate_colmap(bvs, xyz, threshold, iterations, confidence)
+        return _estimate_colmap(bvs, xyz, threshold, iterations, confidence, seed)
     return _estimate_opencv(bvs, xyz, threshold, iterations, confidence)
 
 
@@ -276,13 +309,14 @@ class PoseSolverPool:
             poses = [f.result() for f in futures]
 
     Keyword arguments given to the constructor (threshold, iterations, confidence,
-    method) are the defaults of every `submit`, which may override them.
+    method, seed) are the defaults of every `submit`, which may override them.
     """
 
     def __init__(self, num_threads: int, **estimate_options):
         if num_threads < 1:
             raise ValueError(f"PoseSolverPool: num_threads must be >= 1, got {num_threads}")
-        unknown = set(estimate_options) - {"threshold", "iterations", "confidence", "method"}
+        unknown = set(estimate_options) - {"threshold", "iterations", "confidence", "method",
+                                           "seed"}
         if unknown:
             raise TypeError(f"PoseSolverPool: unknown estimate_pose options {sorted(unknown)}")
         self.num_threads = num_threads

@@ -113,9 +113,15 @@ def test_cli_oracle_on_fox_writes_the_reference_numbers(fox, tmp_path):
     assert (out / "results.md").read_text().count("| oracle |") >= 2
     assert (out / "recall_curves.png").stat().st_size > 0
     # --pose-solver colmap: COLMAP's LO-RANSAC with 10000 trials, or the trials asked for.
+    # With the matches of several passes united (--query-rolls, --prune-query), 100000.
     for extra, expected in ((["--pose-solver", "colmap"], LO_RANSAC.options()),
                             (["--pose-solver", "colmap", "--ransac-iterations", "50"],
-                             dict(LO_RANSAC.options(), iterations=50))):
+                             dict(LO_RANSAC.options(), iterations=50)),
+                            (["--pose-solver", "colmap", "--query-rolls", "0", "5"],
+                             dict(LO_RANSAC.options(), iterations=100000)),
+                            (["--query-rolls", "0", "5"], PROTOCOL_RANSAC.options()),
+                            (["--pose-solver", "colmap", "--ransac-seed", "4"],
+                             dict(LO_RANSAC.options(), seed=4))):
         lo_out = tmp_path / "fox_lo"
         assert evaluate.main(["--oracle", "--data", str(folder), "--out", str(lo_out),
                               "--overwrite", "--no-progress"] + extra) == 0
@@ -536,7 +542,8 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
                                  ["--outlier-rates", "2"], ["--batch-size", "0"],
                                  ["--seed", "-1"], ["--pose-solver", "epnp"],
                                  ["--ransac-iterations", "0"], ["--query-rolls", "nan"],
-                                 ["--query-rolls", "5", "-5", "5"], ["--prune-query", "4"]])
+                                 ["--query-rolls", "5", "-5", "5"], ["--prune-query", "4"],
+                                 ["--ransac-seed", "3"], ["--ransac-seed", "-1"]])
 def test_bad_arguments_are_refused_before_any_query(tmp_path, capsys, bad):
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as exit_info:

@@ -7,8 +7,9 @@ import chex
 import numpy as np
 import pytest
 
-from a2gnn_jax.pose import (LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate, PoseSolverPool,
-                            RansacSettings, best_estimate, estimate_pose, most_inliers)
+from a2gnn_jax.pose import (LO_RANSAC, PROTOCOL_RANSAC, UNITED_PASSES_TRIALS, PoseEstimate,
+                            PoseSolverPool, RansacSettings, best_estimate, estimate_pose,
+                            most_inliers)
 
 # The solvers every install has (poselib is optional and tested apart).
 BUILT_IN_METHODS = ["ap3p", "colmap"]
@@ -153,6 +154,26 @@ def test_colmap_estimates_repeat():
         np.testing.assert_array_equal(first.t, second.t)
 
 
+@pytest.mark.parametrize("method", ["colmap", "poselib"])
+def test_the_seed_changes_the_draw_and_repeats(method):
+    # 15 right matches of 120 and 100 trials: whether and which pose RANSAC finds turns
+    # on its draws, so seeds 0..5 do not all agree; each seed gives its own estimate again.
+    if method == "poselib":
+        pytest.importorskip("poselib")
+    bvs, xyz, _, _, _ = _scene(120, seed=4, outlier_fraction=0.875)
+
+    def draw(seed):
+        estimate = estimate_pose(bvs, xyz, method=method, iterations=100, confidence=0.9999,
+                                 seed=seed)
+        return estimate.success, tuple(np.flatnonzero(estimate.inliers))
+
+    draws = [draw(seed) for seed in range(6)]
+    assert len(set(draws)) > 1
+    assert draws == [draw(seed) for seed in range(6)]
+    with pytest.raises(ValueError, match="seed=7"):
+        estimate_pose(bvs, xyz, seed=7)
+
+
 def test_ransac_settings():
     assert PROTOCOL_RANSAC == RansacSettings("ap3p", 1000, 0.001, 0.99)
     assert PROTOCOL_RANSAC.describe() == ""
@@ -162,8 +183,17 @@ def test_ransac_settings():
     assert RansacSettings.for_method("poselib", 500) == RansacSettings(
         "poselib", 500, LO_RANSAC.threshold, LO_RANSAC.confidence)
     assert RansacSettings.for_method("ap3p", 5000).describe() == "ap3p 5000"
+    # Matches united from several passes: LO-RANSAC's budget is COLMAP's default of
+    # 100000 trials unless set; the protocol stays the protocol.
+    assert RansacSettings.for_method("colmap", united_passes=True) == RansacSettings(
+        "colmap", UNITED_PASSES_TRIALS, LO_RANSAC.threshold, LO_RANSAC.confidence)
+    assert UNITED_PASSES_TRIALS == 100000
+    assert RansacSettings.for_method("poselib", united_passes=True).iterations == 100000
+    assert RansacSettings.for_method("colmap", 500, united_passes=True).iterations == 500
+    assert RansacSettings.for_method("ap3p", united_passes=True) == PROTOCOL_RANSAC
     assert PROTOCOL_RANSAC.options() == {"method": "ap3p", "iterations": 1000,
-                                         "threshold": 0.001, "confidence": 0.99}
+                                         "threshold": 0.001, "confidence": 0.99, "seed": 0}
+    assert RansacSettings("colmap", 10000, seed=3).describe() == "colmap 10000 seed 3"
 
 
 @pytest.mark.parametrize("fields,message", [
@@ -173,6 +203,9 @@ def test_ransac_settings():
     ({"threshold": 0.0}, "threshold=0.0"),
     ({"threshold": float("nan")}, "threshold=nan"),
     ({"confidence": 1.0}, "confidence=1.0"),
+    ({"method": "colmap", "seed": -1}, "seed=-1"),
+    ({"method": "colmap", "seed": 1.5}, "seed=1.5"),
+    ({"seed": 2}, "AP3P RANSAC seeds its own generator"),
 ])
 def test_ransac_settings_reject_bad_values(fields, message):
     with pytest.raises(ValueError, match=message):
