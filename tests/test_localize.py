@@ -518,3 +518,13 @@ def test_queries_outside_the_map_get_the_pinhole_prior(width, height, focal):
     expected_focal = 1.2 * max(width, height) if focal is None else focal
     np.testing.assert_allclose(K, [[expected_focal, 0, width / 2],
                                    [0, expected_focal, height / 2], [0, 0, 1]])
+
+
+def test_a_seed_for_opencvs_ap3p_is_refused_at_parse_time(tmp_path, capsys):
+    out = tmp_path / "poses.txt"
+    with pytest.raises(SystemExit) as exit_info:
+        localize.main(["--map", str(tmp_path), "--queries", "q.jpg", "--checkpoint",
+                       str(tmp_path / "none"), "--out", str(out), "--pose-solver", "ap3p",
+                       "--ransac-seed", "3"])
+    assert exit_info.value.code == 2
+    assert "--ransac-seed" in capsys.readouterr().err and not out.exists()
