@@ -26,10 +26,7 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
 from a2gnn_jax import cli, evaluation, metrics  # noqa: E402
-from a2gnn_jax.data.batching import pad_batch  # noqa: E402
 from a2gnn_jax.pose import LO_RANSAC, RansacSettings  # noqa: E402
-
-BATCH_QUERIES = 4
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -47,24 +44,14 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def matched_queries(matcher, dataset, rank: int):
-    """Every query of the dataset matched from its rank-th image: (scene, merged matches)
-    per built query, and the names of the queries whose sample could not be built."""
+    """Every query of the dataset matched from its rank-th image as evaluate.py matches it
+    (`evaluation.matched_batches`): (scene, merged matches) per built query, and (scene,
+    name) of the queries whose sample could not be built."""
+    matched, unbuilt = [], []
     settings = evaluation.RunSettings(retrieval_rank=rank)
-    items = list(evaluation.iter_queries(dataset, settings))
-    built = [item for item in items if item.samples]
-    unbuilt = [(item.scene, item.name) for item in items if not item.samples]
-    matched = []
-    for start in range(0, len(built), BATCH_QUERIES):
-        group = built[start:start + BATCH_QUERIES]
-        batch = pad_batch([item.samples[0] for item in group], settings.buckets,
-                          batch_size=BATCH_QUERIES)
-        accepted, scores = matcher.match(batch)
-        for slot, item in enumerate(group):
-            sample = item.samples[0]
-            cells = accepted[slot, :sample.num_3d, :sample.num_2d]
-            values = scores[slot, :sample.num_3d, :sample.num_2d]
-            matched.append((item.scene, evaluation.merge_query_matches(item, [cells], [values],
-                                                                       "after")))
+    for failed, merged, _ in evaluation.matched_batches(matcher, dataset, settings):
+        unbuilt += [(item.scene, item.name) for item in failed]
+        matched += [(query.item.scene, query) for query in merged]
     return matched, unbuilt
 
 

@@ -23,8 +23,8 @@ from a2gnn_jax.evaluation.matchers import (DESCRIPTOR_FALLBACK_MAX, DescriptorMa
                                            NetworkMatcher, OracleMatcher, load_checkpoint,
                                            match_with_rolls, stage_functions)
 from a2gnn_jax.evaluation.run import (EVAL_SEED, TIMING_BATCHES, TIMING_METHOD, RunSettings,
-                                      evaluate_run, iter_queries, merge_query_matches,
-                                      run_benchmark, score_query)
+                                      evaluate_run, iter_queries, matched_batches,
+                                      merge_query_matches, run_benchmark, score_query)
 from a2gnn_jax.evaluation.report import (OUTPUT_FILES, check_output_dir, default_out_dir,
                                          per_scene_table, plot_auc_vs_outlier_rate,
                                          plot_recall_curves, results_table, write_results)
@@ -37,7 +37,7 @@ __all__ = [
     "load_checkpoint", "match_with_rolls", "stage_functions",
     # run
     "EVAL_SEED", "TIMING_BATCHES", "TIMING_METHOD", "RunSettings", "evaluate_run",
-    "iter_queries", "merge_query_matches", "run_benchmark", "score_query",
+    "iter_queries", "matched_batches", "merge_query_matches", "run_benchmark", "score_query",
     # report
     "OUTPUT_FILES", "check_output_dir", "default_out_dir", "per_scene_table",
     "plot_auc_vs_outlier_rate", "plot_recall_curves", "results_table", "write_results",

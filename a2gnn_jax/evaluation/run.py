@@ -299,6 +299,38 @@ def _json_float(value):
     return value if math.isfinite(value) else None
 
 
+def matched_batches(matcher, dataset: Dataset, settings: RunSettings,
+                    stage_times: Optional[list] = None
+                    ) -> Iterator[tuple[list[QueryItem], list[_QueryMatches], float]]:
+    """Every query of `dataset` matched by `matcher`, a padded batch at a time: per batch,
+    the queries whose sample could not be built, the others' merged matches
+    (`merge_query_matches`) and the matcher's wall time in ms. With `stage_times`, the
+    network's four stages of the first TIMING_BATCHES batches are timed into it, as
+    (queries, times) pairs."""
+    items = iter_queries(dataset, settings, with_descriptors=matcher.needs_descriptors)
+    for group in _batches(items, settings.capacity):
+        unbuilt = [item for item in group if not item.samples]
+        group = [item for item in group if item.samples]
+        if not group:
+            yield unbuilt, [], 0.0
+            continue
+        batch = _pad_group(group, settings, matcher.needs_descriptors)
+        if stage_times is not None and matcher.network and len(stage_times) < TIMING_BATCHES:
+            stage_times.append((len(group), matcher.time_stages(batch)))
+        start = time.perf_counter()
+        accepted, scores = matcher.match(batch)
+        elapsed_ms = 1000.0 * (time.perf_counter() - start)
+        merged, slot = [], 0
+        for item in group:
+            cells, values = [], []
+            for sample in item.samples:
+                cells.append(accepted[slot, :sample.num_3d, :sample.num_2d])
+                values.append(scores[slot, :sample.num_3d, :sample.num_2d])
+                slot += 1
+            merged.append(merge_query_matches(item, cells, values, settings.merge))
+        yield unbuilt, merged, elapsed_ms
+
+
 def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: bool = True) -> dict:
     """One run: every query of `dataset` matched by `matcher`; the results.json run dict.
 
@@ -310,38 +342,20 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
         raise ValueError(f"{matcher.label} needs descriptors; dataset {dataset.name} has none")
     records, failures, stage_times = [], [], []
     match_ms_total, matched_queries = 0.0, 0
-    items = iter_queries(dataset, settings, with_descriptors=matcher.needs_descriptors)
     bar = tqdm(total=dataset.num_queries, disable=not progress, unit="query",
                desc=f"{matcher.label} top{settings.topk} {settings.merge}", leave=False)
     with concurrent.futures.ThreadPoolExecutor(settings.num_threads,
                                                thread_name_prefix="pnp") as pool:
         futures = []
-        for group in _batches(items, settings.capacity):
-            unbuilt = [item for item in group if not item.samples]
+        for unbuilt, merged, elapsed_ms in matched_batches(matcher, dataset, settings,
+                                                           stage_times):
             failures += unbuilt
-            bar.update(len(unbuilt))
-            group = [item for item in group if item.samples]
-            if not group:
-                continue
-            batch = _pad_group(group, settings, matcher.needs_descriptors)
-            if matcher.network and len(stage_times) < TIMING_BATCHES:
-                stage_times.append((len(group), matcher.time_stages(batch)))
-            start = time.perf_counter()
-            accepted, scores = matcher.match(batch)
-            elapsed_ms = 1000.0 * (time.perf_counter() - start)
-            match_ms_total += elapsed_ms
-            matched_queries += len(group)
-            slot = 0
-            for item in group:
-                cells, values = [], []
-                for sample in item.samples:
-                    cells.append(accepted[slot, :sample.num_3d, :sample.num_2d])
-                    values.append(scores[slot, :sample.num_3d, :sample.num_2d])
-                    slot += 1
-                merged = merge_query_matches(item, cells, values, settings.merge)
-                futures.append(pool.submit(score_query, merged, elapsed_ms / len(group),
-                                           settings.ransac))
-            bar.update(len(group))
+            if merged:
+                match_ms_total += elapsed_ms
+                matched_queries += len(merged)
+                futures += [pool.submit(score_query, query, elapsed_ms / len(merged),
+                                        settings.ransac) for query in merged]
+            bar.update(len(unbuilt) + len(merged))
         for future in futures:
             records.append(future.result())
     bar.close()
