@@ -4,13 +4,16 @@
         [--topk 1 10] [--merge after|mutual|before|best] [--retrieval-rank 1]
         [--outlier-rates 0 0.25 0.5 0.75 1]
         [--or-threshold 0.5] [--pose-solver ap3p|colmap|poselib] [--ransac-iterations N]
+        [--refine-pose | --no-refine-pose]
         [--oracle] [--sift] [--out DIR] [--overwrite]
 
 CKPT: our orbax parameter directory or a reference `.ckpt`. DATASET: a folder in the
 released GoMatch format holding its `datasets.yml` (all scenes of `--split`), or
 `synthetic`. `--or-threshold 0` keeps every mutual-assignment pair (no outlier rejection).
 The PnP-RANSAC is the reference's (OpenCV AP3P, 1000 iterations) unless `--pose-solver
-colmap` asks for COLMAP's LO-RANSAC with 10000 trials (what hloc localises with).
+colmap` asks for COLMAP's LO-RANSAC with 10000 trials (what hloc localises with); its
+poses are then refined by guided matching (`a2gnn_jax/refinement.py`) unless
+`--no-refine-pose`.
 With checkpoints, an oracle row (ground-truth matches) and, when the dataset has
 descriptors, a SIFT mutual-nearest-neighbour row are added (`--no-baselines` drops them);
 `--oracle` / `--sift` ask for them alone. Writes results.json, results.md and PNG plots
@@ -148,7 +151,8 @@ def main(argv=None) -> int:
     settings = evaluation.RunSettings(
         batch_size=args.batch_size, num_threads=args.threads,
         retrieval_rank=args.retrieval_rank,
-        ransac=cli.ransac_settings(args, united_passes=bool(args.query_rolls or args.prune_query)))
+        ransac=cli.ransac_settings(args, united_passes=bool(args.query_rolls or args.prune_query)),
+        refinement=cli.refinement_settings(args))
     if args.seed is not None:
         settings = dataclasses.replace(settings, seed=args.seed)
     # Each finished run is written at once (a later failure keeps it); plots at the end.

@@ -60,7 +60,8 @@ def unit_interval(text: str) -> float:
 
 
 def add_ransac_arguments(parser: argparse.ArgumentParser, default_method: str) -> None:
-    """`--pose-solver` and `--ransac-iterations` (read back with `ransac_settings`)."""
+    """`--pose-solver`, `--ransac-iterations`, `--ransac-seed` (read back with
+    `ransac_settings`) and `--refine-pose` (`refinement_settings`)."""
     from a2gnn_jax import pose    # deferred: OpenCV
     parser.add_argument("--pose-solver", choices=pose.METHODS, default=default_method,
                         help="PnP-RANSAC: ap3p (OpenCV, the reference's evaluation "
@@ -73,6 +74,7 @@ def add_ransac_arguments(parser: argparse.ArgumentParser, default_method: str) -
     parser.add_argument("--ransac-seed", type=seed, default=pose.COLMAP_SEED,
                         help="seed of the colmap / poselib sampling (default %(default)s; "
                              "another one shows how much a figure owes to the draw)")
+    add_refinement_argument(parser)
 
 
 def ransac_settings(args: argparse.Namespace, united_passes: bool = False):
@@ -82,6 +84,24 @@ def ransac_settings(args: argparse.Namespace, united_passes: bool = False):
     settings = pose.RansacSettings.for_method(args.pose_solver, args.ransac_iterations,
                                               united_passes)
     return dataclasses.replace(settings, seed=args.ransac_seed)
+
+
+def add_refinement_argument(parser: argparse.ArgumentParser) -> None:
+    """`--refine-pose` / `--no-refine-pose` (read back with `refinement_settings`)."""
+    parser.add_argument("--refine-pose", action=argparse.BooleanOptionalAction, default=None,
+                        help="refine each RANSAC pose by guided matching: the 3D points it "
+                             "projects next to a keypoint, solved again at a shrinking radius "
+                             "(default: on with --pose-solver colmap / poselib, off with ap3p, "
+                             "the protocol)")
+
+
+def refinement_settings(args: argparse.Namespace):
+    """The `refinement.GuidedRefinement` of `--refine-pose`, or None (no refinement). Unset,
+    it follows `--pose-solver` (a tool without that flag solves with colmap)."""
+    from a2gnn_jax import refinement
+    method = getattr(args, "pose_solver", "colmap")
+    refine = args.refine_pose if args.refine_pose is not None else method != "ap3p"
+    return refinement.GuidedRefinement() if refine else None
 
 
 def check_ransac_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:

@@ -36,7 +36,12 @@ Per query:
    inliers (8; 10 with `--merge after` or `best` over several images, whose wrong poses
    gather up to 8: docs/results.md, session 10) making up at least `--min-inlier-ratio`
    (default 0: off) of the matches it was solved on; below that the query is reported
-   as not localised (a few inliers fit a wrong pose as well).
+   as not localised (a few inliers fit a wrong pose as well);
+6. an accepted pose is refined by guided matching (`refinement`: the retrieved images'
+   3D points it projects next to a keypoint, solved again at a shrinking radius; on the
+   validation scenes the poses reach the ground-truth matches' accuracy:
+   docs/results.md, session 14); `--no-refine-pose` (or `--pose-solver ap3p`) keeps
+   RANSAC's pose.
 
 Outputs: `--out` is in hloc's format, one `name qw qx qy qz tx ty tz` line per localised
 image (world-to-camera, `x_cam = R X + t`, quaternion w first as in COLMAP) and nothing
@@ -72,6 +77,7 @@ from a2gnn_jax import geometry
 from a2gnn_jax import merging
 from a2gnn_jax import model as model_lib
 from a2gnn_jax import pose as pose_lib
+from a2gnn_jax import refinement as refinement_lib
 from a2gnn_jax.config import COMPUTE_DTYPES, ModelConfig
 from a2gnn_jax.data import colmap
 from a2gnn_jax.data import gomatch_format
@@ -88,6 +94,7 @@ DEFAULT_TOPK = 10
 # hloc's solver: a matcher's matches on a hard query can be under 10 % inliers, where the
 # reference's 1000 AP3P trials find the pose only by luck (docs/results.md).
 DEFAULT_RANSAC = pose_lib.LO_RANSAC
+DEFAULT_REFINEMENT = refinement_lib.GuidedRefinement()
 DEFAULT_QUERY_ROLLS: tuple[float, ...] = ()
 DEFAULT_PRUNE_QUERY = 0
 DEFAULT_BATCH_SIZE = 8
@@ -659,6 +666,8 @@ class Localization:
       K: (3, 3) the query's intrinsics; match_pixels: (P, 2) its matched keypoints in
         pixels of K (undistorted); match_xyz: (P, 3) their 3D points; inlier_mask: (P,)
         RANSAC inliers. None when it failed before matching (for `--viz`).
+      num_support: the pairs the refined pose explains (`refinement.support`), 0 when the
+        pose was not refined.
     """
 
     name: str
@@ -674,6 +683,7 @@ class Localization:
     match_pixels: Optional[np.ndarray] = None
     match_xyz: Optional[np.ndarray] = None
     inlier_mask: Optional[np.ndarray] = None
+    num_support: int = 0
 
 
 def _pairs_of(query: QueryImage, pairs: dict[str, list[str]]) -> Optional[list[str]]:
@@ -746,14 +756,17 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                    prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None,
                    acceptance: AcceptanceRule = AcceptanceRule(),
                    merge: str = DEFAULT_MERGE,
-                   ransac: pose_lib.RansacSettings = DEFAULT_RANSAC) -> Localization:
+                   ransac: pose_lib.RansacSettings = DEFAULT_RANSAC,
+                   refinement: Optional[refinement_lib.GuidedRefinement] = DEFAULT_REFINEMENT
+                   ) -> Localization:
     """Localises one image file against the map (steps in the module docstring).
 
     `matcher(query, databases)` gives the accepted matches' scores per database image
     (`Matcher`); `merge` merges them or picks an image's (`solve_pose`);
     `pairs` or `prior_poses` choose the database images (`retrieve`); `ransac` solves
     the pose; a RANSAC pose that `acceptance` rejects is reported as a failure (with its
-    inliers).
+    inliers); an accepted one is refined by `refinement` (None: RANSAC's pose) over all of
+    the query's keypoints and the retrieved images' points.
     """
     path = pathlib.Path(path)
     unwritable = unwritable_name_reason(query_name(path, localization_map.image_root))
@@ -786,6 +799,10 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
         result.success = not result.reason
     if result.success:
         result.R, result.t = estimate.R, estimate.t
+        if refinement is not None:
+            refined = refinement_lib.refine_pose(query.pts2d, _merged_points(databases)[2],
+                                                 estimate, ransac, refinement)
+            result.R, result.t, result.num_support = refined.R, refined.t, refined.support_after
     return result
 
 
@@ -1160,7 +1177,8 @@ def run(args: argparse.Namespace) -> int:
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
         results.append(localize_query(path, localization_map, matcher, pairs, args.topk,
                                       args.focal, args.max_points, args.seed, prior_poses,
-                                      acceptance, args.merge, ransac))
+                                      acceptance, args.merge, ransac,
+                                      cli.refinement_settings(args)))
         status = write_results(out, results)     # as they come: a later crash keeps them
     if args.viz is not None:
         pictures = write_pictures(args.viz, args.queries, results, localization_map)

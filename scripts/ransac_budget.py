@@ -3,11 +3,13 @@
     python scripts/ransac_budget.py --checkpoint weights/a2gnn \
         --data data/sceaux_castle_val data/british_museum_val data/fox_heldout \
         [--retrieval-ranks 1 2 3] [--query-rolls -12 0 12] [--prune-query 256] \
-        [--trials 10000 30000 100000] [--seeds 0 1 2 3 4] [--split test]
+        [--trials 10000 30000 100000] [--seeds 0 1 2 3 4] [--split test] [--no-refine-pose]
 
 Each dataset is matched once per retrieval rank, every query as `evaluate.py --topk 1`
 matches it (the network's passes as asked); then every query's matches are solved with
-COLMAP's LO-RANSAC for each trial budget and each seed (`pose.RansacSettings`). A scene's
+COLMAP's LO-RANSAC for each trial budget and each seed (`pose.RansacSettings`), and the
+pose refined by guided matching as evaluate.py refines it (`--no-refine-pose`: RANSAC's
+pose, the session-13 figures). A scene's
 figure pools its queries over the ranks (as `scripts/pool_results.py --pool-ranks`); the
 printed figure is the mean over the scenes (docs/results.md, session 13). It separates what
 a setting gains from what one seed's draws give: `evaluate.py` solves with seed 0.
@@ -40,6 +42,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--trials", type=cli.positive_int, nargs="+",
                         default=[10000, 30000, 100000])
     parser.add_argument("--seeds", type=cli.seed, nargs="+", default=[0, 1, 2, 3, 4])
+    cli.add_refinement_argument(parser)
     return parser.parse_args(argv)
 
 
@@ -73,11 +76,12 @@ def main(argv=None) -> int:
     records = collections.defaultdict(lambda: collections.defaultdict(list))
     pnp_ms = collections.defaultdict(list)
     settings = [(trials, seed) for trials in args.trials for seed in args.seeds]
+    refinement = cli.refinement_settings(args)
     for trials, seed in tqdm(settings, desc="solving", unit="setting"):
         ransac = RansacSettings("colmap", trials, LO_RANSAC.threshold, LO_RANSAC.confidence,
                                 seed=seed)
         for scene, query in queries:
-            record = evaluation.score_query(query, 0.0, ransac)
+            record = evaluation.score_query(query, 0.0, ransac, refinement)
             records[trials, seed][scene].append(record)
             pnp_ms[trials].append(record["time_ms"]["pnp_ransac"])
 
@@ -87,6 +91,7 @@ def main(argv=None) -> int:
 
     passes = (f"rolls {'/'.join(f'{a:g}' for a in args.query_rolls)}" if args.query_rolls
               else "one pass") + (f", pruned to {args.prune_query}" if args.prune_query else "")
+    passes += ", poses refined" if refinement is not None else ""
     print(f"{args.checkpoint}, top-1, {passes}, ranks {args.retrieval_ranks}, "
           f"{len(queries)} matched queries ({len(unbuilt)} unbuilt), AUC@5 mean over "
           f"{len(scenes)} scenes ({', '.join(scenes)})")

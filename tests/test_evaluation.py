@@ -14,6 +14,7 @@ from a2gnn_jax import model as model_lib
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.data.records import BadSampleError, Sample
 from a2gnn_jax.pose import LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate
+from a2gnn_jax.refinement import GuidedRefinement
 from conftest import REPO_ROOT, require_shared
 
 # evaluate.py is a top-level script, not part of the package.
@@ -215,6 +216,24 @@ def test_lo_ransac_run_records_its_solver_and_keeps_the_oracle(fox, monkeypatch)
     # Results written before the setting existed are protocol runs.
     older = {key: value for key, value in run.items() if key != "ransac"}
     assert "RANSAC" not in evaluation.results_table({"runs": [older]})
+
+
+def test_refined_run_records_its_refinement_and_keeps_the_oracle(fox):
+    """RunSettings.refinement refines every pose and is recorded. On ground-truth matches,
+    the pairs the metric is measured on, the guided pairs can only come close to them: the
+    oracle's figures stay within a point (measured: 5 px 92.6 -> 91.8)."""
+    dataset, official = fox
+    settings = evaluation.RunSettings(ransac=LO_RANSAC, refinement=GuidedRefinement())
+    run = evaluation.evaluate_run(evaluation.OracleMatcher(), dataset, settings, progress=False)
+    assert run["pose_refinement"] == GuidedRefinement().options()
+    solved = [record for record in run["per_query"] if record["success"]]
+    assert solved and all(record["n_support"] >= 4 for record in solved)
+    assert run["stages_ms"]["refinement"] > 0
+    reference_auc = official["topk"]["1"]["reproj_auc_1_5_10_px"]
+    np.testing.assert_allclose([run["auc_px"][k] for k in ("5", "10")], reference_auc[1:],
+                               atol=1.0)
+    table = evaluation.results_table({"runs": [run]})
+    assert ", RANSAC colmap 10000, refined" in table and " + " in table
 
 
 # ---------------------------------------------------------------- merging after matching

@@ -104,9 +104,10 @@ def evaluated(prepared, checkpoint):
     root, _ = prepared
     dataset = evaluation.load_released_dataset(root, "test")
     matcher = evaluation.NetworkMatcher(checkpoint[1], SMALL_MODEL, "small", MATCH_THRESHOLD)
-    # localize's default merge and solver.
+    # localize's default merge, solver and refinement.
     settings = evaluation.RunSettings(topk=TOPK, merge=localize.DEFAULT_MERGE, batch_size=BATCH_SIZE,
-                                      ransac=localize.DEFAULT_RANSAC)
+                                      ransac=localize.DEFAULT_RANSAC,
+                                      refinement=localize.DEFAULT_REFINEMENT)
     # Stage timing compiles four more functions; it is not what is compared here.
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(evaluation.run, "TIMING_BATCHES", 0)   # read by evaluate_run there

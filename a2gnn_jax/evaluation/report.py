@@ -40,8 +40,12 @@ def _fmt(value, digits: int = 2) -> str:
 
 def ransac_label(run: dict) -> str:
     """"colmap 10000" for a run whose PnP-RANSAC is not the protocol's, else "" (results.json
-    files from before the setting existed are protocol runs)."""
-    return (RansacSettings(**run["ransac"]) if run.get("ransac") else PROTOCOL_RANSAC).describe()
+    files from before the setting existed are protocol runs); ", refined" is added when
+    the run refined its poses by guided matching (`refinement`)."""
+    label = (RansacSettings(**run["ransac"]) if run.get("ransac") else PROTOCOL_RANSAC).describe()
+    if run.get("pose_refinement"):
+        label = f"{label}, refined" if label else "protocol, refined"
+    return label
 
 
 def rolls_label(run: dict) -> str:
@@ -62,7 +66,7 @@ def results_table(results: dict) -> str:
     """The runs as a markdown table (also what the terminal shows)."""
     header = ("| checkpoint | topk | merge | queries | failed | AUC 1/5/10 px | R err q25/50/75 deg "
               "| t err q25/50/75 | recall 5cm5/25cm2/50cm5/1m10 | n2d | n3d | GT "
-              "| matches (correct) | ms/query | enc/att/OT/OR ms | PnP ms |")
+              "| matches (correct) | ms/query | enc/att/OT/OR ms | PnP (+ refinement) ms |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for run in results["runs"] + results.get("outlier_rate_runs", []):
         stages = run["stages_ms"]
@@ -84,7 +88,9 @@ def results_table(results: dict) -> str:
             "/".join(_fmt(run["recall"][k], 1) for k in run["recall"]),
             _fmt(run["mean_n2d"], 1), _fmt(run["mean_n3d"], 1), _fmt(run["mean_gt_matches"], 1),
             matches, _fmt(run["ms_per_query"], 1), stage_text,
-            _fmt(stages.get("pnp_ransac"), 1)]) + " |")
+            _fmt(stages.get("pnp_ransac"), 1)
+            + (f" + {stages['refinement']:.1f}" if stages.get("refinement") is not None
+               else "")]) + " |")
     return "\n".join(lines)
 
 

@@ -47,6 +47,7 @@ from tqdm import tqdm
 
 from a2gnn_jax import merging
 from a2gnn_jax import metrics
+from a2gnn_jax import refinement as refinement_lib
 from a2gnn_jax.data.batching import DEFAULT_BUCKETS, pad_batch
 from a2gnn_jax.data.records import BadSampleError
 from a2gnn_jax.data.samples import (EVAL_NPTS, EVAL_OUTLIER_RATE, build_sample,
@@ -64,7 +65,9 @@ TIMING_METHOD = (
     "outlier_rejection from the four network stages jitted separately and timed on the first "
     f"{TIMING_BATCHES} batches (per query), network_isolated = the whole network timed the same "
     "way, one pass even with query rolls (ms_per_query has them all); pnp_ransac = mean host "
-    "PnP-RANSAC + refinement time per query (thread pool).")
+    "PnP-RANSAC time per query, its solver's own refinement included (thread pool); "
+    "refinement = mean time of the guided-matching pose refinement per refined query, when "
+    "the run has one.")
 
 
 # ----------------------------------------------------------------------------- settings
@@ -93,6 +96,9 @@ class RunSettings:
       buckets: pad sizes of `pad_batch`.
       num_threads: PnP threads.
       ransac: the PnP-RANSAC (`pose.RansacSettings`; default the reference's protocol).
+      refinement: None (the protocol) or the guided-matching refinement of every pose
+        RANSAC finds (`refinement.GuidedRefinement`; over all of the query's keypoints and
+        its merged 3D points).
     """
 
     topk: int = 1
@@ -106,6 +112,7 @@ class RunSettings:
     buckets: tuple[int, ...] = DEFAULT_BUCKETS
     num_threads: int = 2
     ransac: RansacSettings = PROTOCOL_RANSAC
+    refinement: Optional[refinement_lib.GuidedRefinement] = None
 
     def __post_init__(self):
         merging.check_merge(self.merge, "RunSettings: merge")
@@ -230,12 +237,15 @@ def _num_correct(query: _QueryMatches, est_i3d: np.ndarray, est_i2d: np.ndarray)
 
 
 def score_query(query: _QueryMatches, match_ms: float,
-                ransac: RansacSettings = PROTOCOL_RANSAC) -> dict:
+                ransac: RansacSettings = PROTOCOL_RANSAC,
+                refinement: Optional[refinement_lib.GuidedRefinement] = None) -> dict:
     """PnP-RANSAC on the estimated matches and the per-query record of `metrics`.
 
     With `candidates` (merge "best") every candidate set is solved and the pose with the
     most inliers is kept (`pose_from`: its label, "" when none gave a pose; n_matches /
-    n_correct / n_inliers are its set's).
+    n_correct / n_inliers are its set's). With `refinement` the pose is refined by guided
+    matching over all of the query's keypoints and merged points
+    (`refinement.refine_pose`; n_support: the pairs it explains), its time apart.
     """
     start = time.perf_counter()
     candidates = (query.candidates if query.candidates is not None
@@ -244,20 +254,29 @@ def score_query(query: _QueryMatches, match_ms: float,
                  for _, i3d, i2d in candidates]
     chosen, pose = pose_lib.best_estimate(estimates)
     pnp_ms = 1000.0 * (time.perf_counter() - start)
+    R, t, n_support = pose.R, pose.t, None
+    timings = {"match": match_ms, "pnp_ransac": pnp_ms}
+    if refinement is not None and pose.success:
+        start = time.perf_counter()
+        refined = refinement_lib.refine_pose(query.pts2d, query.pts3d_world, pose, ransac,
+                                             refinement)
+        timings["refinement"] = 1000.0 * (time.perf_counter() - start)
+        R, t, n_support = refined.R, refined.t, refined.support_after
     label, i3d, i2d = candidates[max(chosen, 0)]
     record = dict(name=query.item.name, scene=query.item.scene, success=pose.success,
                   R_err=None, t_err=None, reproj_err_px=math.inf,
                   n2d=len(query.pts2d), n3d=len(query.pts3d_world), n_gt=len(query.gt_i3d),
                   n_matches=len(i3d), n_correct=_num_correct(query, i3d, i2d),
-                  n_inliers=int(pose.inliers.sum()), reason=pose.reason,
-                  time_ms={"match": match_ms, "pnp_ransac": pnp_ms})
+                  n_inliers=int(pose.inliers.sum()), reason=pose.reason, time_ms=timings)
     if query.candidates is not None:
         record["pose_from"] = label if chosen >= 0 else ""
+    if n_support is not None:
+        record["n_support"] = n_support
     if pose.success:
-        record["R_err"] = float(metrics.rotation_error_deg(query.R, pose.R))
-        record["t_err"] = float(metrics.translation_error(query.t, pose.t))
+        record["R_err"] = float(metrics.rotation_error_deg(query.R, R))
+        record["t_err"] = float(metrics.translation_error(query.t, t))
         record["reproj_err_px"] = metrics.mean_reprojection_error_px(
-            query.pts2d_pix[query.gt_i2d], query.pts3d_world[query.gt_i3d], query.K, pose.R, pose.t)
+            query.pts2d_pix[query.gt_i2d], query.pts3d_world[query.gt_i3d], query.K, R, t)
     return record
 
 
@@ -354,7 +373,8 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
                 match_ms_total += elapsed_ms
                 matched_queries += len(merged)
                 futures += [pool.submit(score_query, query, elapsed_ms / len(merged),
-                                        settings.ransac) for query in merged]
+                                        settings.ransac, settings.refinement)
+                            for query in merged]
             bar.update(len(unbuilt) + len(merged))
         for future in futures:
             records.append(future.result())
@@ -363,6 +383,10 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
     summary = metrics.summarize(records, n_queries=len(records) + len(failures))
     pnp = [record["time_ms"]["pnp_ransac"] for record in records]
     stages_ms = {"pnp_ransac": float(np.mean(pnp)) if pnp else None}
+    refine_ms = [record["time_ms"]["refinement"] for record in records
+                 if "refinement" in record["time_ms"]]
+    if refine_ms:
+        stages_ms["refinement"] = float(np.mean(refine_ms))
     if stage_times:
         queries = sum(count for count, _ in stage_times)
         for stage in stage_times[0][1]:
@@ -374,6 +398,8 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
         "merge": settings.merge,
         "retrieval_rank": settings.retrieval_rank,
         "ransac": settings.ransac.options(),
+        "pose_refinement": (settings.refinement.options() if settings.refinement is not None
+                            else None),
         "outlier_rate": settings.outlier_rate,
         "or_threshold": getattr(matcher, "threshold", None),
         "query_rolls_deg": list(getattr(matcher, "query_rolls_deg", ())),
@@ -402,7 +428,8 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
                        "reproj_err_px": _json_float(r["reproj_err_px"]), "n2d": r["n2d"],
                        "n3d": r["n3d"], "n_gt": r["n_gt"], "n_matches": r["n_matches"],
                        "n_correct": r["n_correct"], "n_inliers": r["n_inliers"],
-                       **({"pose_from": r["pose_from"]} if "pose_from" in r else {})}
+                       **({"pose_from": r["pose_from"]} if "pose_from" in r else {}),
+                       **({"n_support": r["n_support"]} if "n_support" in r else {})}
                       for r in records],
     }
 
