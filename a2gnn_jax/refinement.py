@@ -21,10 +21,10 @@ import dataclasses
 from typing import Optional
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from a2gnn_jax import geometry
 from a2gnn_jax import pose as pose_lib
+from a2gnn_jax.data.samples import mutual_nearest_neighbors
 
 MIN_DEPTH = 1e-6       # points at or behind the camera centre take no part
 
@@ -80,35 +80,28 @@ class RefinedPose:
 def guided_matches(bearing_vectors: np.ndarray, points_world: np.ndarray, R: np.ndarray,
                    t: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (3D point, keypoint) that are each other's nearest neighbour in the image
-    under the pose, closer than `radius`.
+    under the pose, closer than `radius` (`samples.mutual_nearest_neighbors`, the rule of
+    the ground truth's pairs under the true pose).
 
     Args:
       bearing_vectors: (M, 2) keypoints as normalised image coordinates.
       points_world: (N, 3) world points; those behind the camera take no part.
       R: (3, 3), t: (3,) world-to-camera pose.
-      radius: in normalised image units.
+      radius: > 0, in normalised image units.
 
     Returns:
       (point_index (P,), keypoint_index (P,)) int64, ordered by point index (the row-major
       order RANSAC sees elsewhere).
     """
-    bearing_vectors = np.asarray(bearing_vectors, np.float64)
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"guided_matches: radius={radius!r}: expected a positive number")
     projected, depth = geometry.bearing_vectors_of_world_points(
         np.asarray(points_world, np.float64), np.asarray(R, np.float64),
         np.asarray(t, np.float64))
     visible = np.flatnonzero(depth > MIN_DEPTH)
-    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
-    if len(visible) == 0 or len(bearing_vectors) == 0:
-        return empty
-    keypoint_tree = cKDTree(bearing_vectors)
-    point_tree = cKDTree(projected[visible])
-    distance, nearest_keypoint = keypoint_tree.query(projected[visible], k=1)
-    _, nearest_point = point_tree.query(bearing_vectors, k=1)
-    close = distance < radius
-    rows = np.flatnonzero(close)
-    mutual = nearest_point[nearest_keypoint[rows]] == rows
-    rows = rows[mutual]
-    return visible[rows].astype(np.int64), nearest_keypoint[rows].astype(np.int64)
+    rows, keypoint_index = mutual_nearest_neighbors(
+        projected[visible], np.asarray(bearing_vectors, np.float64), threshold=radius)
+    return visible[rows].astype(np.int64), keypoint_index
 
 
 def support(bearing_vectors: np.ndarray, points_world: np.ndarray, R: np.ndarray,

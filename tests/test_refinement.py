@@ -80,6 +80,13 @@ def test_guided_matches_are_the_brute_force_mutual_neighbours(num_points, num_cl
     assert support(keypoints, world, R, t, radius) == len(expected)
 
 
+@pytest.mark.parametrize("radius", [0.0, -0.01, float("inf")])
+def test_a_radius_must_be_positive_and_finite(radius):
+    keypoints, world, R, t, _ = _scene(20, 1.0, 0, 0.0, seed=5)
+    with pytest.raises(ValueError, match="radius"):
+        guided_matches(keypoints, world, R, t, radius)
+
+
 def test_no_point_in_front_gives_no_match():
     keypoints, world, R, t, _ = _scene(20, 1.0, 0, 0.0, seed=3)
     point_index, keypoint_index = guided_matches(keypoints, world, R, -t - 100.0 * R[2], 0.01)
