@@ -1173,12 +1173,12 @@ def run(args: argparse.Namespace) -> int:
                       prune_query=args.prune_query)
     acceptance = AcceptanceRule(args.min_inliers, args.min_inlier_ratio)
     ransac = cli.ransac_settings(args, united_passes=bool(args.query_rolls or args.prune_query))
+    refinement = cli.refinement_settings(args)
     results = []
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
         results.append(localize_query(path, localization_map, matcher, pairs, args.topk,
                                       args.focal, args.max_points, args.seed, prior_poses,
-                                      acceptance, args.merge, ransac,
-                                      cli.refinement_settings(args)))
+                                      acceptance, args.merge, ransac, refinement))
         status = write_results(out, results)     # as they come: a later crash keeps them
     if args.viz is not None:
         pictures = write_pictures(args.viz, args.queries, results, localization_map)

@@ -11,16 +11,10 @@ import pytest
 from a2gnn_jax import metrics
 from a2gnn_jax.pose import estimate_pose
 from conftest import require_shared
+from helpers import axis_angle_rotation
 
 # acos(1 - 2^-24) in degrees: the smallest non-zero float32 rotation error.
 FLOAT32_ANGLE_STEP_DEG = math.degrees(math.acos(1 - 2.0**-24))
-
-
-def _rotation(axis, angle_rad):
-    axis = np.asarray(axis, dtype=np.float64)
-    axis = axis / np.linalg.norm(axis)
-    cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle_rad) * cross + (1 - np.cos(angle_rad)) * cross @ cross
 
 
 # ---------------------------------------------------------------- pose errors
@@ -28,8 +22,8 @@ def _rotation(axis, angle_rad):
 @pytest.mark.parametrize("angle_deg", [1.0, 7.5, 45.0, 90.0, 170.0])
 def test_rotation_error_is_the_relative_angle(angle_deg):
     rng = np.random.default_rng(int(angle_deg * 10))
-    R_gt = _rotation(rng.normal(size=3), rng.uniform(0, np.pi))
-    R = R_gt @ _rotation(rng.normal(size=3), math.radians(angle_deg))
+    R_gt = axis_angle_rotation(rng.normal(size=3), rng.uniform(0, np.pi))
+    R = R_gt @ axis_angle_rotation(rng.normal(size=3), math.radians(angle_deg))
     error = metrics.rotation_error_deg(R_gt, R)
     assert error.dtype == np.float32
     # float32 trace: cos error ~ 1e-7, i.e. ~ 1e-7 / sin(angle) rad.
@@ -40,8 +34,8 @@ def test_rotation_error_is_the_relative_angle(angle_deg):
 def test_rotation_error_batched(batch):
     rng = np.random.default_rng(0)
     angles = rng.uniform(5, 120, batch)
-    R_gt = np.stack([_rotation(rng.normal(size=3), 1.0) for _ in range(int(np.prod(batch)))]).reshape(batch + (3, 3))
-    R = np.stack([r @ _rotation(rng.normal(size=3), math.radians(a))
+    R_gt = np.stack([axis_angle_rotation(rng.normal(size=3), 1.0) for _ in range(int(np.prod(batch)))]).reshape(batch + (3, 3))
+    R = np.stack([r @ axis_angle_rotation(rng.normal(size=3), math.radians(a))
                   for r, a in zip(R_gt.reshape(-1, 3, 3), angles.ravel())]).reshape(batch + (3, 3))
     error = metrics.rotation_error_deg(R_gt, R)
     chex.assert_shape(error, batch)
@@ -50,9 +44,9 @@ def test_rotation_error_batched(batch):
 
 def test_small_rotation_errors_take_float32_steps():
     rng = np.random.default_rng(1)
-    R_gt = _rotation(rng.normal(size=3), 0.7)
+    R_gt = axis_angle_rotation(rng.normal(size=3), 0.7)
     for angle_deg in [0.0, 0.01, 0.03, 0.05, 0.1, 0.2]:
-        error = float(metrics.rotation_error_deg(R_gt, R_gt @ _rotation(rng.normal(size=3), math.radians(angle_deg))))
+        error = float(metrics.rotation_error_deg(R_gt, R_gt @ axis_angle_rotation(rng.normal(size=3), math.radians(angle_deg))))
         steps = (error / FLOAT32_ANGLE_STEP_DEG) ** 2
         assert abs(steps - round(steps)) < 1e-3, (angle_deg, error)
         # The float32 trace is off by a few ulps, i.e. a few steps near zero.
@@ -80,7 +74,7 @@ def test_pose_error_shapes_are_checked():
 def test_mean_reprojection_error_of_known_offsets(m):
     rng = np.random.default_rng(m)
     K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
-    R, t = _rotation(rng.normal(size=3), 0.4), rng.normal(size=3)
+    R, t = axis_angle_rotation(rng.normal(size=3), 0.4), rng.normal(size=3)
     xyz_cam = np.column_stack([rng.uniform(-1, 1, m), rng.uniform(-1, 1, m), rng.uniform(4, 6, m)])
     xyz_world = (xyz_cam - t) @ R
     pixels = (xyz_cam[:, :2] / xyz_cam[:, 2:]) * 800 + np.array([320, 240])

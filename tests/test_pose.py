@@ -10,22 +10,16 @@ import pytest
 from a2gnn_jax.pose import (LO_RANSAC, PROTOCOL_RANSAC, UNITED_PASSES_TRIALS, PoseEstimate,
                             PoseSolverPool, RansacSettings, best_estimate, estimate_pose,
                             most_inliers)
+from helpers import axis_angle_rotation
 
 # The solvers every install has (poselib is optional and tested apart).
 BUILT_IN_METHODS = ["ap3p", "colmap"]
 
 
-def _rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
-    """Rodrigues' formula, written out for the test."""
-    axis = axis / np.linalg.norm(axis)
-    cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle_rad) * cross + (1 - np.cos(angle_rad)) * cross @ cross
-
-
 def _scene(n: int, seed: int, outlier_fraction: float = 0.0):
     """n world points in front of a random camera, their exact bearing vectors, and an outlier mask."""
     rng = np.random.default_rng(seed)
-    R = _rotation(rng.normal(size=3), rng.uniform(0.1, 2.5))
+    R = axis_angle_rotation(rng.normal(size=3), rng.uniform(0.1, 2.5))
     t = rng.normal(size=3)
     xyz_cam = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(3, 8, n)])
     xyz_world = (xyz_cam - t) @ R  # inverse of x_cam = R X + t

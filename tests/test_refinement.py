@@ -10,13 +10,7 @@ import pytest
 from a2gnn_jax import cli
 from a2gnn_jax.pose import LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate, estimate_pose
 from a2gnn_jax.refinement import (GuidedRefinement, guided_matches, refine_pose, support)
-
-
-def _rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
-    """Rodrigues' formula, written out for the test."""
-    axis = axis / np.linalg.norm(axis)
-    cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle_rad) * cross + (1 - np.cos(angle_rad)) * cross @ cross
+from helpers import axis_angle_rotation
 
 
 def _scene(num_points: int, seen_share: float, num_clutter: int, noise: float, seed: int):
@@ -25,7 +19,7 @@ def _scene(num_points: int, seen_share: float, num_clutter: int, noise: float, s
     other keypoints are clutter with no point. Returns (keypoints (M, 2), points (N, 3),
     R, t, true pairs (point, keypoint))."""
     rng = np.random.default_rng(seed)
-    R = _rotation(rng.normal(size=3), rng.uniform(0.1, 2.5))
+    R = axis_angle_rotation(rng.normal(size=3), rng.uniform(0.1, 2.5))
     t = rng.normal(size=3)
     xyz_cam = np.column_stack([rng.uniform(-3, 3, num_points), rng.uniform(-2, 2, num_points),
                                rng.uniform(4, 10, num_points)])
@@ -100,7 +94,7 @@ def test_refinement_brings_a_near_pose_to_the_true_pairs_accuracy(seed, method):
     ends as close to the truth as the pose solved on the true pairs themselves."""
     keypoints, world, R, t, pairs = _scene(400, 0.5, 300, 0.0003, seed=seed)
     rng = np.random.default_rng(100 + seed)
-    R_start = _rotation(rng.normal(size=3), np.radians(0.3)) @ R
+    R_start = axis_angle_rotation(rng.normal(size=3), np.radians(0.3)) @ R
     t_start = t + rng.normal(scale=0.02, size=3)
     start = PoseEstimate(True, R_start, t_start, np.ones(10, bool))
     ransac = LO_RANSAC if method == "colmap" else PROTOCOL_RANSAC
@@ -121,7 +115,7 @@ def test_refinement_brings_a_near_pose_to_the_true_pairs_accuracy(seed, method):
 
 def test_a_wrong_pose_is_kept_when_no_round_explains_more():
     keypoints, world, R, t, _ = _scene(200, 0.5, 200, 0.0003, seed=7)
-    R_wrong = _rotation(np.array([0.0, 1.0, 0.0]), np.radians(40)) @ R
+    R_wrong = axis_angle_rotation(np.array([0.0, 1.0, 0.0]), np.radians(40)) @ R
     start = PoseEstimate(True, R_wrong, t, np.ones(10, bool))
     refined = refine_pose(keypoints, world, start, LO_RANSAC)
     assert refined.support_after >= refined.support_before
