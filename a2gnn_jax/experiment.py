@@ -125,6 +125,10 @@ class TrainConfig:
     final_lr_fraction: float = 0.0  # warmup_cosine: lr after the decay, as a fraction of lr
     clip_grad_norm: float = 0.0     # > 0: clip the gradient to this global norm before Adam
     ema_decay: float = 0.0          # > 0: validate and ship a moving average of the weights
+    # > 0: each step also pulls the weights back toward those the run started from
+    # (init_from, or the fresh ones), decoupled from Adam as AdamW decays toward zero:
+    # w -= lr * anchor_weight * (w - w_start) (L2-SP; `training.pull_toward_start`).
+    anchor_weight: float = 0.0
     seed: int = 93                  # the reference's default seed
     rpthres: float = 0.01           # classifier label threshold (normalised reprojection)
     val_batch_size: int = 0         # 0: batch_size
@@ -174,6 +178,8 @@ class TrainConfig:
             raise ConfigError(f"train.ema_decay={self.ema_decay!r}: expected 0 <= ema_decay < 1")
         if not self.clip_grad_norm >= 0:
             raise ConfigError(f"train.clip_grad_norm={self.clip_grad_norm!r}: expected >= 0")
+        if not self.anchor_weight >= 0:
+            raise ConfigError(f"train.anchor_weight={self.anchor_weight!r}: expected >= 0")
         if self.best_mode not in ("min", "max"):
             raise ConfigError(f"train.best_mode={self.best_mode!r}: expected 'min' or 'max'")
         from a2gnn_jax.evaluation.matchers import check_query_rolls   # deferred: JAX
@@ -217,8 +223,16 @@ def resolve_model_section(section, where: str) -> ModelConfig:
 
 
 def load_experiment(path: str | pathlib.Path, overrides: Sequence[str] = ()) -> ExperimentConfig:
-    """Reads an experiment YAML and applies `--set` style dotted overrides."""
-    data = config_lib.load_yaml(path, overrides)
+    """Reads an experiment YAML and applies `--set` style dotted overrides.
+
+    A model named by its base config (`model: a2gnn`) takes field overrides as if it were
+    written `model: {base: a2gnn}`: `--set model.compute_dtype=bfloat16`.
+    """
+    data = config_lib.load_yaml(path)
+    for item in overrides:
+        if item.strip().startswith("model.") and isinstance(data.get("model", "a2gnn"), str):
+            data["model"] = {"base": data.get("model", "a2gnn")}
+        config_lib.apply_override(data, item)
     unknown = sorted(set(data) - {"model", "data", "train"})
     if unknown:
         raise ConfigError(f"{path}: unknown section(s) {unknown}; expected model, data, train")

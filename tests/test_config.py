@@ -1,4 +1,6 @@
 """Config loading: dotted overrides (incl. list indices), strict fields, round trips."""
+import dataclasses
+
 import pytest
 
 from a2gnn_jax import config as config_lib
@@ -56,6 +58,18 @@ def test_zero_or_negative_sizes_are_config_errors_not_crashes(tmp_path, override
     path.write_text("num_neighbors: 9\nnum_groups: 3\nnum_heads: 4\n")
     with pytest.raises(ConfigError, match=named.replace(".", r"\.")):
         config_lib.load_model_config(path, [override])
+
+
+@pytest.mark.parametrize("overrides, base", [
+    (["model.compute_dtype=bfloat16"], "a2gnn"),
+    (["model=gomatch", "model.compute_dtype=bfloat16"], "gomatch")])
+def test_a_model_named_by_its_base_takes_field_overrides(overrides, base):
+    # configs/synthetic_quick.yaml names its model (`model: a2gnn`); a field override
+    # keeps that base's fields and changes only the one named.
+    config = load_experiment(REPO_CONFIGS / "synthetic_quick.yaml", overrides)
+    want = config_lib.load_model_config(REPO_CONFIGS / f"{base}.yaml")
+    assert config.model.compute_dtype == "bfloat16"
+    assert dataclasses.replace(config.model, compute_dtype="float32") == want
 
 
 @pytest.mark.parametrize("text, expected", [("5e-4", 5e-4), ("1E3", 1000.0), ("2.5e-3", 2.5e-3)])

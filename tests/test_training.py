@@ -539,7 +539,9 @@ def test_one_step_on_two_devices_is_the_global_batch_gradient(tmp_path, fixed_ba
     np.testing.assert_allclose(got["metric_loss"], loss, rtol=1e-5)
     grad_leaves = leaves(grads)
     grad_norm = np.sqrt(sum(np.sum(g.astype(np.float64) ** 2) for g in grad_leaves))
-    np.testing.assert_allclose(got["metric_grad_norm"], grad_norm, rtol=1e-5)
+    # Two differently summed float32 gradients: 2.4e-5 apart on a Zen 4 host (1e-5 on
+    # the earlier ones); half the batch's gradient, or the sum for the mean, is far off.
+    np.testing.assert_allclose(got["metric_grad_norm"], grad_norm, rtol=1e-4)
     assert int(got["metric_n_usable"]) == 2 and int(got["metric_skipped"]) == 0
     scale = max(float(np.max(np.abs(g))) for g in grad_leaves)
     for i, (p, g) in enumerate(zip(leaves(params), grad_leaves)):
@@ -759,6 +761,77 @@ def test_clipped_scheduled_sgd_is_the_closed_form():
     np.testing.assert_allclose(np.asarray(got["a"]), want, rtol=1e-6, atol=1e-8)
 
 
+@pytest.mark.parametrize("optimizer", ["adam", "sgd"])
+@pytest.mark.parametrize("anchor_weight", [0.5, 20.0])
+def test_pull_toward_start_is_the_closed_form(optimizer, anchor_weight):
+    """Three clipped, warmed-up steps with the pull toward the starting weights: each
+    update is -lr(t) * (Adam's direction, or the gradient, + weight * (w - w_start)),
+    AdamW's decoupled form with the start in place of zero (numpy)."""
+    settings = training.OptimizerSettings(optimizer=optimizer, lr=1e-2, warmup_steps=2,
+                                          clip_grad_norm=1.0, anchor_weight=anchor_weight)
+    tx = training.make_optimizer(settings)
+    start = np.array([1.0, -2.0, 0.5])
+    grads = [np.array([6.0, -8.0, 0.0]), np.array([0.1, 0.2, -0.1]), np.array([-0.3, 0.0, 0.4])]
+    state, got = tx.init({"a": jnp.float32(start)}), {"a": jnp.float32(start)}
+    want, m, v = start.copy(), np.zeros(3), np.zeros(3)
+    for t, g in enumerate(grads, start=1):
+        updates, state = tx.update({"a": jnp.float32(g)}, state, got)
+        got = optax.apply_updates(got, updates)
+        g = g * min(1.0, 1.0 / np.linalg.norm(g))
+        if optimizer == "adam":
+            m, v = 0.9 * m + 0.1 * g, 0.999 * v + 0.001 * g * g
+            direction = (m / (1 - 0.9 ** t)) / (np.sqrt(v / (1 - 0.999 ** t)) + 1e-8)
+        else:
+            direction = g
+        lr = 1e-2 * min((t - 1) / 2, 1.0)
+        want = want - lr * (direction + anchor_weight * (want - start))
+    np.testing.assert_allclose(np.asarray(got["a"]), want, rtol=1e-5, atol=1e-7)
+    # A first step without a gradient (Adam's direction 0) at the full rate: the pull
+    # alone shrinks the distance to the start by the factor 1 - lr * weight.
+    tx = training.make_optimizer(dataclasses.replace(settings, warmup_steps=0))
+    moved = {"a": jnp.float32(start + 1.0)}
+    updates, _ = tx.update({"a": jnp.zeros(3)}, tx.init({"a": jnp.float32(start)}), moved)
+    np.testing.assert_allclose(np.asarray(optax.apply_updates(moved, updates)["a"]) - start,
+                               1.0 - 1e-2 * anchor_weight, rtol=1e-5)
+
+
+def test_a_resumed_run_keeps_pulling_toward_its_first_start(tmp_path):
+    """The start lives in the checkpointed optimizer state: after a kill and a resume the
+    anchor is still the run's initial weights (not the resumed ones), and the resumed
+    run ends where an uninterrupted one does."""
+    def anchored(steps):
+        config = tiny_experiment(steps, 2)
+        return dataclasses.replace(config, train=dataclasses.replace(config.train,
+                                                                     anchor_weight=5.0))
+    one_device = jax.devices()[:1]
+    interrupted, straight = tmp_path / "interrupted", tmp_path / "straight"
+    training.train(anchored(4), interrupted, progress=False, stop_after=3, devices=one_device)
+    training.train(anchored(4), interrupted, progress=False, devices=one_device)
+    training.train(anchored(4), straight, progress=False, devices=one_device)
+    config = anchored(4)
+    start = training.initial_params(config)
+    optimizer = training.make_optimizer(training.OptimizerSettings.of(config.train))
+
+    def final_state(workdir):
+        manager = orbax_io.make_checkpoint_manager(workdir / "checkpoints",
+                                                   keep_best_metric="val_loss")
+        with manager:
+            template = training.create_train_state(start, optimizer)
+            return orbax_io.restore_latest(manager, training.checkpoint_tree(template))
+
+    (step_a, state_a, _), (step_b, state_b, _) = final_state(interrupted), final_state(straight)
+    assert step_a == step_b == 4
+    anchors = [leaf for leaf in jax.tree.leaves(state_a["opt_state"],
+                                                 is_leaf=lambda x: isinstance(x, training.StartAnchorState))
+               if isinstance(leaf, training.StartAnchorState)]
+    assert len(anchors) == 1
+    for kept, first in zip(leaves(anchors[0].start_params), leaves(start)):
+        np.testing.assert_array_equal(kept, first)
+    assert any(not np.array_equal(a, b) for a, b in zip(leaves(state_a["params"]), leaves(start)))
+    for a, b in zip(leaves(state_a), leaves(state_b)):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_plain_settings_are_the_reference_adam():
     """No schedule, no clipping: the optimizer is optax.adam(lr) itself (same state tree
     as checkpoints written before the settings existed)."""
@@ -777,6 +850,7 @@ def test_plain_settings_are_the_reference_adam():
     (dict(optimizer="lamb"), "optimizer"),
     (dict(ema_decay=1.0), "ema_decay"),
     (dict(ema_decay=-0.1), "ema_decay"),
+    (dict(anchor_weight=-1.0), "anchor_weight"),
     (dict(validation_query_rolls=(12.0, 12.0)), "validation_query_rolls"),
     (dict(validation_query_rolls=(float("nan"),)), "validation_query_rolls"),
     (dict(validation_prune_query=4), "validation_prune_query"),
