@@ -523,7 +523,15 @@ TWO_DEVICE_SCRIPT = textwrap.dedent("""
 
 
 def test_one_step_on_two_devices_is_the_global_batch_gradient(tmp_path, fixed_batch, reference):
-    params, loss, _, grads = reference
+    """Each of the two devices runs one sample: the step is the mean of the two
+    one-sample gradients, each written out on one device in the shape a device runs
+    (batch 1). The batch-2 gradient of one program is the same mean only up to the
+    round-off of another compiled program: measured up to 1.4e-3 of the largest entry on
+    a Zen 4 host (2e-5 on earlier ones), so the per-device programs are the reference."""
+    params, loss, _, _ = reference
+    per_sample = [reference_gradient(TINY, {key: value[b:b + 1] for key, value in fixed_batch.items()},
+                                     params)[2] for b in range(2)]
+    grads = jax.tree.map(lambda a, b: (a + b) / 2, *per_sample)
     inputs, outputs = tmp_path / "inputs.npz", tmp_path / "outputs.npz"
     np.savez(inputs, **{f"batch_{key}": fixed_batch[key] for key in training.DEVICE_KEYS},
              **{f"param_{i}": leaf for i, leaf in enumerate(leaves(params))})
@@ -539,16 +547,13 @@ def test_one_step_on_two_devices_is_the_global_batch_gradient(tmp_path, fixed_ba
     np.testing.assert_allclose(got["metric_loss"], loss, rtol=1e-5)
     grad_leaves = leaves(grads)
     grad_norm = np.sqrt(sum(np.sum(g.astype(np.float64) ** 2) for g in grad_leaves))
-    # Two differently summed float32 gradients: 2.4e-5 apart on a Zen 4 host (1e-5 on
-    # the earlier ones); half the batch's gradient, or the sum for the mean, is far off.
-    np.testing.assert_allclose(got["metric_grad_norm"], grad_norm, rtol=1e-4)
+    np.testing.assert_allclose(got["metric_grad_norm"], grad_norm, rtol=1e-5)
     assert int(got["metric_n_usable"]) == 2 and int(got["metric_skipped"]) == 0
     scale = max(float(np.max(np.abs(g))) for g in grad_leaves)
     for i, (p, g) in enumerate(zip(leaves(params), grad_leaves)):
-        # p - new = g up to the round-off of two differently summed float32 gradients
-        # (measured up to 2e-5 of the largest entry); a gradient of half the batch, or
-        # a sum instead of the mean, would be off by its own size.
-        np.testing.assert_allclose(p - got[f"param_{i}"], g, rtol=1e-3, atol=1e-4 * scale,
+        # p - new = g up to float32 round-off; a gradient of half the batch, or a sum
+        # instead of the mean, would be off by its own size.
+        np.testing.assert_allclose(p - got[f"param_{i}"], g, rtol=1e-4, atol=1e-5 * scale,
                                    err_msg=f"parameter leaf {i}")
 
 
