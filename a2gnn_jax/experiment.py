@@ -206,6 +206,9 @@ class ExperimentConfig:
     train: TrainConfig = TrainConfig()
 
 
+DEFAULT_MODEL = "a2gnn"   # the model of an experiment config without a model section
+
+
 def resolve_model_section(section, where: str) -> ModelConfig:
     """`model:` as a name (`a2gnn`), a mapping, or a mapping with `base: <name>`."""
     if isinstance(section, str):
@@ -229,15 +232,16 @@ def load_experiment(path: str | pathlib.Path, overrides: Sequence[str] = ()) -> 
     written `model: {base: a2gnn}`: `--set model.compute_dtype=bfloat16`.
     """
     data = config_lib.load_yaml(path)
+    data.setdefault("model", DEFAULT_MODEL)
     for item in overrides:
-        if item.strip().startswith("model.") and isinstance(data.get("model", "a2gnn"), str):
-            data["model"] = {"base": data.get("model", "a2gnn")}
+        if item.strip().startswith("model.") and isinstance(data["model"], str):
+            data["model"] = {"base": data["model"]}
         config_lib.apply_override(data, item)
     unknown = sorted(set(data) - {"model", "data", "train"})
     if unknown:
         raise ConfigError(f"{path}: unknown section(s) {unknown}; expected model, data, train")
     return ExperimentConfig(
-        model=resolve_model_section(data.get("model", "a2gnn"), str(path)),
+        model=resolve_model_section(data["model"], str(path)),
         data=config_lib.from_dict(DataConfig, data.get("data"), where=f"{path}:data"),
         train=config_lib.from_dict(TrainConfig, data.get("train"), where=f"{path}:train"),
     )

@@ -29,11 +29,8 @@ sys.path.insert(0, str(REPO_ROOT))
 sys.path.insert(0, str(REPO_ROOT / "scripts"))
 
 from a2gnn_jax import cli, evaluation, metrics  # noqa: E402
-from a2gnn_jax.pose import LO_RANSAC, RansacSettings  # noqa: E402
+from a2gnn_jax.pose import LO_RANSAC  # noqa: E402   # colmap, 10000 trials, seed 0
 from ransac_budget import matched_queries  # noqa: E402
-
-VALIDATION_RANSAC = RansacSettings("colmap", 10000, LO_RANSAC.threshold, LO_RANSAC.confidence,
-                                   seed=0)
 
 
 def noisy_params(params: Any, noise: float, seed: int) -> Any:
@@ -57,7 +54,7 @@ def scene_aucs(params, config, datasets, ranks) -> dict[str, float]:
             matched, failed = matched_queries(matcher, dataset, rank)
             unbuilt.update(scene for scene, _ in failed)
             for scene, query in matched:
-                records[scene].append(evaluation.score_query(query, 0.0, VALIDATION_RANSAC))
+                records[scene].append(evaluation.score_query(query, 0.0, LO_RANSAC))
     return {scene: metrics.summarize(records[scene],
                                      n_queries=len(records[scene]) + unbuilt[scene])["auc_px"]["5"]
             for scene in sorted(set(records) | set(unbuilt))}
