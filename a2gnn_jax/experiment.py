@@ -12,7 +12,7 @@ import pathlib
 from typing import Optional, Sequence
 
 from a2gnn_jax import config as config_lib
-from a2gnn_jax.config import ConfigError, ModelConfig
+from a2gnn_jax.config import ConfigError, ModelConfig, check_settings, setting
 from a2gnn_jax.data.augment import ColorJitter
 from a2gnn_jax.data.synthetic import SyntheticConfig
 from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings
@@ -20,168 +20,171 @@ from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings
 CONFIG_DIR = pathlib.Path(__file__).resolve().parents[1] / "configs"
 
 
+# The seeds numpy's generators take.
+SEED_RANGE = dict(low=0, high=2**32 - 1)
+
+
 @dataclasses.dataclass(frozen=True)
 class SourceConfig:
     """One data source. kind: "synthetic" or "released" (GoMatch layout, ours too)."""
 
-    kind: str = "synthetic"
-    weight: float = 1.0             # sampling weight when several sources are mixed
-    num_samples: int = 1024         # synthetic: samples per epoch
-    seed: int = 0                   # synthetic: scene seed (train and val must differ)
+    kind: str = setting("synthetic", choices=("synthetic", "released"))
+    weight: float = setting(1.0, above=0)   # sampling weight when several sources are mixed
+    num_samples: int = setting(1024, low=1)   # synthetic: samples per epoch
+    seed: int = setting(0, **SEED_RANGE)      # synthetic: scene seed (train and val must differ)
     scene: SyntheticConfig = SyntheticConfig()   # synthetic: scene generator settings
-    cache_scenes: int = 256         # synthetic: scenes kept in memory (about 1.3 MB each)
-    root: str = ""                  # released: data root (relative: to data.root)
-    dataset: str = ""               # released: entry name in datasets.yml
-    datasets_yml: str = ""          # released: default <root>/datasets.yml (relative: to the
-                                    # current directory)
-    split: str = "train"            # released: split of that entry
-    keypoints: str = "SIFT1024"     # released: keypoint cache (SIFT1024, SuperPoint_r4)
-    query_names: tuple[str, ...] = ()   # released: keep only these queries (empty = all)
-    exclude_names: tuple[str, ...] = ()  # released: drop these queries
-    only_query_every: int = 0       # released: keep only the queries `--query-every N` picks
-    exclude_query_every: int = 0    # released: drop them (held-out evaluation images)
+    cache_scenes: int = setting(256, low=1)   # synthetic: scenes kept in memory (about 1.3 MB each)
+    root: str = setting("")                 # released: data root (relative: to data.root)
+    dataset: str = setting("")              # released: entry name in datasets.yml
+    datasets_yml: str = setting("")         # released: default <root>/datasets.yml (relative:
+                                            # to the current directory)
+    split: str = setting("train")           # released: split of that entry
+    keypoints: str = setting("SIFT1024")    # released: keypoint cache (SIFT1024, SuperPoint_r4)
+    query_names: tuple[str, ...] = setting(())   # released: keep only these queries (empty = all)
+    exclude_names: tuple[str, ...] = setting(())  # released: drop these queries
+    # released: keep only the queries `--query-every N` picks / drop them (held-out
+    # evaluation images); 0 off.
+    only_query_every: int = setting(0, low=0)
+    exclude_query_every: int = setting(0, low=0)
     # Per-source sampling, overriding data.topk / data.random_topk / data.outlier_rate /
     # data.npts (training) for this source only: e.g. a share of samples whose 3D side is
     # one database image drawn from the query's top 10 at a higher outlier rate, as the
     # weaker retrievals of top-k evaluation bring; or a lower minimum of points for
     # sparse real maps, where most queries have fewer than 50 ground-truth inliers.
-    topk: int = 0                   # 0: data.topk
-    random_topk: Optional[bool] = None   # None: data.random_topk
-    outlier_rate: tuple[float, ...] = ()  # (): data.outlier_rate (training only)
-    npts: tuple[int, ...] = ()      # (): data.npts (training only), else [min, max]
+    topk: int = setting(0, low=0)           # 0: data.topk
+    random_topk: Optional[bool] = setting(None)   # None: data.random_topk
+    # (): data.outlier_rate (training only), else [min, max]
+    outlier_rate: tuple[float, ...] = setting((), length=2, empty_ok=True, ordered=True,
+                                              low=0, high=1)
+    # (): data.npts (training only), else [min, max]
+    npts: tuple[int, ...] = setting((), length=2, empty_ok=True, ordered=True, low=1)
     # released: r matches each query against its retrieval list from the r-th image on
     # (with topk 1: that image alone); 1 = the list as retrieved. Validation uses ranks
     # 2 and 3 for more (query, image) pairs from scenes of ten photos.
-    retrieval_rank: int = 1
+    retrieval_rank: int = setting(1, low=1)
     # The validation scene this source's samples are scored under (default its dataset;
     # sources sharing a name pool into one scene of the per-scene mean).
-    name: str = ""
+    name: str = setting("")
 
     def __post_init__(self):
-        if self.kind not in ("synthetic", "released"):
-            raise ConfigError(f"data source kind={self.kind!r}: expected synthetic or released")
+        check_settings(self, "source")
         if self.kind == "released" and not (self.root and self.dataset):
             raise ConfigError("data source kind=released needs root and dataset")
-        if not self.weight > 0:
-            raise ConfigError(f"data source weight={self.weight!r}: expected > 0")
-        if self.cache_scenes < 1:
-            raise ConfigError(f"data source cache_scenes={self.cache_scenes!r}: expected >= 1")
-        if self.retrieval_rank < 1:
-            raise ConfigError(f"data source retrieval_rank={self.retrieval_rank!r}: expected "
-                              ">= 1")
         if self.retrieval_rank > 1 and (self.kind != "released" or self.random_topk):
             raise ConfigError(f"data source retrieval_rank={self.retrieval_rank!r} is built for "
                               "released sources without random_topk only")
-        for name in ("only_query_every", "exclude_query_every", "topk"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"data source {name}={getattr(self, name)!r}: expected >= 0")
-        if self.outlier_rate and not (len(self.outlier_rate) == 2
-                                      and 0 <= self.outlier_rate[0] <= self.outlier_rate[1] <= 1):
-            raise ConfigError(f"data source outlier_rate={list(self.outlier_rate)!r}: expected "
-                              "[min, max] with 0 <= min <= max <= 1, or empty")
-        if self.npts and not (len(self.npts) == 2 and 1 <= self.npts[0] <= self.npts[1]):
-            raise ConfigError(f"data source npts={list(self.npts)!r}: expected [min, max] with "
-                              "1 <= min <= max, or empty")
+
+
+# [min, max] points per side, and the pad sizes.
+NPTS_RANGE = dict(ordered=True, low=1)
+RATE_RANGE = dict(ordered=True, low=0, high=1)
+BUCKETS_RANGE = dict(min_length=1, low=1)
 
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     # Base of the released sources' relative roots (relative: to the current directory):
     # --set data.root=DIR moves them all, --set data.train.0.root=DIR one source.
-    root: str = ""
-    train: tuple[SourceConfig, ...] = (SourceConfig(),)
-    val: tuple[SourceConfig, ...] = (SourceConfig(num_samples=64, seed=1),)
-    topk: int = 1
-    npts: tuple[int, int] = (100, 1024)             # training point bounds per side
-    outlier_rate: tuple[float, float] = (0.5, 0.5)  # training outlier-rate range
-    val_npts: tuple[int, int] = (10, 1024)
-    val_outlier_rate: tuple[float, float] = (0.0, 1.0)
-    inls2d_thres: float = 0.001
-    random_topk: bool = False
+    root: str = setting("")
+    train: tuple[SourceConfig, ...] = setting((SourceConfig(),), min_length=1)
+    val: tuple[SourceConfig, ...] = setting((SourceConfig(num_samples=64, seed=1),),
+                                            min_length=1)
+    topk: int = setting(1, low=1)
+    npts: tuple[int, int] = setting((100, 1024), **NPTS_RANGE)   # training points per side
+    outlier_rate: tuple[float, float] = setting((0.5, 0.5), **RATE_RANGE)  # training range
+    val_npts: tuple[int, int] = setting((10, 1024), **NPTS_RANGE)
+    val_outlier_rate: tuple[float, float] = setting((0.0, 1.0), **RATE_RANGE)
+    inls2d_thres: float = setting(0.001, above=0)
+    random_topk: bool = setting(False)
     # Training only: per-sample changes of the query photo's colours (data/augment.py).
     color_jitter: ColorJitter = ColorJitter()
     # Training only: each sample's query camera rolls by up to this many degrees about
     # its optical axis (data/query_roll.py; 0: off).
-    query_roll_deg: float = 0.0
+    query_roll_deg: float = setting(0.0, low=0, high=180)
     # Pad sizes; every (N bucket, M bucket) pair compiles the train step once, so keep
-    # the training buckets few. Validation samples (all keypoints) use val_buckets.
-    buckets: tuple[int, ...] = (1024,)
-    val_buckets: tuple[int, ...] = (256, 512, 1024)
-    train_samples: int = 0          # samples per epoch of a mix of sources (0: their total)
-    prefetch: int = 2
+    # the training buckets few. Validation samples (all keypoints) use val_buckets. The
+    # largest must hold npts / val_npts's maximum (samples are cut to it), the smallest
+    # the model's kNN graph (`ExperimentConfig`).
+    buckets: tuple[int, ...] = setting((1024,), **BUCKETS_RANGE)
+    val_buckets: tuple[int, ...] = setting((256, 512, 1024), **BUCKETS_RANGE)
+    # Samples per epoch of a mix of sources (0: their total).
+    train_samples: int = setting(0, low=0)
+    prefetch: int = setting(2, low=0)
+
+    def __post_init__(self):
+        check_settings(self, "data")
+        pads = [("data.buckets", self.buckets, "data.npts", self.npts)]
+        pads += [("data.buckets", self.buckets, f"data.train.{index}.npts", source.npts)
+                 for index, source in enumerate(self.train) if source.npts]
+        pads.append(("data.val_buckets", self.val_buckets, "data.val_npts", self.val_npts))
+        for bucket_key, buckets, npts_key, npts in pads:
+            if max(buckets) < npts[1]:
+                raise ConfigError(
+                    f"{bucket_key}={list(buckets)}: the largest pad size {max(buckets)} is below "
+                    f"{npts_key}[1]={npts[1]}, the most points a sample may have per side (it "
+                    "would stop the run when such a sample comes)")
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    steps: int = 1000               # total steps; re-running with a larger value continues
-    batch_size: int = 16
-    microbatches: int = 1           # chunks per batch run in sequence (same step, less memory)
-    optimizer: str = "adam"         # "adam" (the reference) or "sgd" (plain gradient steps:
-                                    # runs that differ by round-off stay round-off apart)
-    lr: float = 1e-3                # peak learning rate
-    lr_schedule: str = "constant"   # "constant" (the reference) or "warmup_cosine"
-    warmup_steps: int = 0           # linear warm-up from 0 to lr (both schedules)
-    decay_steps: int = 0            # warmup_cosine: steps from 0 to the end of the decay
-    final_lr_fraction: float = 0.0  # warmup_cosine: lr after the decay, as a fraction of lr
-    clip_grad_norm: float = 0.0     # > 0: clip the gradient to this global norm before Adam
-    ema_decay: float = 0.0          # > 0: validate and ship a moving average of the weights
+    # Total steps; re-running with a larger value continues.
+    steps: int = setting(1000, low=1)
+    batch_size: int = setting(16, low=1)
+    # Chunks per batch run in sequence (same step, less memory).
+    microbatches: int = setting(1, low=1)
+    # "adam" (the reference) or "sgd" (plain gradient steps: runs that differ by round-off
+    # stay round-off apart).
+    optimizer: str = setting("adam", choices=("adam", "sgd"))
+    lr: float = setting(1e-3, above=0)     # peak learning rate
+    # "constant" (the reference) or "warmup_cosine".
+    lr_schedule: str = setting("constant", choices=("constant", "warmup_cosine"))
+    warmup_steps: int = setting(0, low=0)   # linear warm-up from 0 to lr (both schedules)
+    decay_steps: int = setting(0, low=0)    # warmup_cosine: steps from 0 to the end of the decay
+    # warmup_cosine: lr after the decay, as a fraction of lr.
+    final_lr_fraction: float = setting(0.0, low=0, high=1)
+    # > 0: clip the gradient to this global norm before Adam.
+    clip_grad_norm: float = setting(0.0, low=0)
+    # > 0: validate and ship a moving average of the weights.
+    ema_decay: float = setting(0.0, low=0, below=1)
     # > 0: each step also pulls the weights back toward those the run started from
     # (init_from, or the fresh ones), decoupled from Adam as AdamW decays toward zero:
     # w -= lr * anchor_weight * (w - w_start) (L2-SP; `training.pull_toward_start`).
-    anchor_weight: float = 0.0
-    seed: int = 93                  # the reference's default seed
-    rpthres: float = 0.01           # classifier label threshold (normalised reprojection)
-    val_batch_size: int = 0         # 0: batch_size
-    log_every: int = 10
-    eval_every: int = 200           # validation, then a checkpoint ranked by best_metric
-    keep_checkpoints: int = 1       # best checkpoints kept besides the latest
-    best_metric: str = "val_loss"   # a validation key of metrics.jsonl ranking checkpoints
-    best_mode: str = "min"          # "min" (losses, errors) or "max" (val_auc_*px)
-    init_from: str = ""             # fine-tune from our orbax dir or a reference .ckpt
-    distributed: bool = False       # call jax.distributed.initialize() (multi-host)
-    pose_threads: int = 2           # host threads solving PnP during validation
+    anchor_weight: float = setting(0.0, low=0)
+    seed: int = setting(93, **SEED_RANGE)   # the reference's default seed
+    # Classifier label threshold (normalised reprojection error): a pair below it is a
+    # positive, so at 0 or below no pair is.
+    rpthres: float = setting(0.01, above=0)
+    val_batch_size: int = setting(0, low=0)   # 0: batch_size
+    log_every: int = setting(10, low=1)
+    eval_every: int = setting(200, low=1)   # validation, then a checkpoint ranked by best_metric
+    keep_checkpoints: int = setting(1, low=1)   # best checkpoints kept besides the latest
+    # A validation key of metrics.jsonl ranking checkpoints.
+    best_metric: str = setting("val_loss")
+    best_mode: str = setting("min", choices=("min", "max"))   # "max" for val_auc_*px
+    init_from: str = setting("")    # fine-tune from our orbax dir or a reference .ckpt
+    distributed: bool = setting(False)   # call jax.distributed.initialize() (multi-host)
+    pose_threads: int = setting(2, low=1)   # host threads solving PnP during validation
     # The PnP-RANSAC of validation's pose estimates (pose.RansacSettings; default the
     # reference's protocol, AP3P with 1000 iterations).
     validation_ransac: RansacSettings = PROTOCOL_RANSAC
     # Test-time query rolls of validation's matching, as evaluate.py's --query-rolls
     # (one pass per angle, the accepted pairs united; losses from the plain pass), so
     # checkpoints are ranked as they will be used; () one plain pass.
-    validation_query_rolls: tuple[float, ...] = ()
+    validation_query_rolls: tuple[float, ...] = setting(())
     # Test-time query pruning of validation's matching, as evaluate.py's --prune-query
     # (each pass followed by one on the K most matchable query keypoints); 0 off.
-    validation_prune_query: int = 0
+    validation_prune_query: int = setting(0, low=0)
 
     def __post_init__(self):
-        for name in ("steps", "batch_size", "microbatches", "log_every", "eval_every",
-                     "keep_checkpoints", "pose_threads"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"train.{name}={getattr(self, name)!r}: expected >= 1")
-        if self.val_batch_size < 0:
-            raise ConfigError(f"train.val_batch_size={self.val_batch_size!r}: expected >= 0")
-        if not self.lr > 0:
-            raise ConfigError(f"train.lr={self.lr!r}: expected > 0")
-        if self.optimizer not in ("adam", "sgd"):
-            raise ConfigError(f"train.optimizer={self.optimizer!r}: expected 'adam' or 'sgd'")
-        if self.lr_schedule not in ("constant", "warmup_cosine"):
-            raise ConfigError(f"train.lr_schedule={self.lr_schedule!r}: expected 'constant' or "
-                              "'warmup_cosine'")
-        for name in ("warmup_steps", "decay_steps"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"train.{name}={getattr(self, name)!r}: expected >= 0")
+        check_settings(self, "train")
         if self.lr_schedule == "warmup_cosine" and not self.decay_steps > self.warmup_steps:
             raise ConfigError(f"train.decay_steps={self.decay_steps!r} must exceed "
                               f"train.warmup_steps={self.warmup_steps!r} for warmup_cosine")
-        if not 0 <= self.final_lr_fraction <= 1:
-            raise ConfigError(f"train.final_lr_fraction={self.final_lr_fraction!r}: expected "
-                              "0..1")
-        if not 0 <= self.ema_decay < 1:
-            raise ConfigError(f"train.ema_decay={self.ema_decay!r}: expected 0 <= ema_decay < 1")
-        if not self.clip_grad_norm >= 0:
-            raise ConfigError(f"train.clip_grad_norm={self.clip_grad_norm!r}: expected >= 0")
-        if not self.anchor_weight >= 0:
-            raise ConfigError(f"train.anchor_weight={self.anchor_weight!r}: expected >= 0")
-        if self.best_mode not in ("min", "max"):
-            raise ConfigError(f"train.best_mode={self.best_mode!r}: expected 'min' or 'max'")
+        if not self.lr * self.anchor_weight < 2:
+            # The pull alone multiplies w - w_start by 1 - lr * anchor_weight a step.
+            raise ConfigError(f"train.anchor_weight={self.anchor_weight!r}: with train.lr="
+                              f"{self.lr!r} the pull toward the start overshoots and grows "
+                              "every step; expected lr * anchor_weight < 2")
         from a2gnn_jax.evaluation.matchers import check_query_rolls   # deferred: JAX
         try:
             check_query_rolls(self.validation_query_rolls)
@@ -205,12 +208,25 @@ class ExperimentConfig:
     data: DataConfig = DataConfig()
     train: TrainConfig = TrainConfig()
 
+    def __post_init__(self):
+        k = self.model.num_neighbors
+        for key in ("buckets", "val_buckets"):
+            smallest = min(getattr(self.data, key))
+            if smallest < k:
+                raise ConfigError(
+                    f"data.{key}={list(getattr(self.data, key))}: the pad size {smallest} is "
+                    f"below model.num_neighbors={k}; the kNN graph takes k neighbours among a "
+                    "sample's pad slots")
+
 
 DEFAULT_MODEL = "a2gnn"   # the model of an experiment config without a model section
 
 
 def resolve_model_section(section, where: str) -> ModelConfig:
-    """`model:` as a name (`a2gnn`), a mapping, or a mapping with `base: <name>`."""
+    """`model:` as a name (`a2gnn`), a mapping, or a mapping with `base: <name>`.
+
+    A mapping without a base names every architecture field, as a model YAML does
+    (`config.model_config_from_dict`)."""
     if isinstance(section, str):
         section = {"base": section}
     section = dict(section or {})
@@ -222,7 +238,7 @@ def resolve_model_section(section, where: str) -> ModelConfig:
             raise ConfigError(f"{where}: model base {base!r}: no such config {path.name}")
         fields = config_lib.load_yaml(path)
     fields.update(section)
-    return config_lib.from_dict(ModelConfig, fields, where=f"{where}:model")
+    return config_lib.model_config_from_dict(fields, where=f"{where}:model")
 
 
 def load_experiment(path: str | pathlib.Path, overrides: Sequence[str] = ()) -> ExperimentConfig:
@@ -240,8 +256,11 @@ def load_experiment(path: str | pathlib.Path, overrides: Sequence[str] = ()) -> 
     unknown = sorted(set(data) - {"model", "data", "train"})
     if unknown:
         raise ConfigError(f"{path}: unknown section(s) {unknown}; expected model, data, train")
-    return ExperimentConfig(
+    sections = dict(
         model=resolve_model_section(data["model"], str(path)),
         data=config_lib.from_dict(DataConfig, data.get("data"), where=f"{path}:data"),
-        train=config_lib.from_dict(TrainConfig, data.get("train"), where=f"{path}:train"),
-    )
+        train=config_lib.from_dict(TrainConfig, data.get("train"), where=f"{path}:train"))
+    try:
+        return ExperimentConfig(**sections)
+    except ConfigError as error:   # what ties the sections together
+        raise ConfigError(f"{path}: {error}") from error
