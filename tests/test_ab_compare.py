@@ -1,4 +1,4 @@
-"""scripts/ab_compare.py: two exports of the same commit compile, time and agree."""
+"""experiments/ab_compare.py: two exports of the same commit compile, time and agree."""
 from __future__ import annotations
 
 import pathlib
@@ -11,7 +11,7 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 def test_ab_compare_times_two_exports_of_head_with_equal_outputs():
     result = subprocess.run(
-        [sys.executable, "scripts/ab_compare.py", "--n", "24", "--rounds", "2", "HEAD", "HEAD"],
+        [sys.executable, "experiments/ab_compare.py", "--n", "24", "--rounds", "2", "HEAD", "HEAD"],
         cwd=REPO_ROOT, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     rows = re.findall(r"HEAD: median +([\d.]+) ms +min +([\d.]+) ms +baseline/this +([\d.]+)x"

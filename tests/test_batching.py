@@ -3,52 +3,13 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 
 import chex
 import numpy as np
 import pytest
 
 from a2gnn_jax.data.batching import Prefetcher, SampleLoader, pad_batch
-from a2gnn_jax.data.records import BadSampleError, Sample
-
-
-def random_sample(rng: np.random.Generator, num_2d: int, num_3d: int, name="s") -> Sample:
-    """A sample with a random one-to-one partial assignment."""
-    matched = rng.integers(0, min(num_2d, num_3d) + 1)
-    rows = rng.choice(num_3d, matched, replace=False)
-    cols = rng.choice(num_2d, matched, replace=False)
-    matches = np.zeros((num_3d + 1, num_2d + 1), bool)
-    matches[rows, cols] = True
-    matches[:-1, -1] = ~matches[:-1, :-1].any(1)
-    matches[-1, :-1] = ~matches[:-1, :-1].any(0)
-    f32 = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
-    return Sample(name=name, pts2d=f32(num_2d, 2), pts2d_pix=f32(num_2d, 2),
-                  color2d=f32(num_2d, 3), pts3d=f32(num_3d, 2), pts3d_world=f32(num_3d, 3),
-                  color3d=f32(num_3d, 3), matches_bin=matches, K=f32(3, 3), R=f32(3, 3),
-                  t=f32(3), db_index=rng.integers(0, 3, num_3d).astype(np.int32),
-                  point_ids=np.arange(num_3d), image_size=(640, 480))
-
-
-class ToySource:
-    """Seeded per index; every index divisible by `bad_every` is unusable."""
-
-    def __init__(self, size=23, bad_every=7, fail_at=None, delay=0.0):
-        self.size, self.bad_every, self.fail_at, self.delay = size, bad_every, fail_at, delay
-        self.calls = 0
-
-    def __len__(self):
-        return self.size
-
-    def get(self, index, rng):
-        self.calls += 1
-        time.sleep(self.delay)
-        if index == self.fail_at:
-            raise RuntimeError(f"source broke at {index}")
-        if self.bad_every and index % self.bad_every == 0:
-            raise BadSampleError(f"index {index} has no points")
-        return random_sample(rng, int(rng.integers(10, 300)), int(rng.integers(10, 600)),
-                             name=f"toy/{index}")
+from helpers import ToySource, assert_same_batches, random_sample, run_batches
 
 
 @pytest.mark.parametrize("sizes,bucket2d,bucket3d", [
@@ -96,23 +57,6 @@ def test_pad_batch_errors():
         pad_batch([random_sample(rng, 5, 5), big])
     with pytest.raises(ValueError, match="more than batch_size=1"):
         pad_batch([random_sample(rng, 5, 5)] * 2, batch_size=1)
-
-
-def run_batches(loader, count):
-    out = []
-    for batch in loader:
-        out.append(batch)
-        if len(out) == count:
-            break
-    return out
-
-
-def assert_same_batches(first, second):
-    assert len(first) == len(second)
-    for a, b in zip(first, second):
-        assert a.keys() == b.keys()
-        for key in a:
-            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
 @pytest.mark.parametrize("prefetch", [0, 2])

@@ -27,7 +27,7 @@ from a2gnn_jax import training
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import to_dict
 from conftest import subprocess_xla_flags
-from test_training import TINY, leaves, tiny_experiment
+from helpers import TINY, leaves, tiny_experiment
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 WORKER = pathlib.Path(__file__).with_name("distributed_worker.py")

@@ -22,7 +22,7 @@ from a2gnn_jax.checkpoints.torch_reader import CheckpointError, read_checkpoint,
 from a2gnn_jax.data import gomatch_format as gf
 from a2gnn_jax.data.records import BadSampleError
 from conftest import require_shared
-from test_torch_reader import FakeStorage, FakeTensor, fake_torch, write_torch_zip  # noqa: F401
+from helpers import FakeStorage, FakeTensor, fake_torch, write_torch_zip  # noqa: F401
 
 
 def mutate(data: bytes, rng: np.random.Generator) -> bytes:

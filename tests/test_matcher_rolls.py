@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from a2gnn_jax import evaluation
-from test_model import CONFIGS, SIZES, M_MAX, N_MAX, make_sample, one_query_against_three, \
+from helpers import CONFIGS, SIZES, M_MAX, N_MAX, make_sample, one_query_against_three, \
     pad_batch, random_params
 
 

@@ -7,73 +7,20 @@ import dataclasses
 
 import chex
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from a2gnn_jax import losses
 from a2gnn_jax import model as model_lib
-from a2gnn_jax.config import ModelConfig
 
-SMALL = dict(feature_dim=16, encoder_blocks=1, classifier_blocks=1, num_heads=4)
-A2GNN_SMALL = ModelConfig(**SMALL)
-GOMATCH_SMALL = ModelConfig(**SMALL, num_neighbors=10, num_groups=1, use_annular_branch=False,
-                            use_angle_embedding=False, use_color_encoder=False,
-                            classifier_input="features", mutual_fallback_max=4, loss_log_eps=0.0)
-CONFIGS = {"a2gnn": A2GNN_SMALL, "gomatch": GOMATCH_SMALL}
-SIZES = [(12, 15), (10, 11)]      # (n2d, n3d) per sample
-M_MAX, N_MAX = 16, 18
-
-
-def make_sample(rng, n2d, n3d):
-    return {
-        "pts2d": rng.uniform(-0.6, 0.6, (n2d, 2)).astype(np.float32),
-        "pts3d": rng.uniform(-0.6, 0.6, (n3d, 2)).astype(np.float32),
-        "color2d": rng.uniform(-1, 1, (n2d, 3)).astype(np.float32),
-        "color3d": rng.uniform(-1, 1, (n3d, 3)).astype(np.float32),
-    }
-
-
-def pad_batch(samples, m_max, n_max, filler=False):
-    """Stacks samples, garbage (not zeros) in the padding; optional all-padding filler."""
-    rng = np.random.default_rng(99)
-    count = len(samples) + int(filler)
-    batch = {
-        "pts2d": rng.normal(size=(count, m_max, 2)).astype(np.float32) * 5,
-        "pts3d": rng.normal(size=(count, n_max, 2)).astype(np.float32) * 5,
-        "color2d": rng.normal(size=(count, m_max, 3)).astype(np.float32),
-        "color3d": rng.normal(size=(count, n_max, 3)).astype(np.float32),
-        "mask2d": np.zeros((count, m_max), bool), "mask3d": np.zeros((count, n_max), bool),
-        "sample_valid": np.arange(count) < len(samples),
-    }
-    for b, sample in enumerate(samples):
-        n2d, n3d = len(sample["pts2d"]), len(sample["pts3d"])
-        for side, n in (("2d", n2d), ("3d", n3d)):
-            batch[f"pts{side}"][b, :n] = sample[f"pts{side}"]
-            batch[f"color{side}"][b, :n] = sample[f"color{side}"]
-            batch[f"mask{side}"][b, :n] = True
-    return batch
+from helpers import (A2GNN_SMALL, CONFIGS, GOMATCH_SMALL, M_MAX, N_MAX, SIZES,
+                     make_sample, one_query_against_three, pad_batch, random_params)
 
 
 def single_batch(sample):
     n2d, n3d = len(sample["pts2d"]), len(sample["pts3d"])
     return {**{k: v[None] for k, v in sample.items()},
             "mask2d": np.ones((1, n2d), bool), "mask3d": np.ones((1, n3d), bool)}
-
-
-def random_params(config, seed=3):
-    """Parameters in the model's shapes without compiling `init`: kernels
-    U(+-1/sqrt(fan_in)) as torch's default, biases U(+-0.25), bin_score 1."""
-    shapes = jax.eval_shape(lambda: model_lib.A2GNN(config).init(
-        jax.random.PRNGKey(0), model_lib.dummy_batch(config))["params"])
-    rng = np.random.default_rng(seed)
-
-    def draw(leaf):
-        if leaf.ndim == 0:
-            return np.float32(1.0)
-        bound = 1.0 / np.sqrt(leaf.shape[0]) if leaf.ndim >= 2 else 0.25
-        return rng.uniform(-bound, bound, leaf.shape).astype(np.float32)
-    return jax.tree_util.tree_map(draw, shapes)
 
 
 @pytest.fixture(scope="module", params=sorted(CONFIGS))
@@ -170,20 +117,6 @@ def test_gradients_finite_with_padding(padded_run):
     bad = [jax.tree_util.keystr(path) for path, g in leaves if not np.all(np.isfinite(g))]
     assert not bad, bad
     assert any(np.any(g != 0) for _, g in leaves)
-
-
-def one_query_against_three(seed: int, n2d: int) -> tuple[dict, dict]:
-    """(plain batch repeating one query over three database sides and a filler with no
-    3D point, the same in the shared-query layout: 2D keys with batch 1)."""
-    rng = np.random.default_rng(seed)
-    query = make_sample(rng, n2d, 10)
-    databases = [make_sample(rng, 14, n3d) for n3d in (15, 11, 18)]
-    samples = [{**db, "pts2d": query["pts2d"], "color2d": query["color2d"]} for db in databases]
-    repeated = pad_batch(samples, M_MAX, N_MAX, filler=True)
-    for key in ("pts2d", "color2d", "mask2d"):
-        repeated[key][-1] = repeated[key][0]
-    shared = {**repeated, **{key: repeated[key][:1] for key in ("pts2d", "color2d", "mask2d")}}
-    return repeated, shared
 
 
 def assert_same_outputs(got: dict, expected: dict) -> None:

@@ -13,7 +13,7 @@ import pytest
 
 from a2gnn_jax.data.batching import SampleLoader
 from a2gnn_jax.data.pipeline import BatchPlan, TrainPipeline
-from test_batching import ToySource, assert_same_batches, run_batches
+from helpers import ToySource, assert_same_batches, run_batches
 
 
 class RecordingSource(ToySource):

@@ -1,4 +1,4 @@
-"""scripts/pose_timing.py: one row per solver; at half inliers every solver finds the pose."""
+"""experiments/pose_timing.py: one row per solver; at half inliers every solver finds the pose."""
 from __future__ import annotations
 
 import importlib.util
@@ -6,7 +6,7 @@ import importlib.util
 from conftest import REPO_ROOT
 
 _spec = importlib.util.spec_from_file_location("pose_timing",
-                                               REPO_ROOT / "scripts" / "pose_timing.py")
+                                               REPO_ROOT / "experiments" / "pose_timing.py")
 pose_timing = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(pose_timing)
 

@@ -15,7 +15,7 @@ from a2gnn_jax import training
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ConfigError, ModelConfig
 from a2gnn_jax.experiment import ExperimentConfig, TrainConfig
-from test_model import CONFIGS, M_MAX, N_MAX, SIZES, make_sample, pad_batch, random_params
+from helpers import CONFIGS, M_MAX, N_MAX, SIZES, make_sample, pad_batch, random_params
 
 
 def rounded_to_bfloat16(x: np.ndarray) -> np.ndarray:

@@ -11,7 +11,7 @@ import pytest
 
 from a2gnn_jax import cli, evaluation, pruning
 from a2gnn_jax import model as model_lib
-from test_model import CONFIGS, M_MAX, N_MAX, SIZES, make_sample, one_query_against_three, \
+from helpers import CONFIGS, M_MAX, N_MAX, SIZES, make_sample, one_query_against_three, \
     pad_batch, random_params
 
 

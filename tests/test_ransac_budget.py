@@ -1,4 +1,4 @@
-"""scripts/ransac_budget.py: its matching and solving are evaluate.py's (the oracle on the
+"""experiments/ransac_budget.py: its matching and solving are evaluate.py's (the oracle on the
 reference's fox data, per query, at two budgets and seeds), and its seeds reach COLMAP."""
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from a2gnn_jax.pose import LO_RANSAC
 from conftest import REPO_ROOT, require_shared
 
 _spec = importlib.util.spec_from_file_location("ransac_budget",
-                                               REPO_ROOT / "scripts" / "ransac_budget.py")
+                                               REPO_ROOT / "experiments" / "ransac_budget.py")
 ransac_budget = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(ransac_budget)
 

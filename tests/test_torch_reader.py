@@ -12,14 +12,10 @@ from __future__ import annotations
 import argparse
 import ast
 import collections
-import io
 import os
 import pickle
-import sys
-import types
 import zipfile
 
-import ml_dtypes
 import numpy as np
 import pytest
 
@@ -28,114 +24,8 @@ from a2gnn_jax.checkpoints.torch_reader import (CheckpointError, UnsafeCheckpoin
                                                 read_checkpoint, read_state_dict)
 from conftest import require_shared
 
-STORAGE_NAMES = {
-    np.dtype(np.float32): "FloatStorage", np.dtype(np.float64): "DoubleStorage",
-    np.dtype(np.float16): "HalfStorage", np.dtype(ml_dtypes.bfloat16): "BFloat16Storage",
-    np.dtype(np.int64): "LongStorage", np.dtype(np.int32): "IntStorage",
-    np.dtype(np.int16): "ShortStorage", np.dtype(np.int8): "CharStorage",
-    np.dtype(np.uint8): "ByteStorage", np.dtype(np.bool_): "BoolStorage",
-    np.dtype(np.complex64): "ComplexFloatStorage",
-}
-
-
-# ------------------------------------------------------------------ a fake torch.save
-
-class FakeStorage:
-    def __init__(self, key: str, flat: np.ndarray):
-        self.key, self.flat = key, flat
-
-
-class FakeTensor:
-    """A view of `base` (a numpy view of a FakeStorage's flat array) pickled torch's way."""
-
-    def __init__(self, storage: FakeStorage, view: np.ndarray, parameter: bool = False):
-        itemsize = storage.flat.itemsize
-        start = view.__array_interface__["data"][0] - storage.flat.__array_interface__["data"][0]
-        self.storage, self.offset = storage, start // itemsize
-        self.size = tuple(view.shape)
-        self.stride = tuple(s // itemsize for s in view.strides)
-        self.parameter = parameter
-
-    def __reduce_ex__(self, protocol):
-        utils = sys.modules["torch._utils"]
-        tensor = (utils._rebuild_tensor_v2,
-                  (self.storage, self.offset, self.size, self.stride, False,
-                   collections.OrderedDict()))
-        if not self.parameter:
-            return tensor
-        inner = FakeTensor.__new__(FakeTensor)
-        inner.__dict__.update(self.__dict__, parameter=False)
-        return (utils._rebuild_parameter, (inner, True, collections.OrderedDict()))
-
-
-@pytest.fixture
-def fake_torch(monkeypatch):
-    """Registers fake `torch`, `torch._utils` and Lightning modules for pickling."""
-    modules = {}
-
-    def module(name):
-        mod = types.ModuleType(name)
-        monkeypatch.setitem(sys.modules, name, mod)
-        modules[name] = mod
-        return mod
-
-    torch, utils = module("torch"), module("torch._utils")
-    torch._utils = utils
-    for storage_name in STORAGE_NAMES.values():
-        cls = type(storage_name, (), {"__module__": "torch"})
-        setattr(torch, storage_name, cls)
-
-    def _rebuild_tensor_v2(*args):
-        raise AssertionError("only pickled, never called")
-
-    def _rebuild_parameter(*args):
-        raise AssertionError("only pickled, never called")
-
-    for fn in (_rebuild_tensor_v2, _rebuild_parameter):
-        fn.__module__, fn.__qualname__ = "torch._utils", fn.__name__
-        setattr(utils, fn.__name__, fn)
-
-    module("pytorch_lightning")
-    module("pytorch_lightning.utilities")
-    parsing = module("pytorch_lightning.utilities.parsing")
-    parsing.AttributeDict = type("AttributeDict", (dict,),
-                                 {"__module__": "pytorch_lightning.utilities.parsing"})
-    module("pytorch_lightning.callbacks")
-    checkpoint_module = module("pytorch_lightning.callbacks.model_checkpoint")
-    checkpoint_module.ModelCheckpoint = type(
-        "ModelCheckpoint", (), {"__module__": "pytorch_lightning.callbacks.model_checkpoint"})
-    return types.SimpleNamespace(torch=torch, utils=utils, AttributeDict=parsing.AttributeDict,
-                                 ModelCheckpoint=checkpoint_module.ModelCheckpoint)
-
-
-def storage_bytes(flat: np.ndarray, byteorder: str) -> bytes:
-    if byteorder == "little" or flat.itemsize == 1:
-        return flat.tobytes()
-    if flat.dtype == ml_dtypes.bfloat16:
-        return flat.view(np.uint16).astype(">u2").tobytes()
-    return flat.astype(flat.dtype.newbyteorder(">")).tobytes()
-
-
-def write_torch_zip(path, obj, storages, byteorder="little", archive="archive"):
-    """Writes `obj` as torch.save would (zip format, pickle protocol 2)."""
-    torch = sys.modules["torch"]
-
-    class Pickler(pickle.Pickler):
-        def persistent_id(self, value):
-            if isinstance(value, FakeStorage):
-                type_name = STORAGE_NAMES[value.flat.dtype]
-                return ("storage", getattr(torch, type_name), value.key, "cpu", value.flat.size)
-            return None
-
-    buffer = io.BytesIO()
-    Pickler(buffer, protocol=2).dump(obj)
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as zf:
-        zf.writestr(f"{archive}/data.pkl", buffer.getvalue())
-        zf.writestr(f"{archive}/byteorder", byteorder)
-        for storage in storages:
-            zf.writestr(f"{archive}/data/{storage.key}", storage_bytes(storage.flat, byteorder))
-        zf.writestr(f"{archive}/version", "3\n")
-    return path
+from helpers import (STORAGE_NAMES, FakeStorage, FakeTensor, fake_torch,  # noqa: F401 (fixture)
+                     write_torch_zip)
 
 
 def sample_values(dtype, n: int, seed: int = 0) -> np.ndarray:

@@ -33,32 +33,13 @@ from a2gnn_jax import evaluation, losses, training
 from a2gnn_jax import pose as pose_lib
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ConfigError, ModelConfig, load_model_config
-from a2gnn_jax.data.synthetic import SyntheticConfig
-from a2gnn_jax.experiment import (DataConfig, ExperimentConfig, SourceConfig, TrainConfig,
-                                  load_experiment)
+from a2gnn_jax.experiment import SourceConfig, TrainConfig, load_experiment
 from a2gnn_jax.plot import read_metrics
 from a2gnn_jax.model import A2GNN
 from conftest import subprocess_xla_flags
+from helpers import LR, POINTS, RPTHRES, TINY, TINY_FIELDS, leaves, tiny_experiment
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-TINY_FIELDS = dict(feature_dim=32, encoder_blocks=1, classifier_blocks=1)
-TINY = ModelConfig(**TINY_FIELDS)
-POINTS = 32
-LR = 1e-3
-RPTHRES = 0.01
-SCENE = SyntheticConfig(max_keypoints=256, sfm_features=1024)
-
-
-def tiny_experiment(steps: int, eval_every: int, model: ModelConfig = TINY) -> ExperimentConfig:
-    """Synthetic data capped at 32 points per side, batch 2, one pad size."""
-    data = DataConfig(
-        train=(SourceConfig(kind="synthetic", num_samples=8, seed=0, scene=SCENE),),
-        val=(SourceConfig(kind="synthetic", num_samples=2, seed=1, scene=SCENE),),
-        npts=(16, POINTS), val_npts=(10, POINTS), buckets=(POINTS,), val_buckets=(POINTS,),
-        prefetch=1)
-    train = TrainConfig(steps=steps, batch_size=2, val_batch_size=2, lr=LR, rpthres=RPTHRES,
-                        log_every=1, eval_every=eval_every, pose_threads=1)
-    return ExperimentConfig(model=model, data=data, train=train)
 
 
 @pytest.fixture(scope="module")
@@ -107,10 +88,6 @@ def reference(fixed_batch):
 def fresh_state(optimizer, mesh, seed: int = 0, config: ModelConfig = TINY):
     params = training.fresh_params(config, seed)
     return training.replicate(training.create_train_state(params, optimizer), mesh)
-
-
-def leaves(tree):
-    return [np.asarray(leaf) for leaf in jax.tree.leaves(jax.device_get(tree))]
 
 
 # ------------------------------------------------------------------------ the step

@@ -1,4 +1,4 @@
-"""scripts/validation_probe.py: each colour change against its closed form on padded
+"""experiments/validation_probe.py: each colour change against its closed form on padded
 batches (padding untouched), the weight perturbation's size and seed, bad arguments."""
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from a2gnn_jax.data.augment import ColorJitter
 from conftest import REPO_ROOT
 
 _spec = importlib.util.spec_from_file_location("validation_probe",
-                                               REPO_ROOT / "scripts" / "validation_probe.py")
+                                               REPO_ROOT / "experiments" / "validation_probe.py")
 validation_probe = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(validation_probe)
 

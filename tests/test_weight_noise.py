@@ -1,4 +1,4 @@
-"""scripts/weight_noise.py: the noise it adds is the asked fraction of each leaf's rms,
+"""experiments/weight_noise.py: the noise it adds is the asked fraction of each leaf's rms,
 reproducible per seed, and its arguments are checked."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from conftest import REPO_ROOT
 
 _spec = importlib.util.spec_from_file_location("weight_noise",
-                                               REPO_ROOT / "scripts" / "weight_noise.py")
+                                               REPO_ROOT / "experiments" / "weight_noise.py")
 weight_noise = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(weight_noise)
 

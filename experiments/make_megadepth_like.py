@@ -1,7 +1,7 @@
 """Writes a released-format data set with MegaDepth-like sizes (for memory / throughput
 measurements of the input pipeline, not for training a useful model).
 
-python scripts/make_megadepth_like.py OUT [--scenes 99] [--images 200] [--queries 100]
+python experiments/make_megadepth_like.py OUT [--scenes 99] [--images 200] [--queries 100]
     [--points-per-image 2000] [--scene-points 20000] [--distinct 10]
     [--seed 0] [--store-out STORE [--no-released]]
 

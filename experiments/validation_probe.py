@@ -1,6 +1,6 @@
 """Evaluate a checkpoint with one of its inputs changed: the query's colours or its weights.
 
-    python scripts/validation_probe.py --checkpoint weights/a2gnn --out outputs/probe_mean \
+    python experiments/validation_probe.py --checkpoint weights/a2gnn --out outputs/probe_mean \
         --data data/british_museum_val data/fox_heldout [--colours mean] [--perturb 0.08 \
         --seed 1] [--retrieval-ranks 1 2 3]
     python scripts/pool_results.py outputs/probe_mean/* --pool-ranks

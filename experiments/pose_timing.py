@@ -1,6 +1,6 @@
 """Time and success of the PnP-RANSAC solvers on matches with a known pose.
 
-    python scripts/pose_timing.py [--matches 60 200] [--inlier-ratios 0.08 0.15 0.5]
+    python experiments/pose_timing.py [--matches 60 200] [--inlier-ratios 0.08 0.15 0.5]
         [--scenes 20] [--seed 0]
 
 For each number of matches and inlier ratio, `--scenes` random cameras see random points;

@@ -1,6 +1,6 @@
 """What bfloat16 costs in accuracy: one checkpoint evaluated in float32 and in bfloat16.
 
-    python scripts/compare_precision.py --checkpoint weights/a2gnn --data synthetic|DATASET
+    python experiments/compare_precision.py --checkpoint weights/a2gnn --data synthetic|DATASET
         [--topk 1 10] [--split test] [--synthetic-queries 24] [--json OUT]
 
 Both precisions run the evaluation's protocol (`evaluation.run_benchmark`, same samples,

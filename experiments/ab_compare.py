@@ -1,6 +1,6 @@
 """Interleaved A/B timing of the matcher across commits, with their outputs compared.
 
-    python scripts/ab_compare.py [--n 1024] [--topk 1] [--rounds 9] COMMIT [COMMIT ...]
+    python experiments/ab_compare.py [--n 1024] [--topk 1] [--rounds 9] COMMIT [COMMIT ...]
 
 Each commit's `a2gnn_jax` package is exported with `git archive` to a temporary
 directory, and one worker process per commit imports it, compiles the evaluation's
@@ -66,7 +66,7 @@ def export(commit: str, into: pathlib.Path) -> pathlib.Path:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python scripts/ab_compare.py", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python experiments/ab_compare.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("commits", nargs="+", help="commits to compare (the first is the baseline)")
     parser.add_argument("--n", type=int, default=1024, help="points per side")
     parser.add_argument("--topk", type=int, default=1, help="database images per query")

@@ -1,7 +1,7 @@
 """The storage table of docs/results.md: the map file against the COLMAP database with its
 SIFT descriptors and against the model's binary files, per scene.
 
-    python scripts/map_sizes.py --data ../shared/data --work /tmp/map_sizes [--scenes fox ...]
+    python experiments/map_sizes.py --data ../shared/data --work /tmp/map_sizes [--scenes fox ...]
 
 Per scene (a folder holding `images/` and `sparse/0`):
 - `map build` on its photos (--keep-work; one camera, or one per photo where the scene's

@@ -1,6 +1,6 @@
 """Top-k with the database cache against top-1 without it, timed interleaved in one process.
 
-    python scripts/topk_cache_ratio.py [--checkpoint weights/a2gnn] [--size 1024] [--topk 10]
+    python experiments/topk_cache_ratio.py [--checkpoint weights/a2gnn] [--size 1024] [--topk 10]
         [--runs 7] [--per-step 1 2 5 10]
 
 `bench` times each configuration in its own subprocess, one after the other, so a ratio

@@ -1,10 +1,10 @@
 """Peak memory and throughput of the training input pipeline against the number of scenes.
 
-python scripts/pipeline_memory.py DATA_ROOT [--dataset megadepth_like] [--split train]
+python experiments/pipeline_memory.py DATA_ROOT [--dataset megadepth_like] [--split train]
     [--scenes 10 50 99] [--batches 20] [--batch-size 16] [--threads 2] [--eager 10]
     [--store STORE]
 
-DATA_ROOT: a released-format data root (scripts/make_megadepth_like.py writes one). Each
+DATA_ROOT: a released-format data root (experiments/make_megadepth_like.py writes one). Each
 figure comes from a fresh process (peak RSS = its `ru_maxrss`):
 - build: `scene_store.build_store` of the whole split (once; reused when it exists);
 - pipeline, per `--scenes` count: a training source over the queries of the first n

@@ -1,6 +1,6 @@
 """Validation AUC@5 of a checkpoint with random noise added to its weights.
 
-    python scripts/weight_noise.py --checkpoint weights/a2gnn \
+    python experiments/weight_noise.py --checkpoint weights/a2gnn \
         --data data/sceaux_castle_val data/british_museum_val data/fox_heldout \
         [--retrieval-ranks 1 2 3] [--noise 0.02 0.04 0.08] [--seeds 0 1] [--split test]
 
@@ -26,7 +26,7 @@ import numpy as np
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
-sys.path.insert(0, str(REPO_ROOT / "scripts"))
+sys.path.insert(0, str(REPO_ROOT / "experiments"))
 
 from a2gnn_jax import cli, evaluation, metrics  # noqa: E402
 from a2gnn_jax.pose import LO_RANSAC  # noqa: E402   # colmap, 10000 trials, seed 0

@@ -1,7 +1,7 @@
 """Where a query's time goes: the matcher's forward pass traced with jax.profiler, its
 XLA operations attributed to the network's stages and to what kind of work they do.
 
-    python scripts/profile_inference.py --sizes 256 512 1024 [--precision float32]
+    python experiments/profile_inference.py --sizes 256 512 1024 [--precision float32]
         [--runs 5] [--checkpoint weights/a2gnn] [--json profile.json]
 
 Per size (n 2D keypoints against n 3D points, batch 1, top-1, as `bench`): the wall time

@@ -1,6 +1,6 @@
 """Top-1 AUC@5 against LO-RANSAC's trial budget and seed, on the same matches.
 
-    python scripts/ransac_budget.py --checkpoint weights/a2gnn \
+    python experiments/ransac_budget.py --checkpoint weights/a2gnn \
         --data data/sceaux_castle_val data/british_museum_val data/fox_heldout \
         [--retrieval-ranks 1 2 3] [--query-rolls -12 0 12] [--prune-query 256] \
         [--trials 10000 30000 100000] [--seeds 0 1 2 3 4] [--split test] [--no-refine-pose]
