@@ -1,6 +1,6 @@
 # python train.py --config configs/real_a2gnn.yaml --workdir runs/real_a2gnn
 # python train.py --config configs/real_a2gnn.yaml --workdir runs/real_gomatch --set model=gomatch --set train.init_from=weights/gomatch
-# The recipe of the shipped weights since session 3: synthetic MegaDepth-like scenes mixed
+# The recipe of the shipped weights' last three stages: synthetic MegaDepth-like scenes mixed
 # with real scenes (COLMAP models of ../shared/data), warm-started from the previous
 # shipped weights (parameters only: a fresh Adam state and schedule). First prepare the
 # scenes (from the repo root):
@@ -16,15 +16,15 @@
 # scene costs seconds to generate, so a larger set makes the loader the bottleneck); 67 %
 # real, of which a third draw their database image at random from the query's top 10
 # (the weaker retrievals a top-10 evaluation matches too, where the classifier must
-# reject most pairs), the rest the top-1 image. Since session 6 every source keeps each
+# reject most pairs), the rest the top-1 image. Every source keeps each
 # side's own outlier rate clamped to 0.5..0.9 (outlier_rate: [0.5, 0.9]) instead of
 # the paper's exact 0.5: validation (and a user's query) sees every keypoint, 74-85 %
 # of them outliers, and the previous weights that localise british_museum at 0.5
-# (AUC@5 91.5) fail it at 0.75 (27.3; docs/training.md, session 6). Real sources are
+# (AUC@5 91.5) fail it at 0.75 (27.3; docs/training.md, "The recipe"). Real sources are
 # weighted by their query counts. Real samples may have as few as 16 points (the paper's
 # minimum is 100): these sparse maps give most queries 3-80 ground-truth inliers, and at
 # the minimum of 100 two thirds of the real draws were rejected (kitchen 24 of 24,
-# monstree 22 of 23; measured session 4), leaving fox as nearly the only real scene.
+# monstree 22 of 23), leaving fox as nearly the only real scene.
 model: a2gnn
 data:
   root: data
@@ -47,7 +47,7 @@ data:
   # pairs instead of 30, one pair moving a scene by ~3 points where one query moved it by
   # ~10. A query's pairs mostly pass or fail together, so they smooth the swings between
   # checkpoints more than the choice of queries (bootstrap over the queries: standard
-  # error of the mean over scenes 5.8 against 6.5; docs/training.md, session 7).
+  # error of the mean over scenes 5.8 against 6.5; docs/results.md, "Over retrieval ranks 1-3").
   # evaluate.py's protocol figures are the rank-1 entries alone.
   val:
     - {kind: released, root: sceaux_castle_val, dataset: sceaux_castle, split: test}
@@ -62,7 +62,7 @@ data:
   train_samples: 4000
   topk: 1
   npts: [100, 256]
-  # Each side keeps its own outlier rate, clamped to 0.5..0.9 (session 6; see the header).
+  # Each side keeps its own outlier rate, clamped to 0.5..0.9 (see the header).
   outlier_rate: [0.5, 0.9]
   val_npts: [10, 1024]
   val_outlier_rate: [0.0, 1.0]
@@ -88,7 +88,7 @@ train:
   best_metric: val_scene_mean_auc_5px
   # Validation poses from COLMAP's LO-RANSAC (10000 trials, as localize and hloc): the
   # protocol's 1000 AP3P trials find a pose from 5-10 % inlier matches only by luck, which
-  # made checkpoints' AUCs jump by whole queries (docs/results.md, session 8).
+  # made checkpoints' AUCs jump by whole queries (docs/results.md, "The pose solver").
   validation_ransac: {method: colmap, iterations: 10000, confidence: 0.9999}
   best_mode: max
   init_from: weights/a2gnn

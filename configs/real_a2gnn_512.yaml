@@ -26,7 +26,7 @@ data:
   # pairs instead of 30, one pair moving a scene by ~3 points where one query moved it by
   # ~10. A query's pairs mostly pass or fail together, so they smooth the swings between
   # checkpoints more than the choice of queries (bootstrap over the queries: standard
-  # error of the mean over scenes 5.8 against 6.5; docs/training.md, session 7).
+  # error of the mean over scenes 5.8 against 6.5; docs/results.md, "Over retrieval ranks 1-3").
   # evaluate.py's protocol figures are the rank-1 entries alone.
   val:
     - {kind: released, root: sceaux_castle_val, dataset: sceaux_castle, split: test}
@@ -67,7 +67,7 @@ train:
   best_metric: val_scene_mean_auc_5px
   # Validation poses from COLMAP's LO-RANSAC (10000 trials, as localize and hloc): the
   # protocol's 1000 AP3P trials find a pose from 5-10 % inlier matches only by luck, which
-  # made checkpoints' AUCs jump by whole queries (docs/results.md, session 8).
+  # made checkpoints' AUCs jump by whole queries (docs/results.md, "The pose solver").
   validation_ransac: {method: colmap, iterations: 10000, confidence: 0.9999}
   best_mode: max
   init_from: weights/a2gnn

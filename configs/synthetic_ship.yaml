@@ -1,6 +1,6 @@
 # python train.py --config configs/synthetic_ship.yaml --workdir runs/ship_a2gnn
 # python train.py --config configs/synthetic_ship.yaml --workdir runs/ship_gomatch --set model=gomatch
-# The run that produced the shipped weights: synthetic MegaDepth-like scenes mixed with the
+# The first stage of the shipped weights (2026-12-12): synthetic MegaDepth-like scenes mixed with the
 # real fox scene, the same config and budget for A2-GNN and GoMatch (model=gomatch). First
 # prepare fox twice (from the repo root, shared material in ../shared):
 #   python -m a2gnn_jax.prepare colmap --model ../shared/data/fox/sparse/0 --images ../shared/data/fox/images --out data/fox_all --query-every 1 --split train
@@ -12,7 +12,7 @@
 # (a list index picks the source, counting from 0).
 # Aimed at unseen real scenes, not at fox: most samples are synthetic (240 varied scenes,
 # each query drawn afresh every epoch), fox only 15 %; outlier rate 0.5, top-1, as the
-# paper. Sized for the CPU budget of the shipped run (about 1 hour on a shared 2-core
+# paper. Sized for the CPU budget of that stage (about 1 hour on a shared 2-core
 # machine, both models at once): 300 steps of batch 4, each side subsampled to 100..256
 # points (scenes keep 1024 SIFT-like keypoints), one pad size (256), so the train step
 # compiles once. Validation sees every keypoint (up to 1024): 16 held-out synthetic

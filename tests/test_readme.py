@@ -1,4 +1,6 @@
-"""Every command of README.md's ```bash blocks is run here, or mapped to the test that runs it.
+"""Every command of the ```bash blocks of README.md and of the docs a user follows step by
+step (USER_DOCS: getting started, localising your photos, training) is run here, or mapped
+to the test that runs it.
 
 Each line of a bash block is a command (`a && b` are two). A command is
 - RUN_HERE: the README text, with the fixture substitutions below, run as a subprocess
@@ -7,8 +9,10 @@ Each line of a bash block is a command (`a && b` are two). A command is
   COLMAP model, the README's own claims);
 - COVERED_ELSEWHERE: mapped to the test that exercises the same CLI path on fixture data
   in the default run (the real command may also run here under `slow`);
-- NOT_RUN: the set-up's pip lines (CI runs them: .ci/run);
-- TEST_COMMAND: checked to be exactly the command .ci/run runs.
+- NOT_RUN: the set-up's pip lines (CI runs them: .ci/run), and the commands that need
+  what CI has not (a GPU, a second host, the prepared real scenes, minutes of training for
+  a figure), each with its reason;
+- TEST_COMMAND: the README's test command, checked to be exactly the command .ci/run runs.
 A README command in none of these fails `test_every_readme_command_is_accounted_for`, and
 a table entry that is no longer a README command fails too.
 
@@ -53,6 +57,10 @@ import yaml
 from conftest import REPO_ROOT, default_xla_env, require_shared
 
 README = REPO_ROOT / "README.md"
+# The docs whose commands a user runs as written; the other docs' commands reproduce
+# figures on data CI does not have (docs/results.md names it beside each).
+USER_DOCS = (README, REPO_ROOT / "docs/getting-started.md",
+             REPO_ROOT / "docs/localize-your-photos.md", REPO_ROOT / "docs/training.md")
 CI_SCRIPT = REPO_ROOT / ".ci" / "run"
 
 
@@ -68,7 +76,8 @@ def readme_commands(text: str) -> list[str]:
     return commands
 
 
-COMMANDS = readme_commands(README.read_text())
+README_COMMANDS = readme_commands(README.read_text())
+COMMANDS = [command for doc in USER_DOCS for command in readme_commands(doc.read_text())]
 
 
 # ------------------------------------------------------------------ the workspace
@@ -216,6 +225,36 @@ def metrics_rows(workdir: pathlib.Path) -> list[dict]:
             if line.strip()]
 
 
+# The recipes as the docs state them (docs/evaluation.md, "Recipes"), written out here
+# rather than read from a2gnn_jax/inference/recipe.py: the resolved fields a results file
+# must record for each.
+PROTOCOL_RECIPE = {"name": "reference", "merge": "after", "pose_solver": "ap3p",
+                   "ransac_iterations": 1000, "refine_pose": False, "query_rolls": [],
+                   "prune_query": 0}
+ACCURATE_RECIPE = {"name": "accurate", "topk": 1, "pose_solver": "colmap",
+                   "ransac_iterations": 100000, "refine_pose": True,
+                   "query_rolls": [-12.0, 0.0, 12.0], "prune_query": 256}
+LOCALIZE_RECIPE = {"name": "default", "topk": 10, "merge": "mutual", "pose_solver": "colmap",
+                   "ransac_iterations": 10000, "refine_pose": True, "query_rolls": [],
+                   "prune_query": 0}
+
+
+def assert_recipe(recorded: dict, expected: dict, where: str) -> None:
+    """The resolved recipe a results file records holds the documented fields."""
+    assert isinstance(recorded, dict), f"{where}: no recipe recorded"
+    got = {key: recorded.get(key) for key in expected}
+    if isinstance(got.get("query_rolls"), list):
+        got["query_rolls"] = [float(angle) for angle in got["query_rolls"]]
+    assert got == expected, f"{where}: recipe {got}, documented {expected}"
+
+
+def assert_runs_record(results: dict, expected: dict) -> None:
+    """Every run of a results.json records the recipe it was solved with (docs)."""
+    for run in results["runs"]:
+        assert_recipe(run.get("recipe", results.get("recipe")), expected,
+                      f"results.json run {run['checkpoint']} top-{run['topk']}")
+
+
 def assert_oracle_runs_match_reference(runs: list[dict], official: dict) -> None:
     for run in runs:
         reference = official["topk"][str(run["topk"])]
@@ -249,20 +288,26 @@ def assert_trained(workdir: pathlib.Path, done: Completed, base_model: str,
 
 # ------------------------------------------------------------------ the checks, per command
 def check_shipped_benchmark(ws: Workspace, done: Completed) -> None:
+    """The demo (docs/getting-started.md): both shipped networks, then the oracle (and
+    SIFT where the scene keeps descriptors), the table's columns, the reference recipe."""
     results = json.loads(written_results(done).read_text())
     expected = [f"weights/{name}" for name in ("a2gnn", "gomatch")
                 if (ws.root / "weights" / name).is_dir()]
     labels = [run["checkpoint"] for run in results["runs"]]
-    assert labels[-1] == "oracle"
+    baselines = ("oracle", "sift_mutual_nn")
+    networks = [label for label in labels if label not in baselines]
+    assert "oracle" in labels and labels[:len(networks)] == networks
     assert [pathlib.Path(label).relative_to(ws.root.resolve()).as_posix()
-            for label in labels[:-1]] == expected
+            for label in networks] == expected
     assert len({run["n_queries"] for run in results["runs"]}) == 1
     for column in ("AUC 1/5/10 px", "R err q25/50/75", "t err q25/50/75", "recall", "matches",
                    "failed", "ms/query"):
         assert column in done.stdout, column
-    # The oracle row is the protocol's upper bound (README).
-    oracle = results["runs"][-1]["auc_px"]["10"]
-    assert all(run["auc_px"]["10"] <= oracle + 1e-6 for run in results["runs"])
+    # The oracle row is the protocol's upper bound for the networks (docs).
+    oracle = next(run for run in results["runs"] if run["checkpoint"] == "oracle")
+    assert all(run["auc_px"]["10"] <= oracle["auc_px"]["10"] + 1e-6
+               for run in results["runs"] if run["checkpoint"] in networks)
+    assert_runs_record(results, PROTOCOL_RECIPE)
 
 
 def check_convert(ws: Workspace, done: Completed) -> None:
@@ -311,8 +356,19 @@ def check_network_on_fox(ws: Workspace, done: Completed) -> None:
         [run for run in results["runs"] if run["checkpoint"] == "oracle"], official)
     for run in results["runs"]:
         assert run["n_queries"] == FOX_QUERIES and list(run["per_scene"]) == ["fox"]
-    for name in ("results.json", "results.md", "recall_curves.png"):     # README's list
+    for name in ("results.json", "results.md", "recall_curves.png"):     # the docs' list
         assert (results_json.parent / name).stat().st_size > 0, name
+    assert_runs_record(results, PROTOCOL_RECIPE)
+
+
+def check_accurate_on_fox(ws: Workspace, done: Completed) -> None:
+    """`--recipe accurate`: top-1 only, every row solved and recorded with the recipe."""
+    results = json.loads(written_results(done).read_text())
+    labels = [(run["checkpoint"], run["topk"]) for run in results["runs"]]
+    assert labels == [(label, 1) for label in FOX_MATCHERS]
+    for run in results["runs"]:
+        assert run["n_queries"] == FOX_QUERIES and list(run["per_scene"]) == ["fox"]
+    assert_runs_record(results, ACCURATE_RECIPE)
 
 
 def check_outlier_sweep(ws: Workspace, done: Completed) -> None:
@@ -336,6 +392,7 @@ def check_oracle(ws: Workspace, done: Completed) -> None:
     labels = [(run["checkpoint"], run["topk"]) for run in results["runs"]]
     assert labels == [("oracle", 1), ("oracle", 10)]
     assert_oracle_runs_match_reference(results["runs"], official)
+    assert_runs_record(results, PROTOCOL_RECIPE)     # evaluate.py's default recipe
 
 
 def check_quick_training(ws: Workspace, done: Completed) -> None:
@@ -383,6 +440,10 @@ def check_localize(ws: Workspace, done: Completed) -> None:
     for R, t in poses.values():
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
         assert np.all(np.isfinite(t))
+    # The resolved recipe beside the pose file (docs/localize-your-photos.md, "Outputs").
+    recipe_file = ws.root / "poses_recipe.json"
+    assert recipe_file.is_file(), "no poses_recipe.json beside poses.txt"
+    assert_recipe(json.loads(recipe_file.read_text()), LOCALIZE_RECIPE, recipe_file.name)
 
 
 # ------------------------------------------------------------------ the tables
@@ -419,6 +480,11 @@ RUN_HERE: dict[str, RunHere] = {
     "python evaluate.py --checkpoint weights/a2gnn_official --data DATA_ROOT "
     "--dataset-entry megadepth --topk 1 --outlier-rates 0 0.25 0.5 0.75 1": RunHere(
         check_outlier_sweep, extra=("--no-progress",), needs=(CONVERT, COPY_DATASETS),
+        setup=add_fox_entry, slow=True, timeout=3600),
+    # Six network passes per query on the 17 fox queries, LO-RANSAC 100000 trials.
+    "python evaluate.py --checkpoint weights/a2gnn_official --data DATA_ROOT "
+    "--dataset-entry megadepth --recipe accurate": RunHere(
+        check_accurate_on_fox, extra=("--no-progress",), needs=(CONVERT, COPY_DATASETS),
         setup=add_fox_entry, slow=True, timeout=3600),
     "python evaluate.py --oracle --data ../shared/released_format/fox --topk 1 10": RunHere(
         check_oracle, extra=("--no-progress",)),
@@ -474,6 +540,14 @@ NOT_RUN = {
     # tests/test_distributed.py runs two such processes on 127.0.0.1.
     "python train.py --config configs/a2gnn_megadepth.yaml --workdir runs/a2gnn --coordinator 10.0.0.1:8476 --num-processes 2 --process-id 0": "needs a second host",
     "python train.py --config configs/a2gnn_megadepth.yaml --workdir runs/a2gnn --coordinator 10.0.0.1:8476 --num-processes 2 --process-id 1": "needs a second host",
+    # docs/training.md: the commands behind its figures. The configs' CLI path runs here
+    # (QUICK_TRAINING, the MegaDepth configs); these need the prepared real scenes and
+    # earlier weights from git history, or minutes of training.
+    "python train.py --config configs/synthetic_quick.yaml --workdir runs/quick15_float32 --set model.compute_dtype=float32": "a figure's 500-step run (minutes); QUICK_TRAINING runs the config",
+    "python train.py --config configs/synthetic_quick.yaml --workdir runs/quick15_bfloat16 --set model.compute_dtype=bfloat16": "a figure's 500-step run (minutes); QUICK_TRAINING runs the config",
+    "python -m a2gnn_jax.plot runs/quick15_float32 runs/quick15_bfloat16 --out docs/precision_curves.png": "needs the two runs above; writes a repository figure",
+    "python train.py --config configs/real_a2gnn.yaml --workdir runs/real_a2gnn --set train.init_from=A2GNN_2550": "needs the prepared real scenes and the weights of commit 8b3a631",
+    "python train.py --config configs/real_a2gnn.yaml --workdir runs/real_gomatch --set model=gomatch --set train.init_from=GOMATCH_2800 --set train.steps=2000 --set train.decay_steps=2000": "needs the prepared real scenes and the weights of commit b4e3af5",
 }
 
 TEST_COMMAND = "python -m pytest -q"
@@ -497,8 +571,13 @@ def test_commands_are_read_from_bash_blocks_only():
 
 
 def test_readme_has_the_commands_of_every_section():
+    # The README: the two set-up commands and photos -> map -> poses in three.
+    assert len(README_COMMANDS) >= 7, README_COMMANDS
+    assert TEST_COMMAND in README_COMMANDS
+    assert sum(command.startswith("python -m a2gnn_jax.map ") for command in README_COMMANDS) == 2
+    assert any(command.startswith("python -m a2gnn_jax.localize ") for command in README_COMMANDS)
     assert len(COMMANDS) >= 10, COMMANDS
-    for expected in (TEST_COMMAND, CONVERT, COPY_DATASETS, QUICK_TRAINING):
+    for expected in (CONVERT, COPY_DATASETS, QUICK_TRAINING):
         assert expected in COMMANDS, expected
 
 
@@ -540,7 +619,7 @@ def test_readme_test_command_is_what_ci_runs():
     (install,) = [line for line in ci_lines if line.startswith("python -m pip install")]
     readme_target = shlex.split("pip install -e '.[test]'")[-1]
     assert readme_target == shlex.split(install)[-1]
-    assert "pip install -e '.[test]'" in COMMANDS
+    assert "pip install -e '.[test]'" in README_COMMANDS
 
 
 def _run_case(command: str):
