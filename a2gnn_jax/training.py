@@ -30,6 +30,9 @@ import json
 import math
 import os
 import pathlib
+import re
+import socket
+import sys
 import time
 from typing import Any, Callable, Iterable, Mapping, NamedTuple, Optional, Sequence
 
@@ -65,6 +68,17 @@ DEVICE_KEYS = ("pts2d", "color2d", "mask2d", "pts3d", "color3d", "mask3d", "pts3
 
 class ConfigMismatchError(ConfigError):
     """A work directory holds a run with a different configuration."""
+
+
+class TrainingError(ValueError):
+    """The run's settings or data made training fail: its parameters stopped being finite,
+    or no step of it trained. Nothing of it is checkpointed or exported (a ValueError, so
+    train.py shows it as one line)."""
+
+
+class DistributedStartError(ValueError):
+    """The processes of a multi-process run could not be joined (bad, unresolvable or
+    unanswering coordinator)."""
 
 
 # --------------------------------------------------------------------------- state
@@ -190,6 +204,22 @@ def evaluated_params(state: TrainState) -> Any:
     """The parameters that validation ranks and the export ships: the moving average
     when the run keeps one, else the trained parameters."""
     return state.params if state.ema_params is None else state.ema_params
+
+
+def _tree_all_finite(tree: Any) -> jax.Array:
+    """() bool: every entry of every leaf is finite."""
+    leaves = jax.tree.leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves])) if leaves \
+        else jnp.asarray(True)
+
+
+@functools.lru_cache(maxsize=8)
+def finite_check(mesh: Mesh) -> Callable[[TrainState], jax.Array]:
+    """`check(state) -> () bool`: the parameters (and their moving average) are all
+    finite. Jitted, one reduction over the parameters, dispatched after every step and
+    read only at log points (no wait on the device in between)."""
+    return jax.jit(lambda state: _tree_all_finite((state.params, state.ema_params)),
+                   out_shardings=replicated(mesh))
 
 
 # ---------------------------------------------------------------------------- steps
@@ -754,9 +784,44 @@ def _progress(total: int, initial: int, enabled: bool):
                      dynamic_ncols=True)
 
 
+DEFAULT_DISTRIBUTED_TIMEOUT_S = 60   # how long process start-up waits for the others
+# HOST:PORT, HOST a name, an IPv4 address or a bracketed IPv6 address.
+_COORDINATOR = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9._-]*[A-Za-z0-9])?)"
+                          r":([0-9]{1,5})")
+
+
+def parse_coordinator(address: str, name: str = "--coordinator") -> tuple[str, int]:
+    """(host, port) of a coordinator address HOST:PORT; a ConfigError naming `name` and
+    the address when it is malformed or its port is outside 1..65535."""
+    match = _COORDINATOR.fullmatch(address) if isinstance(address, str) else None
+    if match is None or not 1 <= int(match.group(2)) <= 65535:
+        raise ConfigError(f"{name}={address!r}: expected HOST:PORT with a port in 1..65535 "
+                          "(10.0.0.1:8476, node0:8476, [::1]:8476)")
+    return match.group(1).strip("[]"), int(match.group(2))
+
+
+def _wait_for_coordinator(host: str, port: int, address: str, timeout_s: float) -> None:
+    """Returns once something accepts TCP connections at host:port (process 0's
+    coordination service); DistributedStartError after `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        remaining = deadline - time.monotonic()
+        try:
+            with socket.create_connection((host, port), timeout=max(0.1, min(2.0, remaining))):
+                return
+        except OSError as error:
+            if time.monotonic() + 0.25 >= deadline:
+                raise DistributedStartError(
+                    f"--coordinator={address}: nothing answered there within {timeout_s:g} s "
+                    f"({error}); process 0 serves it: is it running, and is the address "
+                    "reachable from this host? (--distributed-timeout sets the wait)") from None
+            time.sleep(0.25)
+
+
 def initialize_distributed(coordinator: Optional[str] = None,
                            num_processes: Optional[int] = None,
-                           process_id: Optional[int] = None) -> None:
+                           process_id: Optional[int] = None,
+                           timeout_s: int = DEFAULT_DISTRIBUTED_TIMEOUT_S) -> None:
     """Joins JAX's multi-process runtime (call before anything touches a device).
 
     With all three arguments: the coordinator's HOST:PORT (process 0 serves it), the
@@ -764,17 +829,45 @@ def initialize_distributed(coordinator: Optional[str] = None,
     finds in the environment (SLURM, Open MPI, Kubernetes, Cloud TPU, or JAX_COORDINATOR_
     ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID). CPU collectives (used when the devices
     are CPUs, as in the tests) go through gloo.
+
+    Fails fast: a malformed address is a ConfigError and an unresolvable host a
+    DistributedStartError at once; a line on stderr names the coordinator waited for; a
+    process other than 0 gives up with a DistributedStartError when nothing answers at
+    the address within `timeout_s` seconds; and every process then waits at most
+    `timeout_s` for the others to join (past it JAX ends the process with its own message).
     """
     given = [value is not None for value in (coordinator, num_processes, process_id)]
     if any(given) and not all(given):
         raise ConfigError("--coordinator, --num-processes and --process-id go together "
                           f"(got coordinator={coordinator!r}, num_processes={num_processes!r}, "
                           f"process_id={process_id!r})")
+    if isinstance(timeout_s, bool) or not isinstance(timeout_s, int) or timeout_s < 1:
+        raise ConfigError(f"--distributed-timeout={timeout_s!r}: expected an integer number of "
+                          "seconds >= 1")
     if num_processes is not None and not 0 <= process_id < num_processes:
         raise ConfigError(f"--process-id={process_id}: expected 0..{num_processes - 1}")
+    name, address = "--coordinator", coordinator
+    if address is None and os.environ.get("JAX_COORDINATOR_ADDRESS"):
+        name, address = "JAX_COORDINATOR_ADDRESS", os.environ["JAX_COORDINATOR_ADDRESS"]
+    if address is not None:
+        host, port = parse_coordinator(address, name)
+        try:
+            socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        except OSError as error:
+            raise DistributedStartError(f"{name}={address}: cannot resolve the host {host!r} "
+                                        f"({error})") from None
+    who = (f"process {process_id} of {num_processes}" if process_id is not None
+           else "this process")
+    where = (f"the coordinator at {address}" if address is not None
+             else "the processes the cluster's environment describes")
+    serving = " (served by this process)" if process_id == 0 else ""
+    print(f"{who}: waiting up to {timeout_s} s for {where}{serving}", file=sys.stderr,
+          flush=True)
+    if coordinator is not None and process_id != 0:
+        _wait_for_coordinator(host, port, coordinator, timeout_s)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
-                               process_id=process_id)
+                               process_id=process_id, initialization_timeout=timeout_s)
 
 
 def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bool = True,
@@ -843,23 +936,36 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
         bar = _progress(total, start, progress and is_main)
         batches = iter(train_loader)
         window_start, window_steps = time.perf_counter(), 0
+        all_finite = finite_check(mesh)
+        unchecked: list = []   # (step, the device's finite flag) since the last log point
         try:
             for step in range(start + 1, total + 1):
                 host_batch = next(batches)
                 state, step_metrics = train_step(
                     state, shard_batch(host_batch, mesh, process_local=True))
+                unchecked.append((step, all_finite(state)))
                 window_steps += 1
                 bar.update(1)
                 is_last = step == total
                 evaluate = step % train_config.eval_every == 0 or is_last
                 if step % train_config.log_every == 0 or is_last or evaluate:
+                    # Before anything is logged, validated or checkpointed.
+                    _stop_on_nonfinite(unchecked, manager)
+                    unchecked = []
+                    skipped_steps = int(jax.device_get(state.skipped_steps))
+                    if evaluate and skipped_steps == step:
+                        raise TrainingError(
+                            f"train: every step so far ({step}) was skipped, no batch had "
+                            "a sample with a finite loss and gradient (check data.npts, "
+                            "data.outlier_rate, train.rpthres and the data); the parameters "
+                            "are the untrained ones, nothing was checkpointed or exported")
                     values = {key: _json_number(value)
                               for key, value in jax.device_get(step_metrics).items()}
                     now = time.perf_counter()
                     row = {"step": step, **values, "lr": float(schedule(step - 1)),
                            "steps_per_s": window_steps / max(now - window_start, 1e-9),
                            "nonfinite_samples": int(jax.device_get(state.nonfinite_samples)),
-                           "skipped_steps": int(jax.device_get(state.skipped_steps)),
+                           "skipped_steps": skipped_steps,
                            "bad_samples": bad_samples + int(process_sum(
                                np.array([train_loader.skipped.total]))[0])}
                     window_start, window_steps = now, 0
@@ -903,6 +1009,22 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
         return TrainResult(final_step, best_step, best_value, params_dir, last_row)
     finally:
         manager.close()
+
+
+def _stop_on_nonfinite(unchecked: Sequence[tuple[int, jax.Array]], manager) -> None:
+    """Raises TrainingError naming the first step of `unchecked` ((step, finite flag)
+    pairs) after which the parameters were not finite."""
+    flags = jax.device_get([flag for _, flag in unchecked])
+    for (step, _), finite in zip(unchecked, flags):
+        if not bool(finite):
+            manager.wait_until_finished()
+            last = manager.latest_step()
+            kept = (f"the last checkpoint (step {last}) holds finite parameters" if last
+                    is not None else "no checkpoint was written")
+            raise TrainingError(
+                f"train step {step}: the parameters are no longer finite (NaN or inf); "
+                f"training stopped, {kept} and nothing was exported (lower train.lr, or "
+                "check train.clip_grad_norm and the data)")
 
 
 def _rank_value(row: dict, train_config) -> float:
