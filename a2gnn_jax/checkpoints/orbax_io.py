@@ -3,11 +3,17 @@
 Two kinds:
 
 * A parameter checkpoint (`save_params` / `restore_params`): one directory holding
-      params/       the parameter pytree (orbax StandardCheckpointer)
-      model.yaml    the ModelConfig, readable by `config.load_model_config`
-      extra.json    free JSON metadata (source file, hyper-parameters, ...)
+      params/             the parameter pytree (orbax StandardCheckpointer)
+      params.sha256.json  a sha256 digest of every parameter array (its dtype, shape
+                          and bytes), checked on every restore
+      model.yaml          the ModelConfig, readable by `config.load_model_config`
+      extra.json          free JSON metadata (source file, hyper-parameters, ...)
   The bundle is built in a hidden sibling directory and renamed into place, so a
   reader sees either the whole previous checkpoint or the whole new one, never a mix.
+  Non-finite parameters are refused on save and on restore; a restore whose arrays
+  differ from their digests names the checkpoint and the first differing parameter.
+  A checkpoint written before digests existed (no params.sha256.json) still restores,
+  with a one-line notice on stderr.
 * Training checkpoints (`make_checkpoint_manager`, `save_train_state`,
   `restore_latest`): numbered steps under one directory, each holding the train state
   pytree and the JSON state of the data iterator, kept as "the latest + the best
@@ -16,10 +22,12 @@ Two kinds:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import pathlib
 import shutil
+import sys
 import tempfile
 import uuid
 from typing import Any
@@ -29,12 +37,17 @@ import numpy as np
 import orbax.checkpoint as ocp
 import yaml
 
+from a2gnn_jax.checkpoints.torch_reader import CheckpointError
 from a2gnn_jax.config import ModelConfig, load_model_config, to_dict
 
 __all__ = [
     "MODEL_FILE",
     "PARAMS_DIR",
     "EXTRA_FILE",
+    "DIGEST_FILE",
+    "CheckpointError",
+    "leaf_digests",
+    "check_finite",
     "is_params_checkpoint",
     "save_params",
     "restore_params",
@@ -48,6 +61,8 @@ __all__ = [
 PARAMS_DIR = "params"
 MODEL_FILE = "model.yaml"
 EXTRA_FILE = "extra.json"
+DIGEST_FILE = "params.sha256.json"
+DIGEST_FORMAT = "a2gnn-jax parameter digests v1"
 _STATE_ITEM = "state"
 _DATA_STATE_ITEM = "data_state"
 
@@ -74,6 +89,110 @@ def _check_array_tree(tree, what: str) -> None:
                             f"{type(leaf).__name__}, not an array or number")
 
 
+def _leaf_name(key_path) -> str:
+    """'encoder/conv_in/kernel' for a leaf's key path (dict keys, sequence indices and
+    attribute names alike, so a tree and its orbax restore name their leaves the same)."""
+    parts = []
+    for key in key_path:
+        for attribute in ("key", "idx", "name"):
+            if hasattr(key, attribute):
+                parts.append(str(getattr(key, attribute)))
+                break
+        else:
+            parts.append(str(key))
+    return "/".join(parts)
+
+
+def _host_array(leaf) -> np.ndarray:
+    """A leaf as a C-contiguous host array of its own shape (0-d stays 0-d)."""
+    array = np.asarray(jax.device_get(leaf))
+    return array if array.flags.c_contiguous else array.copy(order="C")
+
+
+def _named_arrays(tree) -> list[tuple[str, np.ndarray]]:
+    """(name, host array) of every leaf, sorted by name."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return sorted(((_leaf_name(path), _host_array(leaf)) for path, leaf in leaves),
+                  key=lambda item: item[0])
+
+
+def _array_digest(array: np.ndarray) -> str:
+    digest = hashlib.sha256(f"{array.dtype.name}:{tuple(array.shape)};".encode())
+    digest.update(array.reshape(-1).view(np.uint8).data if array.size else b"")
+    return digest.hexdigest()
+
+
+def leaf_digests(tree: Any) -> dict[str, str]:
+    """Leaf name -> sha256 of its dtype name, shape and bytes (what `DIGEST_FILE` holds)."""
+    return {name: _array_digest(array) for name, array in _named_arrays(tree)}
+
+
+def _non_finite(array: np.ndarray) -> np.ndarray | None:
+    """The mask of non-finite values of a floating array (None for other dtypes)."""
+    if array.dtype.kind not in "fcV":
+        return None
+    try:
+        return ~np.isfinite(array)
+    except TypeError:         # a void / ml_dtypes integer type: nothing to check
+        return None
+
+
+def check_finite(tree: Any, where: str) -> None:
+    """Raises CheckpointError naming the first parameter with a NaN or infinite value."""
+    for name, array in _named_arrays(tree):
+        bad = _non_finite(array)
+        if bad is not None and bad.any():
+            index = tuple(int(i) for i in np.argwhere(bad)[0]) if array.ndim else ()
+            raise CheckpointError(
+                f"{where}: parameter '{name}' {array.dtype.name} {tuple(array.shape)} holds "
+                f"{int(bad.sum())} non-finite value(s), the first at {list(index)}: "
+                f"{array[index]!r}; refused")
+
+
+_UNVERIFIED_NOTICED: set[str] = set()
+
+
+def _verify_digests(directory: pathlib.Path, params: Any) -> None:
+    """Checks the restored `params` against `DIGEST_FILE` (a notice when there is none)."""
+    digest_path = directory / DIGEST_FILE
+    if not digest_path.is_file():
+        if str(directory) not in _UNVERIFIED_NOTICED:
+            _UNVERIFIED_NOTICED.add(str(directory))
+            print(f"notice: {directory}: no {DIGEST_FILE} (written before parameter digests); "
+                  "its parameters are loaded unverified", file=sys.stderr)
+        return
+    try:
+        stored = json.loads(digest_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"{digest_path}: not a readable digest file ({err})") from err
+    leaves = stored.get("leaves") if isinstance(stored, dict) else None
+    if (not isinstance(stored, dict) or stored.get("format") != DIGEST_FORMAT
+            or not isinstance(leaves, dict)):
+        found = stored.get("format") if isinstance(stored, dict) else type(stored).__name__
+        raise CheckpointError(f"{digest_path}: field 'format' is {found!r}, expected "
+                              f"{DIGEST_FORMAT!r} with a 'leaves' mapping")
+    actual = leaf_digests(params)
+    missing = sorted(set(leaves) - set(actual))
+    unlisted = sorted(set(actual) - set(leaves))
+    if missing or unlisted:
+        raise CheckpointError(
+            f"{directory}: the parameters in {PARAMS_DIR}/ are not those {DIGEST_FILE} lists "
+            f"(listed but not restored: {missing[:5]}; restored but not listed: {unlisted[:5]})")
+    differing = [name for name in sorted(leaves) if leaves[name] != actual[name]]
+    if differing:
+        raise CheckpointError(
+            f"{directory}: parameter '{differing[0]}' in {PARAMS_DIR}/ does not match its "
+            f"sha256 in {DIGEST_FILE} ({len(differing)} of {len(leaves)} parameters differ); "
+            "the checkpoint is corrupt or was changed after it was written")
+
+
+def _short(error: BaseException, limit: int = 300) -> str:
+    """The first line of an error, cut at `limit` characters (orbax's are JSON specs)."""
+    text = str(error).strip().splitlines()[0] if str(error).strip() else ""
+    text = f"{type(error).__name__}: {text}" if text else type(error).__name__
+    return text if len(text) <= limit else text[:limit] + " ..."
+
+
 # ------------------------------------------------------------------ parameter checkpoints
 
 def is_params_checkpoint(directory: str | pathlib.Path) -> bool:
@@ -83,15 +202,19 @@ def is_params_checkpoint(directory: str | pathlib.Path) -> bool:
 
 def save_params(directory: str | pathlib.Path, params: Any, model_config: ModelConfig,
                 extra: dict | None = None, *, overwrite: bool = False) -> pathlib.Path:
-    """Writes `params` (any pytree of arrays), the config and `extra` to `directory`.
+    """Writes `params` (any pytree of arrays), the config and `extra` to `directory`,
+    with the sha256 of every parameter array in `DIGEST_FILE`.
 
-    Refuses an existing non-empty `directory` unless `overwrite`; returns its absolute path.
+    Refuses an existing non-empty `directory` unless `overwrite`, and parameters holding
+    a NaN or infinity (CheckpointError naming the first); returns its absolute path.
     """
     directory = pathlib.Path(directory).absolute()
     if not isinstance(model_config, ModelConfig):
         raise TypeError(f"model_config must be a ModelConfig, got {type(model_config).__name__}")
     extra_text = _json_text(extra or {}, f"{directory}: extra")
     _check_array_tree(params, "params")
+    check_finite(params, f"{directory}: not written")
+    digests = leaf_digests(params)
     if directory.exists() and not directory.is_dir():
         raise FileExistsError(f"{directory}: exists and is not a directory")
     if _is_non_empty_dir(directory) and not overwrite:
@@ -111,6 +234,8 @@ def save_params(directory: str | pathlib.Path, params: Any, model_config: ModelC
         _drop_machine_paths(staging)
         (staging / MODEL_FILE).write_text(yaml.safe_dump(to_dict(model_config), sort_keys=False))
         (staging / EXTRA_FILE).write_text(extra_text + "\n")
+        (staging / DIGEST_FILE).write_text(_json_text(
+            {"format": DIGEST_FORMAT, "leaves": digests}, DIGEST_FILE) + "\n")
         _move_into_place(staging, directory)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
@@ -145,6 +270,10 @@ def restore_params(directory: str | pathlib.Path) -> tuple[Any, ModelConfig, dic
     """Reads a `save_params` checkpoint: (params, ModelConfig, extra).
 
     Arrays come back as they were saved: numpy arrays as numpy, jax arrays as jax arrays.
+    Raises CheckpointError (a ValueError) naming the checkpoint when orbax cannot read the
+    parameters, when one differs from its digest in `DIGEST_FILE` (the first such is
+    named) or when one holds a NaN or infinity. A checkpoint without `DIGEST_FILE`
+    (written before digests) loads with a one-line notice on stderr.
     """
     directory = pathlib.Path(directory).absolute()
     if not directory.is_dir():
@@ -163,8 +292,11 @@ def restore_params(directory: str | pathlib.Path) -> tuple[Any, ModelConfig, dic
     try:
         with ocp.StandardCheckpointer() as checkpointer:
             params = checkpointer.restore(directory / PARAMS_DIR)
-    except (OSError, ValueError, KeyError) as err:
-        raise ValueError(f"{directory / PARAMS_DIR}: cannot restore the parameters ({err})") from err
+    except Exception as err:  # noqa: BLE001 - any failure of orbax / tensorstore to read
+        raise CheckpointError(f"{directory / PARAMS_DIR}: cannot restore the parameters "
+                              f"({_short(err)})") from err
+    _verify_digests(directory, params)
+    check_finite(params, str(directory / PARAMS_DIR))
     return params, model_config, extra
 
 

@@ -14,7 +14,11 @@ keypoints are de-duplicated with `np.unique(axis=0)` (hence sorted lexicographic
 (x, y)), keeping the colour of the first occurrence; each image's observed points are tied
 to its keypoints by mutual nearest neighbours in pixels (`samples.align_database_points`).
 
-Bad input is reported by file, item, field and value: with `on_bad="raise"` as a
+Every stored value is checked before use: finite numbers (points, K, R, t, keypoints,
+colours, descriptors), ranges (a non-singular K with positive focal lengths and last row
+(0, 0, 1), rotations, positive integer image sizes), counts that agree (one colour and
+descriptor per keypoint) and ids that resolve (observed points, queries, retrieval
+lists). Bad input is reported by file, item, field and value: with `on_bad="raise"` as a
 `BadSampleError`; with `on_bad="skip"` the item is left out and counted in a `SkipCounter`.
 A file that cannot be read at all always raises.
 """
@@ -42,6 +46,7 @@ KEYPOINT_DIRS = {"SIFT1024": "SIFT1024", "sift": "SIFT1024",
 MIN_KEYPOINTS = 10
 _IMAGE_FIELDS = ("name", "K", "R", "t", "w", "h", "pts3d")
 _SINGULAR_CONDITION = 1e12
+_K_TOLERANCE = 1e-6             # max |K[2] - (0, 0, 1)|
 ROTATION_TOLERANCE = 1e-4       # max |R^T R - I| and |det R - 1| of a stored rotation
 
 
@@ -327,6 +332,19 @@ def _image_size(value, where: str, field: str) -> int:
     return int(value)
 
 
+def _check_finite_rows(values: np.ndarray, where: str, field: str) -> None:
+    """Raises naming the first row of `values` (n, c) that is not numbers or not finite."""
+    try:
+        numbers = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise BadSampleError(f"{where}: field {field} is not numeric ({err})") from err
+    finite = np.isfinite(numbers).all(axis=1)
+    if not finite.all():
+        row = int(np.argmin(finite))
+        raise BadSampleError(f"{where}: field {field} row {row} has non-finite values: "
+                             f"{numbers[row][:8].tolist()}")
+
+
 def _read_image(image_id, info, features: dict, lookup: _PointLookup, xyz: np.ndarray,
                 where: str, feature_path, load_descriptors: bool,
                 problems: _Problems) -> Optional[ImageRecord]:
@@ -343,6 +361,12 @@ def _read_image(image_id, info, features: dict, lookup: _PointLookup, xyz: np.nd
     if not np.isfinite(condition) or condition > _SINGULAR_CONDITION:
         raise BadSampleError(f"{where}: field K is singular (condition {condition:.3g}): "
                              f"{K.tolist()}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or np.abs(K[2] - (0.0, 0.0, 1.0)).max() > _K_TOLERANCE:
+        raise BadSampleError(f"{where}: field K is not an intrinsic matrix (positive focal "
+                             f"lengths, last row [0, 0, 1]): {K.tolist()}")
+    if not isinstance(fields["name"], str) or not fields["name"]:
+        raise BadSampleError(f"{where}: field name must be a non-empty string, got "
+                             f"{fields['name']!r}")
     R = _rotation(_matrix(fields["R"], (3, 3), where, "R"), where)
     t = _matrix(fields["t"], (3,), where, "t")
     width, height = _image_size(fields["w"], where, "w"), _image_size(fields["h"], where, "h")
@@ -366,6 +390,13 @@ def _read_image(image_id, info, features: dict, lookup: _PointLookup, xyz: np.nd
     if raw_colors.shape != (len(raw_keypoints), 3):
         raise BadSampleError(f"{feature_where}: field color has shape {raw_colors.shape}, "
                              f"expected ({len(raw_keypoints)}, 3)")
+    _check_finite_rows(raw_colors, feature_where, "color")
+    if load_descriptors:
+        raw_descriptors = np.asarray(feature["descs"])
+        if raw_descriptors.ndim != 2 or len(raw_descriptors) != len(raw_keypoints):
+            raise BadSampleError(f"{feature_where}: field descs has shape "
+                                 f"{raw_descriptors.shape}, expected ({len(raw_keypoints)}, D)")
+        _check_finite_rows(raw_descriptors, feature_where, "descs")
     keypoints, first = np.unique(raw_keypoints, axis=0, return_index=True)
     if len(keypoints) < MIN_KEYPOINTS:
         raise BadSampleError(f"{feature_where}: field kpts has {len(keypoints)} unique "

@@ -18,7 +18,10 @@ images, T keypoints tied to 3D points over all images):
 - `tie_point`     (T,) int32    row into the point arrays of the 3D point tied to it.
 
 No keypoint descriptor, no feature track and no untied keypoint is stored: the writer
-refuses any other array, and the reader any other array or header field. Images keep only
+refuses any other array, and the reader any other array or header field. Both check the
+content too (`validate`): finite coordinates, poses and keypoints, rotations that are
+rotations, cameras of a known COLMAP model with that model's number of parameters,
+indices in range and counts that agree; a `MapFormatError` names the file and field. Images keep only
 their keypoints tied to a 3D point (how the matcher sees a database image: those points
 projected into it), which is also what `prepare colmap` and `localize` compute from a
 COLMAP model and its images.
@@ -26,11 +29,13 @@ COLMAP model and its images.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import pathlib
 import tempfile
 import zipfile
+import zlib
 
 import numpy as np
 import pycolmap
@@ -39,6 +44,7 @@ from a2gnn_jax.data import colmap
 from a2gnn_jax.data.records import ImageRecord, Scene
 
 FORMAT = "a2gnn-map"
+ROTATION_TOLERANCE = 1e-4       # max |R^T R - I| and |det R - 1| of a stored rotation
 VERSION = 1
 FILE_NAME = "map.npz"
 HEADER_FIELDS = ("format", "version", "detection", "cameras", "image_names")
@@ -56,6 +62,10 @@ ARRAYS = {
     "tie_xy": (np.float32, (2,)),
     "tie_point": (np.int32, ()),
 }
+
+
+class MapFormatError(ValueError):
+    """A map file that breaks the format: the message names the file and the field."""
 
 
 @dataclasses.dataclass
@@ -174,56 +184,138 @@ def _arrays(map_file: MapFile) -> dict[str, np.ndarray]:
     return arrays
 
 
+@functools.lru_cache(maxsize=None)
+def camera_param_count(model: str) -> int | None:
+    """How many parameters a COLMAP camera model takes (None for an unknown model)."""
+    model_id = pycolmap.CameraModelId.__members__.get(str(model))
+    if model_id is None or model_id.value < 0:
+        return None
+    return len(pycolmap.Camera.create_from_model_id(0, model_id, 1.0, 1, 1).params)
+
+
+def _first_row(bad: np.ndarray) -> int:
+    """The first row holding a True of a per-value mask."""
+    return int(np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1))[0])
+
+
+def _check_finite(arrays: dict[str, np.ndarray], name: str, where: str) -> None:
+    array = arrays[name]
+    bad = ~np.isfinite(array)
+    if bad.any():
+        row = _first_row(bad)
+        raise MapFormatError(f"{where}: field '{name}' row {row} is not finite: "
+                             f"{array[row].tolist()} ({int(bad.reshape(len(bad), -1).any(axis=1).sum())}"
+                             " row(s) in all)")
+
+
+def _check_cameras(cameras, where: str) -> None:
+    if not isinstance(cameras, list):
+        raise MapFormatError(f"{where}: header field 'cameras' must be a list, got "
+                             f"{type(cameras).__name__}")
+    for index, camera in enumerate(cameras):
+        field = f"header field 'cameras[{index}]'"
+        if not isinstance(camera, dict) or sorted(camera) != sorted(CAMERA_FIELDS):
+            raise MapFormatError(f"{where}: {field} {camera!r}; expected the fields "
+                                 f"{CAMERA_FIELDS}")
+        count = camera_param_count(camera["model"]) if isinstance(camera["model"], str) else None
+        if count is None:
+            raise MapFormatError(f"{where}: {field} model {camera['model']!r} is not a COLMAP "
+                                 "camera model")
+        for size in ("width", "height"):
+            value = camera[size]
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise MapFormatError(f"{where}: {field} {size} must be a positive integer "
+                                     f"(pixels), got {value!r}")
+        params = camera["params"]
+        if (not isinstance(params, list) or any(
+                isinstance(v, bool) or not isinstance(v, (int, float)) for v in params)):
+            raise MapFormatError(f"{where}: {field} params must be a list of numbers, got "
+                                 f"{params!r}")
+        if len(params) != count:
+            raise MapFormatError(f"{where}: {field} params has {len(params)} values; the "
+                                 f"{camera['model']} model takes {count}: {params}")
+        if not np.all(np.isfinite(np.asarray(params, np.float64))):
+            raise MapFormatError(f"{where}: {field} params is not finite: {params}")
+
+
 def validate(arrays: dict[str, np.ndarray], header: dict, where: str) -> None:
-    """Raises ValueError naming the array or field that breaks the format."""
+    """Raises MapFormatError (a ValueError) naming the array or field that breaks the
+    format: names, dtypes and shapes, counts that agree, indices in range, finite values,
+    rotations, and cameras of a known model with its number of parameters."""
     unknown = sorted(set(arrays) - set(ARRAYS))
     missing = sorted(set(ARRAYS) - set(arrays))
     if unknown or missing:
-        raise ValueError(f"{where}: arrays {sorted(arrays)}; expected exactly {sorted(ARRAYS)} "
-                         f"(unknown {unknown}, missing {missing})")
+        raise MapFormatError(f"{where}: arrays {sorted(arrays)}; expected exactly "
+                             f"{sorted(ARRAYS)} (unknown {unknown}, missing {missing})")
     for name, (dtype, trailing) in ARRAYS.items():
         array = arrays[name]
         if array.dtype != dtype or array.ndim != 1 + len(trailing) or array.shape[1:] != trailing:
-            raise ValueError(f"{where}: array {name} is {array.dtype} {array.shape}; expected "
-                             f"{np.dtype(dtype).name} (n, {', '.join(map(str, trailing))})"
-                             .replace(", )", ")"))
+            raise MapFormatError(f"{where}: array {name} is {array.dtype} {array.shape}; "
+                                 f"expected {np.dtype(dtype).name} "
+                                 f"(n, {', '.join(map(str, trailing))})".replace(", )", ")"))
     if sorted(header) != sorted(HEADER_FIELDS):
-        raise ValueError(f"{where}: header fields {sorted(header)}; expected {sorted(HEADER_FIELDS)}")
+        raise MapFormatError(f"{where}: header fields {sorted(header)}; expected "
+                             f"{sorted(HEADER_FIELDS)}")
     if header["format"] != FORMAT:
-        raise ValueError(f"{where}: header format {header['format']!r}, expected {FORMAT!r}")
+        raise MapFormatError(f"{where}: header format {header['format']!r}, expected {FORMAT!r}")
     if header["version"] != VERSION:
-        raise ValueError(f"{where}: header version {header['version']!r}; this reader knows "
-                         f"version {VERSION}")
+        raise MapFormatError(f"{where}: header version {header['version']!r}; this reader "
+                             f"knows version {VERSION}")
     if not isinstance(header["detection"], dict) or \
             sorted(header["detection"]) != sorted(colmap.DETECTION_FIELDS):
-        raise ValueError(f"{where}: header detection {header['detection']!r}; expected the "
-                         f"fields {colmap.DETECTION_FIELDS}")
-    for index, camera in enumerate(header["cameras"]):
-        if not isinstance(camera, dict) or sorted(camera) != sorted(CAMERA_FIELDS):
-            raise ValueError(f"{where}: header cameras[{index}] {camera!r}; expected the fields "
-                             f"{CAMERA_FIELDS}")
-    num_points, num_images = len(arrays["point_ids"]), len(header["image_names"])
+        raise MapFormatError(f"{where}: header detection {header['detection']!r}; expected "
+                             f"the fields {colmap.DETECTION_FIELDS}")
+    _check_cameras(header["cameras"], where)
+    names = header["image_names"]
+    if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
+        raise MapFormatError(f"{where}: header field 'image_names' must be a list of "
+                             "non-empty strings")
+    if len(set(names)) != len(names):
+        repeated = sorted(n for n in set(names) if names.count(n) > 1)
+        raise MapFormatError(f"{where}: header field 'image_names' repeats {repeated[:5]}")
+    num_points, num_images = len(arrays["point_ids"]), len(names)
     for name in ("point_xyz", "point_rgb"):
         if len(arrays[name]) != num_points:
-            raise ValueError(f"{where}: {name} has {len(arrays[name])} rows for {num_points} points")
+            raise MapFormatError(f"{where}: {name} has {len(arrays[name])} rows for "
+                                 f"{num_points} points")
+    if len(np.unique(arrays["point_ids"])) != num_points:
+        raise MapFormatError(f"{where}: field 'point_ids' repeats an id")
     for name in ("image_camera", "image_R", "image_t"):
         if len(arrays[name]) != num_images:
-            raise ValueError(f"{where}: {name} has {len(arrays[name])} rows for {num_images} "
-                             f"image_names")
+            raise MapFormatError(f"{where}: {name} has {len(arrays[name])} rows for "
+                                 f"{num_images} image_names")
     camera = arrays["image_camera"]
     if num_images and (camera.min() < 0 or camera.max() >= len(header["cameras"])):
-        raise ValueError(f"{where}: image_camera values outside 0..{len(header['cameras']) - 1}")
+        row = int(np.flatnonzero((camera < 0) | (camera >= len(header["cameras"])))[0])
+        raise MapFormatError(f"{where}: field 'image_camera' row {row} is {int(camera[row])}, "
+                             f"outside 0..{len(header['cameras']) - 1}")
     offsets = arrays["tie_offsets"]
     num_ties = len(arrays["tie_xy"])
     if (len(offsets) != num_images + 1 or offsets[0] != 0 or offsets[-1] != num_ties
             or np.any(np.diff(offsets) < 0)):
-        raise ValueError(f"{where}: tie_offsets must rise from 0 to {num_ties} over "
-                         f"{num_images + 1} entries, got {offsets[:5].tolist()}...")
+        raise MapFormatError(f"{where}: tie_offsets must rise from 0 to {num_ties} over "
+                             f"{num_images + 1} entries, got {offsets[:5].tolist()}...")
     if len(arrays["tie_point"]) != num_ties:
-        raise ValueError(f"{where}: tie_point has {len(arrays['tie_point'])} rows for {num_ties} ties")
+        raise MapFormatError(f"{where}: tie_point has {len(arrays['tie_point'])} rows for "
+                             f"{num_ties} ties")
     tie_point = arrays["tie_point"]
     if num_ties and (tie_point.min() < 0 or tie_point.max() >= num_points):
-        raise ValueError(f"{where}: tie_point values outside 0..{num_points - 1}")
+        row = int(np.flatnonzero((tie_point < 0) | (tie_point >= num_points))[0])
+        raise MapFormatError(f"{where}: field 'tie_point' row {row} is {int(tie_point[row])}, "
+                             f"outside 0..{num_points - 1}")
+    for name in ("point_xyz", "image_R", "image_t", "tie_xy"):
+        _check_finite(arrays, name, where)
+    rotations = arrays["image_R"]
+    if num_images:
+        off = np.abs(np.einsum("nji,njk->nik", rotations, rotations) - np.eye(3)).max(axis=(1, 2))
+        det = np.abs(np.linalg.det(rotations) - 1.0)
+        bad = (off > ROTATION_TOLERANCE) | (det > ROTATION_TOLERANCE)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise MapFormatError(
+                f"{where}: field 'image_R' row {row} is not a rotation (max |R^T R - I| = "
+                f"{off[row]:.3g}, |det R - 1| = {det[row]:.3g}; tolerance "
+                f"{ROTATION_TOLERANCE:g}): {rotations[row].tolist()}")
 
 
 def write(path: str | pathlib.Path, map_file: MapFile) -> pathlib.Path:
@@ -264,16 +356,17 @@ def read(path: str | pathlib.Path) -> MapFile:
     try:
         with np.load(path, allow_pickle=False) as archive:
             arrays = {name: archive[name] for name in archive.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
-        raise ValueError(f"{path}: not a readable map file ({error})") from error
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error) as error:
+        raise MapFormatError(f"{path}: not a readable map file ({error})") from error
     if "header" not in arrays:
-        raise ValueError(f"{path}: no header array; not an {FORMAT} file")
+        raise MapFormatError(f"{path}: no header array; not an {FORMAT} file")
     try:
         header = json.loads(arrays["header"].tobytes().decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise ValueError(f"{path}: header is not UTF-8 JSON ({error})") from error
+        raise MapFormatError(f"{path}: header is not UTF-8 JSON ({error})") from error
     if not isinstance(header, dict):
-        raise ValueError(f"{path}: header is {type(header).__name__}, expected a JSON object")
+        raise MapFormatError(f"{path}: header is {type(header).__name__}, expected a JSON "
+                             "object")
     validate(arrays, header, str(path))
     return MapFile(detection=header["detection"], cameras=header["cameras"],
                    image_names=list(header["image_names"]),
