@@ -21,7 +21,7 @@ from typing import Any, Sequence
 import jax
 import numpy as np
 
-from a2gnn_jax import cli
+from a2gnn_jax import cli, outputs
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.checkpoints.torch_reader import TorchCheckpoint, read_checkpoint
 from a2gnn_jax.config import ConfigError, ModelConfig, load_model_config
@@ -29,6 +29,15 @@ from a2gnn_jax.config import ConfigError, ModelConfig, load_model_config
 ARCHITECTURES = ("a2gnn", "gomatch")
 # configs/ sits beside the package in the source tree (editable installs see it there).
 CONFIG_DIR = pathlib.Path(__file__).resolve().parent.parent / "configs"
+TOOL = "convert"
+# A parameter checkpoint (`orbax_io.save_params`), to recognise one made before the
+# ownership marker existed.
+CHECKPOINT_LAYOUT = outputs.Layout(
+    entries={orbax_io.PARAMS_DIR: outputs.ANY, orbax_io.MODEL_FILE: outputs.FILE,
+             orbax_io.EXTRA_FILE: outputs.FILE,
+             # the parameter digests of newer checkpoints
+             getattr(orbax_io, "DIGEST_FILE", "params.sha256.json"): outputs.FILE},
+    required=(orbax_io.PARAMS_DIR, orbax_io.MODEL_FILE))
 
 
 def model_config_path(architecture: str) -> pathlib.Path:
@@ -143,8 +152,17 @@ def _count_values(tree) -> tuple[int, int]:
 def convert_file(source: str | pathlib.Path, destination: str | pathlib.Path,
                  architecture: str = "auto", config_path: str | pathlib.Path | None = None,
                  overwrite: bool = False) -> dict:
-    """Converts `source` into an orbax directory `destination`; returns a summary dict."""
+    """Converts `source` into an orbax directory `destination`; returns a summary dict.
+
+    An existing `destination` is replaced only with `overwrite` and only when it is an
+    earlier parameter checkpoint (`outputs.OutputFolder`); it is never the source's folder.
+    """
     source = pathlib.Path(source).resolve()
+    target = outputs.OutputFolder(
+        destination, TOOL, flag="DST_DIR", overwrite=overwrite, layout=CHECKPOINT_LAYOUT,
+        inputs=[("SRC", source), ("--config", config_path)])
+    for note in target.check():
+        print(note, file=sys.stderr)
     checkpoint = read_checkpoint(source)
     detected = architecture == "auto"
     architecture, params, model_config = convert_checkpoint(checkpoint, architecture, config_path)
@@ -155,7 +173,9 @@ def convert_file(source: str | pathlib.Path, destination: str | pathlib.Path,
         "hyper_parameters": _jsonable(checkpoint.hyper_parameters),
         **_jsonable(training),
     }
-    written = orbax_io.save_params(destination, params, model_config, extra, overwrite=overwrite)
+    with target.staged() as staging:
+        orbax_io.save_params(staging, params, model_config, extra)
+    written = target.path.absolute()
     n_tensors, n_state_values = _count_values(checkpoint.state_dict)
     n_arrays, n_params = _count_values(params)
     return {
@@ -199,7 +219,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--config", default=None,
                         help="model YAML to use instead of configs/<arch>.yaml")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing non-empty destination")
+                        help="replace an existing destination that holds an earlier converted "
+                             "checkpoint (never a folder with other files)")
     args = parser.parse_args(argv)
     summary = convert_file(args.source, args.destination, args.arch, args.config,
                            args.overwrite)

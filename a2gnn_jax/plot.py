@@ -15,7 +15,14 @@ import math
 import pathlib
 import sys
 
-from a2gnn_jax import cli
+from a2gnn_jax import cli, outputs
+
+DEFAULT_NAME = "curves.png"
+
+
+def image_format(path: pathlib.Path) -> str:
+    """The image format matplotlib writes for `path` (its suffix; PNG without one)."""
+    return path.suffix.lstrip(".").lower() or "png"
 
 
 def read_metrics(path: pathlib.Path) -> list[dict]:
@@ -82,8 +89,9 @@ def plot_curves(workdir: pathlib.Path, out: pathlib.Path | None = None) -> pathl
         ax.legend(fontsize=8)
     fig.suptitle(str(workdir.name))
     fig.tight_layout()
-    out = out or workdir / "curves.png"
-    fig.savefig(out, dpi=110)
+    out = out or workdir / DEFAULT_NAME
+    outputs.write_file_atomically(out, lambda path: fig.savefig(path, dpi=110,
+                                                                format=image_format(out)))
     plt.close(fig)
     return out
 
@@ -132,7 +140,8 @@ def plot_comparison(workdirs: list[pathlib.Path], out: pathlib.Path) -> pathlib.
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    outputs.write_file_atomically(out, lambda path: fig.savefig(path, dpi=110,
+                                                                format=image_format(out)))
     plt.close(fig)
     return out
 
@@ -144,18 +153,29 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=pathlib.Path, default=None,
                         help="image to write (default WORKDIR/curves.png for one run; "
                              "required for several)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing image (only an image of the --out "
+                             "suffix's format)")
     args = parser.parse_args(argv)
     for workdir in args.workdirs:
         if not (workdir / "metrics.jsonl").exists():
             print(f"error: {workdir / 'metrics.jsonl'} not found", file=sys.stderr)
             return 2
-    if len(args.workdirs) == 1:
-        print(plot_curves(args.workdirs[0], args.out))
-        return 0
-    if args.out is None:
+    if len(args.workdirs) > 1 and args.out is None:
         print("error: --out FILE is required when comparing several runs", file=sys.stderr)
         return 2
-    print(plot_comparison(args.workdirs, args.out))
+    out = args.out or args.workdirs[0] / DEFAULT_NAME
+    try:
+        outputs.check_output_file(out, "plot", flag="--out", overwrite=args.overwrite,
+                                  inputs=[("WORKDIR", workdir / "metrics.jsonl")
+                                          for workdir in args.workdirs])
+    except outputs.OutputRefused as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if len(args.workdirs) == 1:
+        print(plot_curves(args.workdirs[0], out))
+    else:
+        print(plot_comparison(args.workdirs, out))
     return 0
 
 

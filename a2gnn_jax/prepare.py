@@ -16,8 +16,8 @@ from typing import Optional, Sequence
 import numpy as np
 import tqdm
 
-from a2gnn_jax.data import colmap
-from a2gnn_jax import cli
+from a2gnn_jax import cli, outputs
+from a2gnn_jax.data import colmap, gomatch_format
 from a2gnn_jax.cli import positive_int
 
 PIXEL_CONVENTION_HELP = (
@@ -75,7 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "released files; by default keypoints are undistorted to that K "
                          "through the COLMAP camera model")
     cm.add_argument("--overwrite", action="store_true",
-                    help="write into an existing, non-empty --out")
+                    help="add this scene to an existing --out that `prepare colmap` wrote "
+                         "(the scene's files replaced); a folder holding anything else is "
+                         "never written into")
     return parser
 
 
@@ -130,51 +132,87 @@ def summary_lines(scene, report: colmap.PrepareReport) -> list[str]:
     return lines
 
 
+TOOL = "prepare colmap"
+DATASET_LAYOUT = outputs.Layout(
+    entries={"datasets.yml": outputs.FILE,
+             "data_processed": {"*.npy": outputs.FILE,
+                                "scene_points3d": {"*.npy": outputs.FILE},
+                                "desc_cache": {"*": {"*.npy": outputs.FILE,
+                                                     "*.detection.json": outputs.FILE}}}},
+    required=("datasets.yml", "data_processed"))
+
+
+class _Unusable(Exception):
+    """The dataset would hold nothing a reader can use (exit 1, nothing written)."""
+
+
 def run_colmap(args: argparse.Namespace) -> int:
     out_dir: pathlib.Path = args.out
-    if out_dir.exists() and not out_dir.is_dir():
-        print(f"error: --out {out_dir} exists and is not a directory", file=sys.stderr)
+    for flag, path in (("--model", args.model), ("--images", args.images)):
+        if not path.is_dir():
+            print(f"error: {flag} {path}: no such folder", file=sys.stderr)
+            return 2
+    if args.max_keypoints < gomatch_format.MIN_KEYPOINTS:
+        print(f"error: --max-keypoints {args.max_keypoints}: the dataset reader skips images "
+              f"with fewer than {gomatch_format.MIN_KEYPOINTS} keypoints, so every image would "
+              f"be left out; give {gomatch_format.MIN_KEYPOINTS} or more (default 1024)",
+              file=sys.stderr)
         return 2
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not args.overwrite:
-        print(f"error: --out {out_dir} exists and is not empty; pass --overwrite to write "
-              f"into it", file=sys.stderr)
-        return 2
+    # --overwrite adds this scene to an earlier dataset of `prepare colmap` (its files
+    # replaced), staged as a copy: a folder of anything else is never written into.
+    target = outputs.OutputFolder(
+        out_dir, TOOL, flag="--out", overwrite=args.overwrite, layout=DATASET_LAYOUT,
+        merge=True, inputs=[("--model", args.model), ("--images", args.images),
+                            ("--queries", args.queries), ("--pairs", args.pairs)])
     try:
-        from a2gnn_jax.data import gomatch_format
-    except ImportError as error:
-        print(f"error: the released-format writer (a2gnn_jax.data.gomatch_format) is not "
-              f"available ({error})", file=sys.stderr)
+        for note in target.check():
+            print(note, file=sys.stderr)
+        options = options_from_args(args)
+    except (OSError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
         return 2
 
     scene_name = args.scene or default_scene_name(args.images)
-    options = options_from_args(args)
     colmap.quiet_pycolmap()
     scene, report = colmap.build_scene(
         args.model, args.images, scene_name, options,
         progress=lambda items: tqdm.tqdm(items, desc=f"{scene_name}: detecting", unit="image"))
+    if not scene.images:
+        print(f"error: --images {args.images}: none of the model's registered images could be "
+              f"read there ({len(report.missing_images)} missing or unreadable, "
+              f"{len(report.broken_images)} broken)", file=sys.stderr)
+        return 1
     if not scene.query_ids:
         print(f"error: scene {scene_name}: no usable query", file=sys.stderr)
         for line in summary_lines(scene, report):
             print(line, file=sys.stderr)
         return 1
-    out_dir.mkdir(parents=True, exist_ok=True)
     # Image names are relative to --images; the yml's data_dir is relative to the data root.
     data_dir = os.path.relpath(args.images.resolve(), out_dir.resolve())
-    yml_path = gomatch_format.write_released_format(out_dir, scene_name, [scene], args.split,
-                                                    data_dir=data_dir)
-    dataset_config = gomatch_format.read_dataset_config(yml_path, scene_name)
-    keypoint_file = (out_dir / dataset_config.data_processed_dir / "desc_cache"
-                     / gomatch_format.KEYPOINT_DIRS["SIFT1024"] / f"{scene_name}.npy")
-    colmap.write_detection_options(keypoint_file, options)
+    try:
+        with target.staged() as staging:
+            yml_path = gomatch_format.write_released_format(staging, scene_name, [scene],
+                                                            args.split, data_dir=data_dir)
+            dataset_config = gomatch_format.read_dataset_config(yml_path, scene_name)
+            keypoint_file = (staging / dataset_config.data_processed_dir / "desc_cache"
+                             / gomatch_format.KEYPOINT_DIRS["SIFT1024"] / f"{scene_name}.npy")
+            colmap.write_detection_options(keypoint_file, options)
+            # Reading the dataset back ties database points to detections as training
+            # will see them.
+            skipped = gomatch_format.SkipCounter()
+            loaded = gomatch_format.load_scenes(staging, dataset_config, args.split,
+                                                on_bad="skip", skipped=skipped)
+            if not any(loaded_scene.query_ids for loaded_scene in loaded):
+                raise _Unusable(f"scene {scene_name}: read back, no query is usable "
+                                f"({skipped.total} item(s) skipped by the reader: {skipped})")
+    except _Unusable as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     for line in summary_lines(scene, report):
         print(line)
-    # Reading the dataset back ties database points to detections as training will see them.
-    skipped = gomatch_format.SkipCounter()
-    loaded = gomatch_format.load_scenes(out_dir, dataset_config, args.split, on_bad="skip",
-                                        skipped=skipped)
     for line in tied_points_lines(loaded, skipped):
         print(line)
-    print(f"written to {out_dir} (dataset {scene_name!r} in {yml_path})")
+    print(f"written to {out_dir} (dataset {scene_name!r} in {out_dir / yml_path.name})")
     return 0
 
 

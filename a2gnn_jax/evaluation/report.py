@@ -14,6 +14,7 @@ import pathlib
 
 import numpy as np
 
+from a2gnn_jax import outputs
 from a2gnn_jax.evaluation.run import TIMING_METHOD
 from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings
 
@@ -21,15 +22,45 @@ OUTPUT_FILES = ("results.json", "results.md", "recall_curves.png", "auc_vs_outli
 
 
 # ----------------------------------------------------------------------------- output folder
+TOOL = "evaluate"
+
+
+def _owned(out_dir: pathlib.Path) -> set[str]:
+    """The OUTPUT_FILES of `out_dir` that an evaluation wrote: those its ownership marker
+    lists, or (results written before the marker existed) all of them when the folder
+    holds nothing else and results.json is one."""
+    owned = outputs.owned_entries(out_dir, TOOL)
+    if owned or outputs.read_marker(out_dir) is not None:
+        return owned
+    entries = {path.name for path in out_dir.iterdir()}
+    if "results.json" in entries and entries <= set(OUTPUT_FILES):
+        return entries
+    return set()
+
+
 def check_output_dir(out_dir, overwrite: bool) -> pathlib.Path:
-    """Refuses an output folder that already holds results, unless `overwrite`."""
+    """Refuses an output folder that already holds results, unless `overwrite`, and (even
+    with it) one whose results.json, results.md or plots an evaluation did not write.
+
+    Other files in the folder are left alone: only OUTPUT_FILES are ever written.
+    """
     out_dir = pathlib.Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
-        raise FileExistsError(f"{out_dir}: exists and is not a directory; choose another --out")
+        raise outputs.OutputRefused(f"--out {out_dir}: exists and is not a directory; choose "
+                                    f"another --out")
     existing = [name for name in OUTPUT_FILES if (out_dir / name).exists()]
-    if existing and not overwrite:
-        raise FileExistsError(f"{out_dir}: already holds {existing}; choose another --out or "
-                              "pass --overwrite")
+    if not existing:
+        return out_dir
+    owned = _owned(out_dir)
+    foreign = [name for name in existing if name not in owned]
+    if foreign:
+        raise outputs.OutputRefused(
+            f"--out {out_dir}: {', '.join(foreign)} was not written by an evaluation (no "
+            f"{outputs.MARKER} lists it); --overwrite replaces only an evaluation's own "
+            f"files, so choose another --out")
+    if not overwrite:
+        raise outputs.OutputRefused(f"--out {out_dir}: already holds {existing}; choose another "
+                                    f"--out or pass --overwrite")
     return out_dir
 
 
@@ -119,15 +150,20 @@ def write_results(results: dict, out_dir, overwrite: bool = False,
     out_dir = check_output_dir(out_dir, overwrite)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / "results.json", out_dir / "results.md"]
+    if plots:
+        paths.append(out_dir / "recall_curves.png")
+        if results.get("outlier_rate_runs"):
+            paths.append(out_dir / "auc_vs_outlier_rate.png")
+    # Recorded first: a run killed on the way leaves files a later --overwrite may replace.
+    outputs.record_files(out_dir, TOOL, [path.name for path in paths])
     _write_text_atomically(paths[0], json.dumps(results, indent=1, allow_nan=False))
     _write_text_atomically(paths[1], (
         f"# Evaluation results\n\n{results_table(results)}\n\n## Per scene\n\n"
         f"{per_scene_table(results)}\n\n{TIMING_METHOD}\n"))
-    if not plots:
-        return paths
-    paths.append(plot_recall_curves(results, out_dir / "recall_curves.png"))
-    if results.get("outlier_rate_runs"):
-        paths.append(plot_auc_vs_outlier_rate(results, out_dir / "auc_vs_outlier_rate.png"))
+    if plots:
+        plot_recall_curves(results, out_dir / "recall_curves.png")
+        if results.get("outlier_rate_runs"):
+            plot_auc_vs_outlier_rate(results, out_dir / "auc_vs_outlier_rate.png")
     return paths
 
 
@@ -154,7 +190,7 @@ def plot_recall_curves(results: dict, path, max_error_px: float = 20.0) -> pathl
     axes.grid(alpha=0.3)
     axes.legend(fontsize=7)
     figure.tight_layout()
-    figure.savefig(path, dpi=120)
+    outputs.write_file_atomically(path, lambda staging: figure.savefig(staging, dpi=120))
     plt.close(figure)
     return pathlib.Path(path)
 
@@ -178,7 +214,7 @@ def plot_auc_vs_outlier_rate(results: dict, path) -> pathlib.Path:
     axes[0].set_ylabel("AUC (%)")
     axes[0].legend(fontsize=7)
     figure.tight_layout()
-    figure.savefig(path, dpi=120)
+    outputs.write_file_atomically(path, lambda staging: figure.savefig(staging, dpi=120))
     plt.close(figure)
     return pathlib.Path(path)
 

@@ -13,17 +13,14 @@ above with the poses `localize` wrote.
 from __future__ import annotations
 
 import argparse
-import os
 import pathlib
-import shutil
 import sys
-import tempfile
 from typing import Optional, Sequence
 
 import numpy as np
 import tqdm
 
-from a2gnn_jax import cli, viz
+from a2gnn_jax import cli, outputs, viz
 from a2gnn_jax.cli import positive_int
 from a2gnn_jax.data import colmap
 from a2gnn_jax.map import build, mapfile
@@ -131,41 +128,74 @@ def size_lines(map_dir: pathlib.Path, database: Optional[pathlib.Path]) -> list[
     return lines
 
 
-def _refuse_existing(path: pathlib.Path, flag: str, overwrite: bool) -> Optional[str]:
-    """The error message for an existing, non-empty `path` without --overwrite."""
-    if path.exists() and not path.is_dir():
-        return f"{flag} {path} exists and is not a folder"
-    if path.is_dir() and any(path.iterdir()) and not overwrite:
-        return f"{flag} {path} exists and is not empty; pass --overwrite to replace it"
-    return None
+MAP_LAYOUT = outputs.Layout(
+    entries={"sparse": {"0": {"*.bin": outputs.FILE, "*.txt": outputs.FILE}},
+             mapfile.FILE_NAME: outputs.FILE, TOP_VIEW: outputs.FILE, HELD_OUT: outputs.FILE},
+    required=("sparse", mapfile.FILE_NAME))
+WORK_LAYOUT = outputs.Layout(
+    entries={build.DATABASE_NAME: outputs.FILE, f"{build.DATABASE_NAME}-*": outputs.FILE,
+             "sparse": outputs.ANY},
+    required=(build.DATABASE_NAME,))
+BUILD_TOOL, WORK_TOOL = "map build", "map build (work folder)"
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _print_notes(notes: Sequence[str]) -> None:
+    for note in notes:
+        print(note, file=sys.stderr)
 
 
-def _replace_folder(staging: pathlib.Path, target: pathlib.Path) -> None:
-    """Moves the finished `staging` folder to `target`, the old `target` removed after."""
-    old = None
-    if target.exists():
-        old = pathlib.Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
-        os.replace(target, old / target.name)
-    os.replace(staging, target)
-    if old is not None:
-        shutil.rmtree(old)
+def _check_keypoints(max_keypoints: int) -> None:
+    if max_keypoints < build.MIN_KEYPOINTS:
+        raise ValueError(f"--max-keypoints {max_keypoints}: localize accepts a pose with "
+                         f"{build.MIN_KEYPOINTS} inliers at the least, so map photos and "
+                         f"queries need at least {build.MIN_KEYPOINTS} keypoints (default "
+                         f"1024)")
+
+
+def _check_ties(map_file: mapfile.MapFile, flag: str, path: pathlib.Path) -> list[str]:
+    """Refuses a map no query could localise against; returns warnings on its weak photos."""
+    if map_file.num_images == 0:
+        raise ValueError(f"{flag} {path}: no registered photo could be read, the map would "
+                         f"be empty")
+    ties = np.diff(map_file.tie_offsets)
+    weak = [name for name, count in zip(map_file.image_names, ties)
+            if count < build.MIN_KEYPOINTS]
+    if len(weak) == len(ties):
+        raise ValueError(f"{flag} {path}: every map photo has fewer than {build.MIN_KEYPOINTS} "
+                         f"keypoints tied to 3D points (at most {ties.max()}), too few to "
+                         f"localise a query (raise --max-keypoints)")
+    return [f"warning: {len(weak)} map photo(s) have fewer than {build.MIN_KEYPOINTS} tied "
+            f"keypoints: {', '.join(weak[:10])}"] if weak else []
+
+
+def _left_out_lines(report: colmap.PrepareReport) -> list[str]:
+    """One warning per registered photo the map file left out (missing or broken file)."""
+    lines = [f"warning: left out of the map: {name}: {reason}"
+             for name, reason in report.broken_images.items()]
+    lines += [f"warning: left out of the map: {name}: file missing or unreadable"
+              for name in report.missing_images]
+    if lines:
+        lines.append(f"warning: {len(lines)} registered photo(s) left out of the map file")
+    return lines
+
+
+class _BuildFailed(Exception):
+    """A build that produced nothing usable (exit 1; the staged output is discarded)."""
 
 
 def run_build(args: argparse.Namespace) -> int:
     out: pathlib.Path = args.out
-    work: pathlib.Path = args.work or out.with_name(f"{out.name}-work")
-    for path, flag in ((out, "--out"), (work, "--work")):
-        message = _refuse_existing(path, flag, args.overwrite)
-        if message:
-            print(f"error: {message}", file=sys.stderr)
-            return 2
+    work_path: pathlib.Path = args.work or out.with_name(f"{out.name}-work")
+    target = outputs.OutputFolder(out, BUILD_TOOL, flag="--out", overwrite=args.overwrite,
+                                  inputs=[("--images", args.images), ("--work", work_path)],
+                                  layout=MAP_LAYOUT)
+    work = outputs.WorkFolder(work_path, WORK_TOOL, flag="--work", overwrite=args.overwrite,
+                              inputs=[("--images", args.images), ("--out", out)],
+                              layout=WORK_LAYOUT)
     try:
+        _check_keypoints(args.max_keypoints)
+        _print_notes(target.check())
+        work.check()
         options = build.BuildOptions(camera_model=args.camera_model,
                                      camera_mode=args.camera_mode, matching=args.matching,
                                      exhaustive_max_images=args.exhaustive_max,
@@ -181,57 +211,83 @@ def run_build(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    for name, reason in unreadable.items():
+        print(f"warning: skipped {name}: {reason}")
     print(f"{len(mapped)} photos to reconstruct from {args.images}"
           + (f" ({len(held_out)} held out)" if held_out else "")
           + (f"; {len(unreadable)} unreadable file(s) skipped" if unreadable else ""))
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    staging.chmod(0o777 & ~_umask())      # mkdtemp's folder is private; MAP should not be
-    if work.exists():
-        shutil.rmtree(work)
+    work.create()
     try:
-        try:
-            model, report = build.run_sfm(args.images, mapped, unreadable, work, options,
-                                          show_progress=not args.no_progress)
-        except ValueError as error:
-            print(f"error: {error}", file=sys.stderr)
-            return 1
-        for line in build.summary_lines(report):
-            print(line)
-        (staging / MODEL_DIR).mkdir(parents=True)
-        model.write(str(staging / MODEL_DIR))
-        map_file, prepare_report = mapfile.export_model(
-            staging / MODEL_DIR, args.images, detection_of(args),
-            progress=None if args.no_progress else
-            (lambda items: tqdm.tqdm(items, desc="map file: detecting", unit="image")))
-        mapfile.write(staging / mapfile.FILE_NAME, map_file)
-        if held_out:
-            (staging / HELD_OUT).write_text("".join(f"{name}\n" for name in held_out))
-        write_top_view(map_file, staging / TOP_VIEW,
-                       title=f"{out.name}: {len(report.registered)} cameras, "
-                             f"{report.num_points} points")
-        lines = size_lines(staging, work / build.DATABASE_NAME)
-        _replace_folder(staging, out)
+        with target.staged() as staging:
+            try:
+                model, report = build.run_sfm(args.images, mapped, list(unreadable), work.path,
+                                              options, show_progress=not args.no_progress)
+            except ValueError as error:
+                raise _BuildFailed(str(error)) from None
+            for line in build.summary_lines(report):
+                print(line)
+            (staging / MODEL_DIR).mkdir(parents=True)
+            model.write(str(staging / MODEL_DIR))
+            map_file, prepare_report = mapfile.export_model(
+                staging / MODEL_DIR, args.images, detection_of(args),
+                progress=None if args.no_progress else
+                (lambda items: tqdm.tqdm(items, desc="map file: detecting", unit="image")))
+            for line in _left_out_lines(prepare_report):
+                print(line)
+            try:
+                for line in _check_ties(map_file, "--images", args.images):
+                    print(line)
+            except ValueError as error:
+                raise _BuildFailed(str(error)) from None
+            mapfile.write(staging / mapfile.FILE_NAME, map_file)
+            if held_out:
+                (staging / HELD_OUT).write_text("".join(f"{name}\n" for name in held_out))
+            write_top_view(map_file, staging / TOP_VIEW,
+                           title=f"{out.name}: {len(report.registered)} cameras, "
+                                 f"{report.num_points} points")
+            lines = size_lines(staging, work.path / build.DATABASE_NAME)
+    except _BuildFailed as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    except outputs.OutputRefused as error:      # something arrived in --out meanwhile
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     finally:
-        if staging.exists():
-            shutil.rmtree(staging)
-        if not args.keep_work and work.exists():
-            shutil.rmtree(work)
+        if not args.keep_work:
+            _print_notes(work.remove())
     for line in lines:
         print(line)
     print(f"written to {out}: {MODEL_DIR}, {mapfile.FILE_NAME}, {TOP_VIEW}"
           + (f", {HELD_OUT}" if held_out else "")
-          + (f"; work folder kept in {work}" if args.keep_work else ""))
+          + (f"; work folder kept in {work.path}" if args.keep_work else ""))
     return 0
+
+
+def _is_map_file(path: pathlib.Path) -> bool:
+    try:
+        mapfile.read(path)
+    except ValueError:
+        return False
+    return True
 
 
 def run_export(args: argparse.Namespace) -> int:
     target = args.out / mapfile.FILE_NAME
-    existing = [path for path in (target, args.out / TOP_VIEW) if path.exists()]
-    if existing and not args.overwrite:
-        print(f"error: {', '.join(map(str, existing))} exist(s); pass --overwrite to replace",
-              file=sys.stderr)
+    top_view = args.out / TOP_VIEW
+    try:
+        _check_keypoints(args.max_keypoints)
+        outputs.check_apart_from_inputs(args.out, "--out", [("--images", args.images),
+                                                            ("--model", args.model)],
+                                        relations=("is", "is inside"))
+        if args.out.exists() and not args.out.is_dir():
+            raise outputs.OutputRefused(f"--out {args.out} is a file, not a folder")
+        outputs.check_output_file(target, "map export", flag="--out", overwrite=args.overwrite,
+                                  kind="a2gnn map file", recognise=_is_map_file)
+        outputs.check_output_file(top_view, "map export", flag="--out",
+                                  overwrite=args.overwrite)
+    except (OSError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
         return 2
     colmap.quiet_pycolmap()
     try:
@@ -242,11 +298,17 @@ def run_export(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    if report.missing_images:
-        print(f"left out {len(report.missing_images)} registered image(s) whose file is missing "
-              f"or unreadable: {', '.join(report.missing_images[:10])}")
+    for line in _left_out_lines(report):
+        print(line)
+    try:
+        for line in _check_ties(map_file, "--images", args.images):
+            print(line)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     mapfile.write(target, map_file)
-    write_top_view(map_file, args.out / TOP_VIEW, title=f"{args.model}")
+    outputs.write_file_atomically(
+        top_view, lambda path: write_top_view(map_file, path, title=f"{args.model}"))
     ties = np.diff(map_file.tie_offsets)
     print(f"{map_file.num_images} images, {len(map_file.point_ids)} 3D points, tied keypoints "
           f"per image median {np.median(ties):.0f}; {target}: "
@@ -257,17 +319,18 @@ def run_export(args: argparse.Namespace) -> int:
 
 def run_view(args: argparse.Namespace) -> int:
     from a2gnn_jax.localize import read_poses   # deferred: imports the network code
-    if args.out.exists() and not args.overwrite:
-        print(f"error: --out {args.out} exists; pass --overwrite to replace it", file=sys.stderr)
-        return 2
     try:
+        outputs.check_output_file(args.out, "map view", flag="--out", overwrite=args.overwrite,
+                                  inputs=[("--map", mapfile.resolve_path(args.map)),
+                                          ("--poses", args.poses)])
         map_file = mapfile.read(args.map)
         poses = read_poses(args.poses) if args.poses else {}
     except (OSError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    write_top_view(map_file, args.out, poses,
-                   title=f"{args.map}" + (f" + {len(poses)} poses of {args.poses}" if poses else ""))
+    title = f"{args.map}" + (f" + {len(poses)} poses of {args.poses}" if poses else "")
+    outputs.write_file_atomically(args.out,
+                                  lambda path: write_top_view(map_file, path, poses, title))
     print(args.out)
     return 0
 

@@ -15,7 +15,6 @@ import time
 from typing import Optional, Sequence
 
 import cv2
-import numpy as np
 import pycolmap
 import tqdm
 
@@ -26,6 +25,9 @@ CAMERA_MODES = ("single", "per-image")
 # Fewer photos cannot make a model worth localising against (COLMAP needs two to start).
 MIN_IMAGES = 3
 DATABASE_NAME = "database.db"
+# Keypoints per photo below which no query can be localised: `localize` accepts a pose
+# with 8 inliers at the least (MIN_INLIERS, its default acceptance rule).
+MIN_KEYPOINTS = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,18 +109,26 @@ class SfmReport:
         return [name for name in self.images if name not in registered]
 
 
-def readable_images(image_dir: pathlib.Path) -> tuple[list[str], list[str]]:
-    """Image files under `image_dir` (by suffix, recursive, sorted) that decode, and those
-    that do not."""
-    readable, unreadable = [], []
+def readable_images(image_dir: pathlib.Path) -> tuple[list[str], dict[str, str]]:
+    """Image files under `image_dir` (by suffix, recursive, sorted) that decode in full, and
+    those that do not (name -> reason: a truncated file decodes only in part)."""
+    readable, unreadable = [], {}
     for name in colmap.list_image_files(image_dir):
+        try:
+            colmap.check_image_complete(image_dir / name)
+        except colmap.BrokenImageError:
+            unreadable[name] = "truncated or corrupt image file"
+            continue
         image = cv2.imread(str(image_dir / name), cv2.IMREAD_REDUCED_GRAYSCALE_8)
-        (readable if image is not None and image.size else unreadable).append(name)
+        if image is not None and image.size:
+            readable.append(name)
+        else:
+            unreadable[name] = "not a readable image"
     return readable, unreadable
 
 
-def check_photos(image_dir: pathlib.Path) -> tuple[list[str], list[str]]:
-    """The readable photos of `image_dir` and the unreadable files.
+def check_photos(image_dir: pathlib.Path) -> tuple[list[str], dict[str, str]]:
+    """The readable photos of `image_dir` and the unreadable files (name -> reason).
 
     Raises:
       FileNotFoundError: no such folder; ValueError: fewer than `MIN_IMAGES` readable.
@@ -127,7 +137,7 @@ def check_photos(image_dir: pathlib.Path) -> tuple[list[str], list[str]]:
         raise FileNotFoundError(f"--images {image_dir}: no such folder")
     readable, unreadable = readable_images(image_dir)
     if len(readable) < MIN_IMAGES:
-        detail = f" ({len(unreadable)} unreadable: {', '.join(unreadable[:5])})" \
+        detail = f" ({len(unreadable)} unreadable: {', '.join(list(unreadable)[:5])})" \
             if unreadable else ""
         raise ValueError(f"--images {image_dir}: {len(readable)} readable photo(s){detail}; "
                          f"a map needs at least {MIN_IMAGES}")
