@@ -418,6 +418,7 @@ class WorkFolder:
         self.path = pathlib.Path(path)
         self.tool, self.flag, self.inputs = tool, flag, tuple(inputs)
         self.overwrite, self.layout = overwrite, layout
+        self.marker_tool = f"{tool} (work folder)"     # not mistaken for the tool's output
         self.created = False
 
     def check(self) -> None:
@@ -430,14 +431,15 @@ class WorkFolder:
         if not path.is_dir() or not any(path.iterdir()):
             return
         try:
-            foreign = foreign_entries(path, tool, self.layout, marker_lists_entries=False)
+            foreign = foreign_entries(path, self.marker_tool, self.layout,
+                                      marker_lists_entries=False)
         except OutputRefused as error:
             raise OutputRefused(f"{flag} {error}") from None
         if foreign:
             raise OutputRefused(
-                f"{flag} {path} holds {_listed(foreign)}, which {tool} did not write; the "
+                f"{flag} {path} holds {_listed(foreign)}, which {tool} did not write; its "
                 f"work folder must be new or empty (--overwrite does not clear a folder "
-                f"{tool} did not make): choose another --work")
+                f"{tool} did not make): choose another {flag}")
         if not self.overwrite:
             raise OutputRefused(f"{flag} {path} holds an earlier work folder of {tool}; pass "
                                 f"--overwrite to replace it")
@@ -450,7 +452,7 @@ class WorkFolder:
         else:
             self.path.mkdir(parents=True)
             self.created = True
-        write_marker(self.path, self.tool, [])
+        write_marker(self.path, self.marker_tool, [])
         return self.path
 
     def _remove_own_entries(self) -> list[str]:

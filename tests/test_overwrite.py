@@ -581,3 +581,21 @@ def test_work_folder_made_by_the_tool_is_removed_one_given_is_kept(tmp_path):
     notes = work.remove()
     assert given.is_dir() and [path.name for path in given.iterdir()] == ["arrived.txt"]
     assert "arrived.txt" in notes[0]
+
+
+def test_kept_work_folder_is_replaced_only_with_overwrite(tmp_path):
+    kept = outputs.WorkFolder(tmp_path / "work", "map build", flag="--work",
+                              layout=map_cli.WORK_LAYOUT)
+    kept.create()
+    (kept.path / build.DATABASE_NAME).write_bytes(b"db")      # --keep-work: not removed
+    again = outputs.WorkFolder(tmp_path / "work", "map build", flag="--work",
+                               layout=map_cli.WORK_LAYOUT)
+    with pytest.raises(outputs.OutputRefused, match="earlier work folder of map build; pass"):
+        again.check()
+    again.overwrite = True
+    again.create()
+    assert sorted(path.name for path in again.path.iterdir()) == [outputs.MARKER]
+    # A work folder is not a map: `--out` of it is refused even with --overwrite.
+    with pytest.raises(outputs.OutputRefused, match=r"is an output of map build \(work folder\)"):
+        outputs.OutputFolder(tmp_path / "work", "map build", flag="--out", overwrite=True,
+                             layout=map_cli.MAP_LAYOUT).check()

@@ -136,7 +136,7 @@ WORK_LAYOUT = outputs.Layout(
     entries={build.DATABASE_NAME: outputs.FILE, f"{build.DATABASE_NAME}-*": outputs.FILE,
              "sparse": outputs.ANY},
     required=(build.DATABASE_NAME,))
-BUILD_TOOL, WORK_TOOL = "map build", "map build (work folder)"
+BUILD_TOOL = "map build"
 
 
 def _print_notes(notes: Sequence[str]) -> None:
@@ -189,7 +189,7 @@ def run_build(args: argparse.Namespace) -> int:
     target = outputs.OutputFolder(out, BUILD_TOOL, flag="--out", overwrite=args.overwrite,
                                   inputs=[("--images", args.images), ("--work", work_path)],
                                   layout=MAP_LAYOUT)
-    work = outputs.WorkFolder(work_path, WORK_TOOL, flag="--work", overwrite=args.overwrite,
+    work = outputs.WorkFolder(work_path, BUILD_TOOL, flag="--work", overwrite=args.overwrite,
                               inputs=[("--images", args.images), ("--out", out)],
                               layout=WORK_LAYOUT)
     try:
