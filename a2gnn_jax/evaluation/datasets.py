@@ -103,7 +103,7 @@ def synthetic_dataset(num_queries: int = 6, seed: int = 0, **config_overrides) -
 
 # ----------------------------------------------------------------------------- demo scene
 # The real scene shipped with the package (`a2gnn_jax/demo/README.md` gives its source,
-# licence and the commands that made it): what `python evaluate.py` runs by default.
+# licence and the commands that made it): a real benchmark that needs no download.
 DEMO_PACKAGE = "a2gnn_jax"
 DEMO_FILE = "demo/cyprus_arch.npz"
 DEMO_FORMAT_VERSION = 1
