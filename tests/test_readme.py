@@ -334,8 +334,10 @@ def check_parity(ws: Workspace, done: Completed) -> None:
 def check_datasets_copy(ws: Workspace, done: Completed) -> None:
     copied = ws.root / "DATA_ROOT/datasets.yml"
     assert copied.read_bytes() == (REPO_ROOT / "configs/datasets.yml").read_bytes()
-    claimed = re.search(r"(\d+) / (\d+) / (\d+)\s+MegaDepth scenes", README.read_text())
-    assert claimed, "README no longer states the MegaDepth split sizes"
+    # The doc that gives the copy command states the split sizes.
+    guide = REPO_ROOT / "docs/getting-started.md"
+    claimed = re.search(r"(\d+) / (\d+) / (\d+)\s+MegaDepth scenes", guide.read_text())
+    assert claimed, f"{guide.name} no longer states the MegaDepth split sizes"
     splits = yaml.safe_load(copied.read_text())["megadepth"]["splits"]
     sizes = [len(set(splits[name])) for name in ("train", "val", "test")]
     assert sizes == [int(number) for number in claimed.groups()]
