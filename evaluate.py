@@ -1,26 +1,30 @@
 """Localisation benchmark of A2-GNN / GoMatch checkpoints (the reference's benchmark protocol).
 
     python evaluate.py --checkpoint CKPT [--checkpoint CKPT2 ...] --data DATASET
-        [--topk 1 10] [--merge after|mutual|before|best] [--retrieval-rank 1]
-        [--outlier-rates 0 0.25 0.5 0.75 1]
-        [--or-threshold 0.5] [--pose-solver ap3p|colmap|poselib] [--ransac-iterations N]
-        [--refine-pose | --no-refine-pose]
+        [--recipe reference|default|accurate] [--topk 1 10] [--merge after|mutual|before|best]
+        [--retrieval-rank 1] [--outlier-rates 0 0.25 0.5 0.75 1]
+        [--match-threshold 0.5] [--pose-solver ap3p|colmap|poselib] [--ransac-iterations N]
+        [--refine-pose | --no-refine-pose] [--query-rolls DEG ...] [--prune-query K]
         [--oracle] [--sift] [--out DIR] [--overwrite]
 
 CKPT: our orbax parameter directory or a reference `.ckpt`. DATASET: a folder in the
-released GoMatch format holding its `datasets.yml` (all scenes of `--split`), or
-`synthetic`. `--or-threshold 0` keeps every mutual-assignment pair (no outlier rejection).
-The PnP-RANSAC is the reference's (OpenCV AP3P, 1000 iterations) unless `--pose-solver
-colmap` asks for COLMAP's LO-RANSAC with 10000 trials (what hloc localises with); its
-poses are then refined by guided matching (`a2gnn_jax/refinement.py`) unless
-`--no-refine-pose`.
+released GoMatch format holding its `datasets.yml` (all scenes of `--split`), `demo` (the
+real scene shipped with the package: cyprus_arch, 10 photos no training or checkpoint
+choice saw, `a2gnn_jax/demo/README.md`) or `synthetic` (the built-in synthetic benchmark). The test-time choices are a named recipe (`a2gnn_jax/inference/recipe.py`),
+by default `reference`: the papers' evaluation (top-1, matches merged "after", OpenCV
+AP3P PnP-RANSAC with 1000 iterations, no refinement); `--recipe accurate` the best
+held-out accuracy (query rolls, pruning, COLMAP's LO-RANSAC with 100000 trials, guided
+refinement). Each recipe flag overrides one field; `--topk` may list several runs.
+`--match-threshold 0` (alias `--or-threshold`) keeps every mutual-assignment pair (no
+outlier rejection).
 With checkpoints, an oracle row (ground-truth matches) and, when the dataset has
 descriptors, a SIFT mutual-nearest-neighbour row are added (`--no-baselines` drops them);
-`--oracle` / `--sift` ask for them alone. Writes results.json, results.md and PNG plots
-under --out (refusing existing results unless --overwrite) and prints the table.
+`--oracle` / `--sift` ask for them alone; every row is solved by the same recipe. Writes
+results.json (each run with its resolved recipe), results.md and PNG plots under --out
+(refusing existing results unless --overwrite) and prints the table.
 
 With no arguments: the shipped weights (weights/a2gnn/, and weights/gomatch/ if present)
-on the built-in synthetic benchmark.
+on the demo scene, top-1, with the oracle and SIFT rows beside them.
 """
 from __future__ import annotations
 
@@ -29,7 +33,7 @@ import dataclasses
 import pathlib
 import sys
 
-from a2gnn_jax import cli, merging
+from a2gnn_jax import cli
 
 # The shipped weights live in the repository, wherever the command is run from.
 REPO_ROOT = pathlib.Path(__file__).resolve().parent
@@ -41,27 +45,16 @@ def parse_args(argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", action="append", default=[],
                         help="orbax directory or reference .ckpt (repeatable)")
-    parser.add_argument("--data", help="released-format folder with datasets.yml, or 'synthetic'")
+    parser.add_argument("--data", help="released-format folder with datasets.yml, 'demo' (the "
+                                       "real scene shipped with the package) or 'synthetic'")
     parser.add_argument("--dataset-entry", help="datasets.yml entry (when it has several)")
     parser.add_argument("--split", default="test")
-    parser.add_argument("--topk", type=cli.positive_int, nargs="+", default=[1])
-    parser.add_argument("--merge", choices=merging.MERGES, default="after",
-                        help="after: the union of the top-k images' matches (the reference); "
-                             "mutual: only the merged table's mutual best cells (one-to-one "
-                             "across the images); before: points merged, then one matching; "
-                             "best: the merged matches, their mutual best ones and each "
-                             "image's own solved apart, the pose with the most RANSAC inliers "
-                             "kept")
+    cli.add_recipe_arguments(parser, default_recipe="reference", topk_nargs="+")
     parser.add_argument("--retrieval-rank", type=cli.positive_int, default=1, metavar="R",
                         help="match each query from its R-th retrieved database image on "
                              "(default 1, the protocol; with --topk 1, R = 2, 3 give more "
                              "(query, image) pairs from scenes of few photos)")
     parser.add_argument("--outlier-rates", type=cli.unit_interval, nargs="*", default=[])
-    parser.add_argument("--or-threshold", type=cli.unit_interval, default=None,
-                        help="outlier-classifier threshold (default: the model config's, 0.5)")
-    cli.add_ransac_arguments(parser, default_method="ap3p")
-    cli.add_query_rolls_argument(parser)
-    cli.add_prune_query_argument(parser)
     parser.add_argument("--oracle", action="store_true", help="evaluate ground-truth matches")
     parser.add_argument("--sift", action="store_true", help="evaluate SIFT mutual nearest neighbours")
     parser.add_argument("--no-baselines", action="store_true",
@@ -75,19 +68,17 @@ def parse_args(argv):
     parser.add_argument("--out", type=pathlib.Path, default=None)
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
-    parser.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
-                        help="dtype of the network's matmul inputs (model.compute_dtype; "
-                             "default float32, the parity path)")
     parser.add_argument("--database-cache", type=pathlib.Path, default=None, metavar="DIR",
                         help="keep the database images' part of the network (per checkpoint, "
                              "precision and image data) in DIR and reuse it (default: none)")
     args = parser.parse_args(argv)
-    cli.check_ransac_arguments(parser, args)
+    args.inference = cli.recipe_from_args(parser, args)
+    args.topks = args.topk or [args.inference.topk]
     return args
 
 
 def shipped_args() -> list[str]:
-    """The no-argument run: shipped weights on the synthetic benchmark."""
+    """The no-argument run: shipped weights on the demo scene, with the baselines."""
     if not SHIPPED_WEIGHTS[0].is_dir():
         print(f"error: no shipped weights yet at {SHIPPED_WEIGHTS[0]} (train with "
               "`python train.py --config ...` and save the parameters there)", file=sys.stderr)
@@ -96,7 +87,7 @@ def shipped_args() -> list[str]:
     for weights in SHIPPED_WEIGHTS:
         if weights.is_dir():
             argv += ["--checkpoint", str(weights)]
-    return argv + ["--data", "synthetic", "--topk", "1", "--no-baselines", "--oracle"]
+    return argv + ["--data", "demo", "--topk", "1"]
 
 
 @cli.tool
@@ -104,7 +95,8 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv if argv else shipped_args())
     if not args.data:
-        print("error: --data is required (a released-format folder or 'synthetic')", file=sys.stderr)
+        print("error: --data is required (a released-format folder, 'demo' or 'synthetic')",
+              file=sys.stderr)
         return 2
     if not (args.checkpoint or args.oracle or args.sift):
         print("error: give --checkpoint, --oracle or --sift", file=sys.stderr)
@@ -112,11 +104,14 @@ def main(argv=None) -> int:
 
     from a2gnn_jax import evaluation
 
+    recipe = args.inference
     # Every argument and the output folder are checked before the first query runs.
     out_dir = evaluation.check_output_dir(args.out or evaluation.default_out_dir(),
                                           args.overwrite)
     out_dir.mkdir(parents=True, exist_ok=True)
-    if args.data == "synthetic":
+    if args.data == "demo":
+        dataset = evaluation.demo_dataset()
+    elif args.data == "synthetic":
         dataset = evaluation.synthetic_dataset(args.synthetic_queries, seed=0)
     else:
         dataset = evaluation.load_released_dataset(args.data, args.split, args.dataset_entry)
@@ -124,7 +119,7 @@ def main(argv=None) -> int:
     matchers = []
     caches = []
     for checkpoint in args.checkpoint:
-        params, config = evaluation.load_checkpoint(checkpoint, args.precision)
+        params, config = evaluation.load_checkpoint(checkpoint, recipe.precision)
         cache = None
         if args.database_cache is not None:
             from a2gnn_jax import database_cache
@@ -132,12 +127,9 @@ def main(argv=None) -> int:
                 args.database_cache, params, config)
             caches.append((cache, cache_path))
             print(status)
-        label = str(checkpoint) + ("" if args.precision == "float32" else f" [{args.precision}]")
-        matchers.append(evaluation.NetworkMatcher(params, config, label=label,
-                                                  database_cache=cache,
-                                                  threshold=args.or_threshold,
-                                                  query_rolls_deg=args.query_rolls,
-                                                  prune_query=args.prune_query))
+        label = str(checkpoint) + ("" if recipe.precision == "float32" else f" [{recipe.precision}]")
+        matchers.append(evaluation.NetworkMatcher.from_recipe(params, config, recipe, label,
+                                                              database_cache=cache))
     baselines = bool(args.checkpoint) and not args.no_baselines
     if args.oracle or baselines:
         matchers.append(evaluation.OracleMatcher())
@@ -148,16 +140,14 @@ def main(argv=None) -> int:
             print(f"error: --sift: dataset {dataset.name} has no descriptors", file=sys.stderr)
             return 2
 
-    settings = evaluation.RunSettings(
-        batch_size=args.batch_size, num_threads=args.threads,
-        retrieval_rank=args.retrieval_rank,
-        ransac=cli.ransac_settings(args, united_passes=bool(args.query_rolls or args.prune_query)),
-        refinement=cli.refinement_settings(args))
+    settings = evaluation.RunSettings.from_recipe(
+        recipe, batch_size=args.batch_size, num_threads=args.threads,
+        retrieval_rank=args.retrieval_rank)
     if args.seed is not None:
         settings = dataclasses.replace(settings, seed=args.seed)
     # Each finished run is written at once (a later failure keeps it); plots at the end.
     results = evaluation.run_benchmark(
-        matchers, dataset, topks=args.topk, merge=args.merge,
+        matchers, dataset, topks=args.topks, merge=recipe.merge,
         outlier_rates=args.outlier_rates, settings=settings, progress=not args.no_progress,
         on_run=lambda so_far: evaluation.write_results(so_far, out_dir, overwrite=True,
                                                        plots=False))

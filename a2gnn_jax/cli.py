@@ -9,7 +9,6 @@ traceback. Anything else (a bug) always shows its traceback.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import math
 import os
@@ -18,6 +17,10 @@ import zipfile
 from typing import Callable, Optional, Sequence
 
 import yaml
+
+from a2gnn_jax import merging
+from a2gnn_jax import pose as pose_lib
+from a2gnn_jax.inference import recipe as recipe_lib
 
 DEBUG_FLAG = "--debug"
 DEBUG_ENV = "A2GNN_DEBUG"
@@ -59,58 +62,122 @@ def unit_interval(text: str) -> float:
     return value
 
 
-def add_ransac_arguments(parser: argparse.ArgumentParser, default_method: str) -> None:
-    """`--pose-solver`, `--ransac-iterations`, `--ransac-seed` (read back with
-    `ransac_settings`) and `--refine-pose` (`refinement_settings`)."""
-    from a2gnn_jax import pose    # deferred: OpenCV
-    parser.add_argument("--pose-solver", choices=pose.METHODS, default=default_method,
+def add_recipe_arguments(parser: argparse.ArgumentParser, default_recipe: str,
+                         topk_nargs: Optional[str] = None) -> None:
+    """`--recipe NAME` and one flag per recipe field that overrides it (read back with
+    `recipe_from_args`). Every field flag defaults to None: the recipe's value.
+    `topk_nargs`: "+" lets --topk take several values (evaluate.py runs each)."""
+    parser.add_argument("--recipe", choices=sorted(recipe_lib.RECIPES), default=default_recipe,
+                        help="the named test-time recipe (a2gnn_jax/inference/recipe.py): "
+                             "reference (the papers' evaluation), default (what localize "
+                             "does), accurate (query rolls, pruning, LO-RANSAC 100000 trials, "
+                             "refinement); each flag below overrides one of its fields "
+                             "(default: %(default)s)")
+    parser.add_argument("--topk", type=positive_int, default=None, nargs=topk_nargs,
+                        help="database images matched per query whose matches are merged "
+                             "(default: the recipe's)")
+    parser.add_argument("--merge", choices=merging.MERGES, default=None,
+                        help="after: every accepted match of the top-k images, merged by max "
+                             "score (the reference); mutual: only the merged table's mutual "
+                             "best cells (one-to-one across the images); before: points "
+                             "merged, then one matching (evaluation only); best: the merged "
+                             "matches, their mutual best ones and each image's own solved "
+                             "apart, the pose with the most RANSAC inliers kept (default: the "
+                             "recipe's)")
+    parser.add_argument("--pose-solver", choices=pose_lib.METHODS, default=None,
                         help="PnP-RANSAC: ap3p (OpenCV, the reference's evaluation "
                              "protocol), colmap (pycolmap's LO-RANSAC, as hloc) or poselib "
-                             "(optional package) (default: %(default)s)")
+                             "(optional package) (default: the recipe's)")
     parser.add_argument("--ransac-iterations", type=positive_int, default=None,
-                        help="RANSAC trials (default: 1000 for ap3p, the protocol; 10000 for "
-                             "colmap and poselib, 100000 when --query-rolls or --prune-query "
-                             "unite several passes' matches)")
-    parser.add_argument("--ransac-seed", type=seed, default=pose.COLMAP_SEED,
-                        help="seed of the colmap / poselib sampling (default %(default)s; "
-                             "another one shows how much a figure owes to the draw)")
+                        help="RANSAC trials (default: the recipe's, else 1000 for ap3p, the "
+                             "protocol; 10000 for colmap and poselib, 100000 when "
+                             "--query-rolls or --prune-query unite several passes' matches)")
+    parser.add_argument("--ransac-seed", type=seed, default=None,
+                        help="seed of the colmap / poselib sampling (default 0; another one "
+                             "shows how much a figure owes to the draw)")
     add_refinement_argument(parser)
+    add_query_rolls_argument(parser, None)
+    add_prune_query_argument(parser, None)
+    parser.add_argument("--match-threshold", "--or-threshold", dest="match_threshold",
+                        type=unit_interval, default=None,
+                        help="outlier-classifier probability above which a pair is a match "
+                             "(default: the checkpoint's model.match_threshold; 0: every "
+                             "pair of the mutual assignment, the papers' 'no outlier "
+                             "rejection')")
+    parser.add_argument("--min-inliers", type=positive_int, default=None,
+                        help="RANSAC inliers a pose needs to be reported as localised "
+                             "(default: 8; 10 with --merge after or best over several "
+                             "images, whose wrong poses gather more chance inliers)")
+    parser.add_argument("--min-inlier-ratio", type=unit_interval, default=None,
+                        help="inliers / matches a pose needs to be reported as localised "
+                             "(default: 0, off)")
+    parser.add_argument("--precision", choices=recipe_lib.PRECISIONS, default=None,
+                        help="dtype of the network's matmul inputs (model.compute_dtype; "
+                             "default float32, the parity path)")
+    parser.add_argument("--max-points", type=positive_int, default=None,
+                        help="points per side at most; more are subsampled at random "
+                             "(default: 1024, the largest padding bucket)")
 
 
-def ransac_settings(args: argparse.Namespace, united_passes: bool = False):
-    """The `pose.RansacSettings` of the `add_ransac_arguments` flags; `united_passes`: the
-    matches unite several network passes (`pose.RansacSettings.for_method`)."""
-    from a2gnn_jax import pose
-    settings = pose.RansacSettings.for_method(args.pose_solver, args.ransac_iterations,
-                                              united_passes)
-    return dataclasses.replace(settings, seed=args.ransac_seed)
+RECIPE_FLAG_NAMES = {   # recipe field -> its flag
+    "topk": "--topk", "merge": "--merge", "pose_solver": "--pose-solver",
+    "ransac_iterations": "--ransac-iterations", "ransac_seed": "--ransac-seed",
+    "refine_pose": "--refine-pose", "query_rolls": "--query-rolls",
+    "prune_query": "--prune-query", "match_threshold": "--match-threshold",
+    "min_inliers": "--min-inliers", "min_inlier_ratio": "--min-inlier-ratio",
+    "precision": "--precision", "max_points": "--max-points",
+}
+RECIPE_FLAGS = {   # recipe field -> the argparse destination of its flag
+    "topk": "topk", "merge": "merge", "pose_solver": "pose_solver",
+    "ransac_iterations": "ransac_iterations", "ransac_seed": "ransac_seed",
+    "refine_pose": "refine_pose", "query_rolls": "query_rolls", "prune_query": "prune_query",
+    "match_threshold": "match_threshold", "min_inliers": "min_inliers",
+    "min_inlier_ratio": "min_inlier_ratio", "precision": "precision",
+    "max_points": "max_points",
+}
+
+
+def recipe_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """The `InferenceRecipe` of `--recipe` with the flags given (`add_recipe_arguments`);
+    a combination the recipe refuses (a seed for AP3P, too many points) is a parse error.
+    A --topk of several values (evaluate.py) keeps the first in the recipe."""
+    overrides = {field: getattr(args, dest, None) for field, dest in RECIPE_FLAGS.items()}
+    if isinstance(overrides["topk"], list):
+        overrides["topk"] = overrides["topk"][0]
+    if overrides["query_rolls"] is not None:
+        overrides["query_rolls"] = tuple(overrides["query_rolls"])
+    try:
+        return recipe_lib.get_recipe(args.recipe, **overrides)
+    except ValueError as error:
+        given = [flag for field, flag in RECIPE_FLAG_NAMES.items()
+                 if overrides.get(field) is not None and _names_field(str(error), field)]
+        parser.error(f"{' '.join(given) or '--recipe ' + args.recipe}: {error}")
+
+
+def _names_field(message: str, field: str) -> bool:
+    """Whether a recipe error is about `field` (its name, or its words, or the solver's
+    own name of it: RansacSettings' seed / iterations)."""
+    words = field.replace("_", " ")
+    solver_name = {"ransac_seed": "seed=", "ransac_iterations": "iterations="}.get(field, "\0")
+    return field in message or words in message or solver_name in message
 
 
 def add_refinement_argument(parser: argparse.ArgumentParser) -> None:
-    """`--refine-pose` / `--no-refine-pose` (read back with `refinement_settings`)."""
+    """`--refine-pose` / `--no-refine-pose` (None when neither is given)."""
     parser.add_argument("--refine-pose", action=argparse.BooleanOptionalAction, default=None,
                         help="refine each RANSAC pose by guided matching: the 3D points it "
                              "projects next to a keypoint, solved again at a shrinking radius "
-                             "(default: on with --pose-solver colmap / poselib, off with ap3p, "
-                             "the protocol)")
+                             "(default: the recipe's; on with --pose-solver colmap / poselib, "
+                             "off with ap3p, the protocol)")
 
 
 def refinement_settings(args: argparse.Namespace):
-    """The `refinement.GuidedRefinement` of `--refine-pose`, or None (no refinement). Unset,
-    it follows `--pose-solver` (a tool without that flag solves with colmap)."""
+    """The `refinement.GuidedRefinement` of `--refine-pose`, or None (no refinement), for
+    tools without a recipe; unset, it follows `--pose-solver` (colmap when absent)."""
     from a2gnn_jax import refinement
-    method = getattr(args, "pose_solver", "colmap")
+    method = getattr(args, "pose_solver", None) or "colmap"
     refine = args.refine_pose if args.refine_pose is not None else method != "ap3p"
     return refinement.GuidedRefinement() if refine else None
-
-
-def check_ransac_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """Refuses, at parse time, flags that `ransac_settings` cannot combine (a seed for
-    OpenCV's AP3P)."""
-    try:
-        ransac_settings(args)
-    except ValueError as error:
-        parser.error(f"--ransac-seed: {error}")
 
 
 class _QueryRolls(argparse.Action):
@@ -118,19 +185,21 @@ class _QueryRolls(argparse.Action):
     a tool creates its output)."""
 
     def __call__(self, parser, namespace, values, option_string=None):
-        from a2gnn_jax.evaluation.matchers import check_query_rolls   # deferred: JAX
         try:
-            setattr(namespace, self.dest, list(check_query_rolls(values)))
+            setattr(namespace, self.dest, list(recipe_lib.check_query_rolls(values)))
         except ValueError as error:
             parser.error(f"{option_string}: {error}")
 
 
 def add_query_rolls_argument(parser: argparse.ArgumentParser,
-                             default: Sequence[float] = ()) -> None:
+                             default: Optional[Sequence[float]] = ()) -> None:
     """`--query-rolls DEG [DEG ...]`: the network's test-time rolls of the query
-    (`evaluation.NetworkMatcher`'s `query_rolls_deg`); `--query-rolls` alone: none."""
-    shown = " ".join(f"{angle:g}" for angle in default) or "none, one plain pass"
-    parser.add_argument("--query-rolls", type=finite_float, nargs="*", default=list(default),
+    (`evaluation.NetworkMatcher`'s `query_rolls_deg`); `--query-rolls` alone: none.
+    `default` None: unset (a recipe's)."""
+    shown = ("the recipe's" if default is None else
+             " ".join(f"{angle:g}" for angle in default) or "none, one plain pass")
+    parser.add_argument("--query-rolls", type=finite_float, nargs="*",
+                        default=None if default is None else list(default),
                         action=_QueryRolls, metavar="DEG",
                         help="test-time augmentation: run the network once per angle on the "
                              "query rolled about its optical axis by it and keep the union "
@@ -139,21 +208,21 @@ def add_query_rolls_argument(parser: argparse.ArgumentParser,
 
 def prune_query_keep(text: str) -> int:
     """argparse type of `--prune-query`: 0 (off) or a keypoint count the model can run."""
-    from a2gnn_jax.pruning import check_keep   # deferred: JAX
     try:
-        return check_keep(int(text))
+        return recipe_lib.check_prune_query(int(text))
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
 
 
-def add_prune_query_argument(parser: argparse.ArgumentParser, default: int = 0) -> None:
+def add_prune_query_argument(parser: argparse.ArgumentParser,
+                             default: Optional[int] = 0) -> None:
     """`--prune-query K`: after each network pass, one more on the K query keypoints it
     finds most matchable, united with it (`evaluation.NetworkMatcher`'s `prune_query`)."""
     parser.add_argument("--prune-query", type=prune_query_keep, default=default, metavar="K",
                         help="test-time pruning: after each pass, match again on the K query "
                              "keypoints whose transport-plan column lies most outside the "
                              "dustbin, and keep the union of the matches (0: off; default "
-                             f"{default or 'off'})")
+                             f"{'the recipe' if default is None else default or 'off'})")
 
 
 def debug_requested(argv: Sequence[str]) -> bool:

@@ -23,31 +23,32 @@ Per query:
    tied points seen from the prior pose, `map.retrieval`), or, without either, every
    database image matched and the `--topk` with the most accepted matches kept (the
    matcher's own score ranks them: no descriptor, no global feature);
-4. each database image matched on its own, accepted matches (classifier probability above
-   the model's `match_threshold`) merged by 3D point id over the kept images (`merging`),
-   then PnP-RANSAC (`pose.estimate_pose`; by default COLMAP's LO-RANSAC with 10000
-   trials as hloc localises, `--pose-solver ap3p` for the reference's OpenCV protocol:
-   `pose.RansacSettings`). By default (`--merge mutual`) the pose is solved on the merged
-   table's mutual best cells (one 3D point per keypoint and one keypoint per point);
-   `--merge after` solves every accepted cell (the reference's evaluation), and
-   `--merge best` solves the merged cells, their mutual best ones and each image's own
-   apart and keeps the pose with the most inliers (`solve_pose`);
-5. the pose is accepted (`AcceptanceRule`) only with at least `--min-inliers` RANSAC
-   inliers (8; 10 with `--merge after` or `best` over several images, whose wrong poses
-   gather up to 8: docs/results.md, session 10) making up at least `--min-inlier-ratio`
-   (default 0: off) of the matches it was solved on; below that the query is reported
-   as not localised (a few inliers fit a wrong pose as well);
+4. each database image matched on its own, then the one solve path of evaluate.py
+   (`inference.solve`) under the test-time recipe (`--recipe`, default `default`:
+   `inference.recipe`): the accepted matches (classifier probability above the model's
+   `match_threshold`) merged by 3D point id over the kept images, by default only the
+   merged table's mutual best cells (`--merge mutual`: one 3D point per keypoint and one
+   keypoint per point; `after`: every accepted cell, the reference's evaluation; `best`:
+   the merged cells, their mutual best ones and each image's own solved apart, the pose
+   with the most inliers kept), then PnP-RANSAC (COLMAP's LO-RANSAC with 10000 trials
+   as hloc localises; `--pose-solver ap3p` for the reference's OpenCV protocol);
+5. the pose is accepted only with at least `--min-inliers` RANSAC inliers (8; 10 with
+   `--merge after` or `best` over several images, whose wrong poses gather up to 8:
+   docs/results.md) making up at least `--min-inlier-ratio` (default 0: off) of the
+   matches it was solved on; below that the query is reported as not localised (a few
+   inliers fit a wrong pose as well);
 6. an accepted pose is refined by guided matching (`refinement`: the retrieved images'
    3D points it projects next to a keypoint, solved again at a shrinking radius; on the
    validation scenes the poses reach the ground-truth matches' accuracy:
-   docs/results.md, session 14); `--no-refine-pose` (or `--pose-solver ap3p`) keeps
-   RANSAC's pose.
+   docs/results.md); `--no-refine-pose` (or `--pose-solver ap3p`) keeps RANSAC's pose.
+   `--recipe accurate` adds query rolls and pruning and 100000 RANSAC trials.
 
 Outputs: `--out` is in hloc's format, one `name qw qx qy qz tx ty tz` line per localised
 image (world-to-camera, `x_cam = R X + t`, quaternion w first as in COLMAP) and nothing
 else, so hloc's readers parse it. Beside it, `<out stem>_status.tsv` lists every query,
 localised or not, with its number of RANSAC inliers and matches, the database images used,
-where its intrinsics came from, and, for a query that could not be localised, why. Both
+where its intrinsics came from, and, for a query that could not be localised, why;
+`<out stem>_recipe.json` holds the resolved recipe. The pose and status
 files are rewritten (atomically) after every query, so a crash keeps the finished ones; a
 query whose name the pose format cannot hold (white space) is recorded as failed without
 being matched. Truncated or corrupt image files are refused (a strict decode) with the
@@ -60,6 +61,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import json
 import os
 import pathlib
 import sys
@@ -72,13 +74,11 @@ import pycolmap
 import tqdm
 import yaml
 
-from a2gnn_jax import evaluation
+from a2gnn_jax import convert, database_cache, evaluation, viz
 from a2gnn_jax import geometry
 from a2gnn_jax import merging
 from a2gnn_jax import model as model_lib
-from a2gnn_jax import pose as pose_lib
-from a2gnn_jax import refinement as refinement_lib
-from a2gnn_jax.config import COMPUTE_DTYPES, ModelConfig
+from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.data import colmap
 from a2gnn_jax.data import gomatch_format
 from a2gnn_jax.data.batching import DEFAULT_BUCKETS, bucket_size
@@ -88,67 +88,18 @@ from a2gnn_jax import cli
 from a2gnn_jax.cli import positive_int
 from a2gnn_jax.map import mapfile
 from a2gnn_jax.map.retrieval import rank_by_prior_pose
+from a2gnn_jax.inference import solve
+from a2gnn_jax.inference.recipe import InferenceRecipe
 
 MIN_POINTS = model_lib.MIN_POINTS_PER_SIDE
-DEFAULT_TOPK = 10
-# hloc's solver: a matcher's matches on a hard query can be under 10 % inliers, where the
-# reference's 1000 AP3P trials find the pose only by luck (docs/results.md).
-DEFAULT_RANSAC = pose_lib.LO_RANSAC
-DEFAULT_REFINEMENT = refinement_lib.GuidedRefinement()
-DEFAULT_QUERY_ROLLS: tuple[float, ...] = ()
-DEFAULT_PRUNE_QUERY = 0
+DEFAULT_RECIPE = "default"   # `inference.recipe.RECIPES`: top-10, merge mutual, LO-RANSAC, refined
 DEFAULT_BATCH_SIZE = 8
-DEFAULT_MERGE = "mutual"
-MIN_INLIERS = 8           # the default acceptance rule (`AcceptanceRule`)
-MIN_INLIERS_MERGED = 10   # ... for merge "after" / "best" over several images
 DEFAULT_POSE_THREADS = 2   # merge "best" solves its k + 2 candidate sets side by side
+LOCALIZE_MERGES = ("mutual", "after", merging.BEST)   # "before" is evaluation only
 # The detection recipe of the released GoMatch / DGC-GNN files (no record beside them).
 RELEASED_DETECTION = dict(features="sift", max_keypoints=1024, pixel_convention="opencv",
                           undistort=False)
 STATUS_COLUMNS = ("name", "status", "inliers", "matches", "intrinsics", "database", "reason")
-
-
-@dataclasses.dataclass(frozen=True)
-class AcceptanceRule:
-    """When a RANSAC pose is reported as a localisation (`--min-inliers`,
-    `--min-inlier-ratio`): at least `min_inliers` inliers and at least `min_inlier_ratio`
-    of the matches it was solved on; below the rule the query is reported as not
-    localised, with its inliers and matches in the status table.
-
-    A handful of inliers fits a wrong pose as well as a right one: on the validation
-    scenes (the shipped weights, LO-RANSAC, top-1 and top-10) every pose more than 5 px
-    off had 4-5 inliers (a broken image gave one 81 degrees off with 5), every right one
-    at least 6 (top-1) or 8 (top-10). The inlier ratio does not separate them: the right
-    top-10 poses of internet photos are 4-9 % of the merged matches. So the default
-    asks for 8 inliers and no ratio (docs/results.md, session 8). A pose solved on all
-    of several images' merged cells (`--merge after`) or kept as the best of several
-    match sets (`--merge best`) has more chance inliers: wrong ones with 7-8 were seen
-    (session 10), so with those merges over more than one image the default
-    (`min_inliers` None) asks for 10."""
-
-    min_inliers: Optional[int] = None
-    min_inlier_ratio: float = 0.0
-
-    def needed_inliers(self, merge: str = DEFAULT_MERGE, num_images: int = 1) -> int:
-        """The inliers a pose needs: `min_inliers`, or by default MIN_INLIERS, and
-        MIN_INLIERS_MERGED for merge "after" / "best" over several images."""
-        if self.min_inliers is not None:
-            return self.min_inliers
-        several = num_images > 1 and merge in ("after", merging.BEST)
-        return MIN_INLIERS_MERGED if several else MIN_INLIERS
-
-    def rejects(self, num_inliers: int, num_matches: int, merge: str = DEFAULT_MERGE,
-                num_images: int = 1) -> str:
-        """Why the pose is not accepted ("" when it is)."""
-        needed = self.needed_inliers(merge, num_images)
-        if num_inliers < needed:
-            return (f"pose not accepted: {num_inliers} RANSAC inliers, fewer than "
-                    f"--min-inliers {needed}")
-        ratio = num_inliers / max(num_matches, 1)
-        if ratio < self.min_inlier_ratio:
-            return (f"pose not accepted: inlier ratio {ratio:.3f} ({num_inliers} / "
-                    f"{num_matches}), below --min-inlier-ratio {self.min_inlier_ratio:g}")
-        return ""
 
 
 def unwritable_name_reason(name: str) -> str:
@@ -549,20 +500,19 @@ def pad_inputs(query: QueryImage, databases: Sequence[DatabaseImage], batch_size
 class Matcher:
     """Matches one query against database images, `batch_size` pairs per network call.
 
-    The network call is evaluate's (`evaluation.NetworkMatcher`): a match is a pair of the
-    mutual assignment whose outlier-classifier probability is above `threshold` (default:
-    the config's `match_threshold`; 0 or below: every pair).
+    The network call is evaluate's (`evaluation.NetworkMatcher.from_recipe`): a match is
+    a pair of the mutual assignment whose outlier-classifier probability is above the
+    recipe's match threshold (default: the config's `match_threshold`; 0: every pair),
+    with the recipe's query rolls and pruning.
     """
 
-    def __init__(self, params, config: ModelConfig, batch_size: int = DEFAULT_BATCH_SIZE,
-                 threshold: Optional[float] = None,
-                 buckets: Sequence[int] = DEFAULT_BUCKETS, database_cache=None,
-                 query_rolls_deg: Sequence[float] = (), prune_query: int = 0):
+    def __init__(self, params, config: ModelConfig, recipe: InferenceRecipe,
+                 batch_size: int = DEFAULT_BATCH_SIZE,
+                 buckets: Sequence[int] = DEFAULT_BUCKETS, database_cache=None):
         if batch_size < 1:
             raise ValueError(f"Matcher: batch_size must be >= 1, got {batch_size}")
-        self.network = evaluation.NetworkMatcher(params, config, "localize", threshold,
-                                                 database_cache, query_rolls_deg,
-                                                 prune_query)
+        self.network = evaluation.NetworkMatcher.from_recipe(params, config, recipe, "localize",
+                                                             database_cache)
         self.config = config
         self.threshold = self.network.threshold
         self.batch_size = batch_size
@@ -583,71 +533,25 @@ class Matcher:
         return scores_per_image
 
 
-def _merged_points(databases: Sequence[DatabaseImage]
-                   ) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
-    """The union of the images' points by id (`merging.union_of_points`): ids (P,),
-    each image's rows in it, and the (P, 3) float32 world coordinates."""
-    ids, rows = merging.union_of_points([image.point_ids for image in databases])
-    xyz = np.zeros((len(ids), 3), np.float32)
-    for image, image_rows in zip(databases, rows):
-        xyz[image_rows] = image.xyz
-    return ids, rows, xyz
+def solve_query(query: QueryImage, databases: Sequence[DatabaseImage],
+                scores: Sequence[np.ndarray], recipe: InferenceRecipe,
+                num_threads: int = DEFAULT_POSE_THREADS) -> tuple[solve.Solution, np.ndarray]:
+    """The query's pose from its database images' accepted matches (`Matcher`'s
+    scores): the one solve path (`inference.solve`: merge, PnP-RANSAC, the recipe's
+    acceptance rule, refinement), evaluate.py's.
 
-
-def merge_matches(databases: Sequence[DatabaseImage], scores: Sequence[np.ndarray],
-                  merge: str = "mutual") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Accepted matches of several database images merged by 3D point id (`merging`).
-
-    Args:
-      databases: the k database images; scores: their (n_i, M) arrays, > 0 where the
-        image accepted the cell (a bool array counts as score 1).
-      merge: "after" (every accepted cell of the merged table, the reference's
-        evaluation) or "mutual" (only its mutual best cells).
-    Returns:
-      point_ids (P,) int64, keypoint_index (P,) int64, xyz (P, 3) float32 of the matches,
-      row-major over the merged points (the order RANSAC sees in evaluate).
+    Returns the solution and the (P, 3) merged points its rows index.
     """
-    if merge not in ("after", "mutual"):
-        raise ValueError(f"merge={merge!r}: expected 'after' or 'mutual'")
-    if not databases:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3), np.float32)
-    ids, rows, xyz = _merged_points(databases)
-    table = merging.merged_scores(rows, scores, len(ids))
-    point_rows, keypoint_index = np.nonzero(merging.merged_matches(table, merge))
-    return ids[point_rows], keypoint_index.astype(np.int64), xyz[point_rows]
-
-
-def solve_pose(query: QueryImage, databases: Sequence[DatabaseImage],
-               scores: Sequence[np.ndarray], merge: str, ransac: pose_lib.RansacSettings,
-               num_threads: int = DEFAULT_POSE_THREADS
-               ) -> tuple[pose_lib.PoseEstimate, np.ndarray, np.ndarray,
-                          tuple[DatabaseImage, ...]]:
-    """The query's pose from its database images' accepted matches (`Matcher`'s scores).
-
-    merge "after" / "mutual": the images' matches merged (`merge_matches`) and solved
-    once. "best": the merged cells, their mutual best ones and each image's own solved
-    apart (`merging.candidate_matches`), the pose with the most RANSAC inliers kept
-    (`pose.most_inliers`; the earlier candidate on ties), the candidates solved on
-    `num_threads` threads (the solvers release the GIL; estimates as serial ones).
-    Returns the estimate, the (P,) keypoint index and (P, 3) points of the matches it
-    was solved on, and the database images those came from.
-    """
-    if merge != merging.BEST:
-        _, keypoint_index, xyz = merge_matches(databases, scores, merge)
-        estimate = pose_lib.estimate_pose(query.pts2d[keypoint_index], xyz, **ransac.options())
-        return estimate, keypoint_index, xyz, tuple(databases)
-    ids, rows, xyz_all = _merged_points(databases)
-    sets = []
-    for _, images, cells in merging.candidate_matches(rows, scores, len(ids)):
-        point_rows, keypoint_index = np.nonzero(cells)
-        sets.append((keypoint_index.astype(np.int64), xyz_all[point_rows],
-                     tuple(databases[index] for index in images)))
-    with pose_lib.PoseSolverPool(num_threads, **ransac.options()) as pool:
-        futures = [pool.submit(query.pts2d[keypoint_index], xyz)
-                   for keypoint_index, xyz, _ in sets]
-        chosen, estimate = pose_lib.best_estimate([future.result() for future in futures])
-    keypoint_index, xyz, used = sets[max(chosen, 0)]
-    return estimate, keypoint_index, xyz, used if chosen >= 0 else tuple(databases)
+    if recipe.merge not in LOCALIZE_MERGES:
+        raise ValueError(f"merge {recipe.merge!r}: localize merges the matches of its database "
+                         f"images: expected one of {', '.join(LOCALIZE_MERGES)}")
+    _, rows, xyz = solve.merged_points([image.point_ids for image in databases],
+                                       [image.xyz for image in databases])
+    sets = solve.match_sets(rows, scores, len(xyz), recipe.merge)
+    solution = solve.solve(query.pts2d, xyz, sets, recipe.ransac(), solve.refinement_of(recipe),
+                           acceptance=recipe, num_images=len(databases),
+                           num_threads=num_threads)
+    return solution, xyz
 
 
 # ------------------------------------------------------------------------- localisation
@@ -750,23 +654,18 @@ def retrieve(query: QueryImage, localization_map: LocalizationMap,
 
 
 def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
-                   matcher: Matcher, pairs: Optional[dict[str, list[str]]] = None,
-                   topk: int = DEFAULT_TOPK, focal: Optional[float] = None,
-                   max_points: int = EVAL_NPTS[1], seed: int = 0,
-                   prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None,
-                   acceptance: AcceptanceRule = AcceptanceRule(),
-                   merge: str = DEFAULT_MERGE,
-                   ransac: pose_lib.RansacSettings = DEFAULT_RANSAC,
-                   refinement: Optional[refinement_lib.GuidedRefinement] = DEFAULT_REFINEMENT
+                   matcher: Matcher, recipe: InferenceRecipe,
+                   pairs: Optional[dict[str, list[str]]] = None,
+                   focal: Optional[float] = None, seed: int = 0,
+                   prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None
                    ) -> Localization:
     """Localises one image file against the map (steps in the module docstring).
 
     `matcher(query, databases)` gives the accepted matches' scores per database image
-    (`Matcher`); `merge` merges them or picks an image's (`solve_pose`);
-    `pairs` or `prior_poses` choose the database images (`retrieve`); `ransac` solves
-    the pose; a RANSAC pose that `acceptance` rejects is reported as a failure (with its
-    inliers); an accepted one is refined by `refinement` (None: RANSAC's pose) over all of
-    the query's keypoints and the retrieved images' points.
+    (`Matcher`, built from the same recipe); `pairs` or `prior_poses` choose the
+    database images (`retrieve`; at most `recipe.topk`); `solve_query` merges, solves,
+    accepts and refines under `recipe`. A RANSAC pose the recipe does not accept is
+    reported as a failure, with its inliers.
     """
     path = pathlib.Path(path)
     unwritable = unwritable_name_reason(query_name(path, localization_map.image_root))
@@ -774,35 +673,31 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
         return Localization(name=query_name(path, localization_map.image_root),
                             success=False, reason=unwritable)
     try:
-        query = prepare_query(path, localization_map, focal, max_points, seed)
+        query = prepare_query(path, localization_map, focal, recipe.max_points, seed)
     except QueryFailure as failure:
         return Localization(name=query_name(path, localization_map.image_root),
                             success=False, reason=str(failure))
     try:
-        databases, scores = retrieve(query, localization_map, pairs, topk, matcher,
-                                       prior_poses)
+        databases, scores = retrieve(query, localization_map, pairs, recipe.topk, matcher,
+                                     prior_poses)
     except QueryFailure as failure:
         return Localization(name=query.name, success=False, intrinsics=query.intrinsics,
                             reason=str(failure))
-    estimate, keypoint_index, xyz, used = solve_pose(query, databases, scores, merge, ransac)
-    result = Localization(name=query.name, success=estimate.success,
-                          num_matches=len(keypoint_index),
-                          database=tuple(image.name for image in used),
-                          intrinsics=query.intrinsics, reason=estimate.reason, K=query.K,
+    solution, xyz = solve_query(query, databases, scores, recipe)
+    estimate = solution.estimate
+    keypoint_index = solution.keypoint_index
+    result = Localization(name=query.name, success=solution.success,
+                          num_matches=solution.num_matches,
+                          database=tuple(databases[index].name for index in solution.images),
+                          intrinsics=query.intrinsics, reason=solution.reason, K=query.K,
                           match_pixels=(query.pts2d[keypoint_index].astype(np.float64)
                                         @ query.K[:2, :2].T + query.K[:2, 2]),
-                          match_xyz=xyz, inlier_mask=estimate.inliers)
+                          match_xyz=xyz[solution.point_rows], inlier_mask=estimate.inliers)
     if estimate.success:
-        result.num_inliers = int(estimate.inliers.sum())
-        result.reason = acceptance.rejects(result.num_inliers, result.num_matches, merge,
-                                           len(databases))
-        result.success = not result.reason
-    if result.success:
-        result.R, result.t = estimate.R, estimate.t
-        if refinement is not None:
-            refined = refinement_lib.refine_pose(query.pts2d, _merged_points(databases)[2],
-                                                 estimate, ransac, refinement)
-            result.R, result.t, result.num_support = refined.R, refined.t, refined.support_after
+        result.num_inliers = solution.num_inliers
+    if solution.success:
+        result.R, result.t = solution.R, solution.t
+        result.num_support = solution.num_support or 0
     return result
 
 
@@ -838,6 +733,20 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
 def status_path(out: pathlib.Path) -> pathlib.Path:
     """`poses.txt` -> `poses_status.tsv` beside it."""
     return out.with_name(f"{out.stem}_status.tsv")
+
+
+def recipe_path(out: pathlib.Path) -> pathlib.Path:
+    """`<out stem>_recipe.json` beside the pose file: the resolved recipe of its poses."""
+    return out.with_name(out.stem + "_recipe.json")
+
+
+def write_recipe(out: pathlib.Path, recipe: InferenceRecipe) -> pathlib.Path:
+    """Writes the resolved recipe beside the pose file (atomically), so the run can be
+    reproduced from its outputs (`InferenceRecipe.from_dict`)."""
+    path = recipe_path(out)
+    text = json.dumps(recipe.resolved().to_dict(), indent=2) + "\n"
+    _write_atomically(path, lambda handle: handle.write(text))
+    return path
 
 
 def pose_lines(results: Sequence[Localization]) -> list[str]:
@@ -945,17 +854,6 @@ def build_parser() -> argparse.ArgumentParser:
                                 "world-to-camera; e.g. an earlier run's --out): the --topk "
                                 "database images with the most tied points in view from the "
                                 "prior pose are matched")
-    parser.add_argument("--topk", type=positive_int, default=DEFAULT_TOPK,
-                        help="database images whose matches are merged (default: "
-                             "%(default)s)")
-    parser.add_argument("--merge", choices=("mutual", "after", merging.BEST),
-                        default=DEFAULT_MERGE,
-                        help="mutual: of the database images' merged matches only the "
-                             "mutual best ones, one per keypoint and per 3D point; "
-                             "after: every accepted match of every image (the reference's "
-                             "evaluation); best: the merged matches, their mutual best ones "
-                             "and each image's own solved apart, the pose with the most RANSAC "
-                             "inliers kept (default: %(default)s)")
     parser.add_argument("--map-images", type=pathlib.Path, default=None,
                         help="images of a COLMAP map (default: an 'images' folder in the "
                              "model folder or up to two folders above it)")
@@ -980,34 +878,11 @@ def build_parser() -> argparse.ArgumentParser:
                         dest="undistort", default=None,
                         help="keep distorted keypoints (default for a COLMAP map: undistort "
                              "them through the camera model)")
-    parser.add_argument("--match-threshold", type=float, default=None,
-                        help="classifier probability above which a match is accepted "
-                             "(default: the checkpoint's model.match_threshold; 0: every "
-                             "pair of the mutual assignment), as evaluate's --or-threshold")
-    cli.add_ransac_arguments(parser, default_method=DEFAULT_RANSAC.method)
-    cli.add_query_rolls_argument(parser, DEFAULT_QUERY_ROLLS)
-    cli.add_prune_query_argument(parser, DEFAULT_PRUNE_QUERY)
-    parser.add_argument("--min-inliers", type=positive_int, default=None,
-                        help="RANSAC inliers a pose needs to be reported as localised "
-                             f"(default: {MIN_INLIERS}; {MIN_INLIERS_MERGED} with --merge after "
-                             "or best over several images, whose wrong poses gather more "
-                             "chance inliers)")
-    parser.add_argument("--min-inlier-ratio", type=cli.unit_interval,
-                        default=AcceptanceRule.min_inlier_ratio,
-                        help="inliers / matches a pose needs to be reported as "
-                             "localised (default: %(default)s)")
+    cli.add_recipe_arguments(parser, default_recipe=DEFAULT_RECIPE)
     parser.add_argument("--batch-size", type=positive_int, default=DEFAULT_BATCH_SIZE,
                         help="query-database pairs per network call (default: %(default)s)")
-    parser.add_argument("--max-points", type=positive_int, default=EVAL_NPTS[1],
-                        help="points per side at most; more are subsampled at random with "
-                             "--seed (not evaluate's generator, so such images' draws differ "
-                             "from evaluate's) (default: %(default)s, the largest padding "
-                             "bucket)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of that subsampling (default: %(default)s)")
-    parser.add_argument("--precision", choices=COMPUTE_DTYPES, default="float32",
-                        help="dtype of the network's matmul inputs (model.compute_dtype; "
-                             "default: %(default)s)")
     parser.add_argument("--database-cache", type=pathlib.Path, default=None, metavar="DIR",
                         help="folder of the per-map cache of the database images' part of "
                              "the network, one file per checkpoint and precision, rebuilt "
@@ -1020,8 +895,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "reprojected 3D points), and top_view.png, the map from above "
                              "with the localised queries")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing --out (and its status table, and --viz "
-                             "pictures)")
+                        help="replace an existing --out (and its status table, its recipe "
+                             "and --viz pictures)")
     return parser
 
 
@@ -1029,17 +904,18 @@ def load_map(args: argparse.Namespace) -> LocalizationMap:
     overrides = dict(features=args.features, max_keypoints=args.max_keypoints,
                      pixel_convention=args.pixel_convention, undistort=args.undistort)
     if mapfile.is_map(args.map):
-        return load_map_file(args.map, overrides, args.map_images, args.max_points, args.seed)
+        return load_map_file(args.map, overrides, args.map_images, args.inference.max_points,
+                             args.seed)
     if (args.map / "datasets.yml").is_file():
         return load_dataset_map(args.map, overrides, args.dataset, args.split, args.scene,
-                                args.max_points, args.seed)
+                                args.inference.max_points, args.seed)
     if is_colmap_model(args.map):
         image_dir = args.map_images or find_model_images(args.map)
         detection = colmap.PrepareOptions(
             **{field: value for field, value in overrides.items() if value is not None})
         colmap.quiet_pycolmap()
         return load_colmap_map(
-            args.map, image_dir, detection, args.max_points, args.seed,
+            args.map, image_dir, detection, args.inference.max_points, args.seed,
             progress=lambda items: tqdm.tqdm(items, desc="map: detecting", unit="image"))
     raise ValueError(f"--map {args.map}: neither a map file ({mapfile.FILE_NAME}, or a folder "
                      f"holding one), a COLMAP model directory (cameras, images, points3D .bin "
@@ -1059,7 +935,6 @@ def write_pictures(viz_dir: pathlib.Path, paths: Sequence[pathlib.Path],
                    ) -> list[pathlib.Path]:
     """`<name>.matches.png` per query that got matches, and `top_view.png` (the map's
     database points and cameras from above, with the localised queries)."""
-    from a2gnn_jax import viz     # deferred: matplotlib
     written = []
     for path, result in zip(paths, results):
         if result.match_pixels is None:
@@ -1104,7 +979,6 @@ def open_database_cache(args: argparse.Namespace, params, config: ModelConfig,
     """
     if args.no_database_cache:
         return None
-    from a2gnn_jax import database_cache
     prepared = mapfile.is_map(args.map) or (args.map / "datasets.yml").is_file()
     folder = args.database_cache or (database_cache.default_folder(args.map) if prepared
                                      else None)
@@ -1131,7 +1005,8 @@ def open_database_cache(args: argparse.Namespace, params, config: ModelConfig,
 
 def run(args: argparse.Namespace) -> int:
     out: pathlib.Path = args.out
-    existing = [path for path in (out, status_path(out)) if path.exists()]
+    recipe: InferenceRecipe = args.inference
+    existing = [path for path in (out, status_path(out), recipe_path(out)) if path.exists()]
     if existing and not args.overwrite:
         print(f"error: {', '.join(map(str, existing))} exist(s); pass --overwrite to replace",
               file=sys.stderr)
@@ -1141,15 +1016,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: --viz {args.viz} exists and is not an empty folder; pass --overwrite "
               f"to write into it", file=sys.stderr)
         return 2
-    if args.max_points > max(DEFAULT_BUCKETS):
-        print(f"error: --max-points {args.max_points} is above the largest padding bucket "
-              f"{max(DEFAULT_BUCKETS)}", file=sys.stderr)
-        return 2
-    from a2gnn_jax.convert import load_any_checkpoint   # deferred: reads torch files too
-
     try:
-        params, config = load_any_checkpoint(args.checkpoint)
-        config = dataclasses.replace(config, compute_dtype=args.precision)
+        params, config = convert.load_any_checkpoint(args.checkpoint)
+        config = dataclasses.replace(config, compute_dtype=recipe.precision)
         localization_map = load_map(args)
         pairs = colmap.read_pairs(args.pairs) if args.pairs else None
         prior_poses = read_poses(args.prior_poses) if args.prior_poses else None
@@ -1168,17 +1037,13 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    matcher = Matcher(params, config, args.batch_size, args.match_threshold,
-                      database_cache=cache, query_rolls_deg=args.query_rolls,
-                      prune_query=args.prune_query)
-    acceptance = AcceptanceRule(args.min_inliers, args.min_inlier_ratio)
-    ransac = cli.ransac_settings(args, united_passes=bool(args.query_rolls or args.prune_query))
-    refinement = cli.refinement_settings(args)
+    matcher = Matcher(params, config, recipe, args.batch_size, database_cache=cache)
+    written = write_recipe(out, recipe)
+    print(f"recipe {recipe.name}: {written}")
     results = []
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
-        results.append(localize_query(path, localization_map, matcher, pairs, args.topk,
-                                      args.focal, args.max_points, args.seed, prior_poses,
-                                      acceptance, args.merge, ransac, refinement))
+        results.append(localize_query(path, localization_map, matcher, recipe, pairs,
+                                      args.focal, args.seed, prior_poses))
         status = write_results(out, results)     # as they come: a later crash keeps them
     if args.viz is not None:
         pictures = write_pictures(args.viz, args.queries, results, localization_map)
@@ -1189,15 +1054,28 @@ def run(args: argparse.Namespace) -> int:
     for result in results:
         if not result.success:
             print(f"  {result.name}: {result.reason}")
+    if results and not localized:
+        print(f"error: no query was localised ({len(results)} tried; reasons in {status})",
+              file=sys.stderr)
+        return 1
     return 0
+
+
+def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
+    """The command line, with `inference`: the resolved `InferenceRecipe` of `--recipe`
+    and the flags that override its fields."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    args.inference = cli.recipe_from_args(parser, args)
+    if args.inference.merge not in LOCALIZE_MERGES:
+        parser.error(f"--merge {args.inference.merge}: localize merges the matches of its "
+                     f"database images: expected one of {', '.join(LOCALIZE_MERGES)}")
+    return args
 
 
 @cli.tool
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    cli.check_ransac_arguments(parser, args)
-    return run(args)
+    return run(parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -11,8 +11,10 @@ import pytest
 
 from a2gnn_jax import evaluation
 from a2gnn_jax import model as model_lib
+from a2gnn_jax import pose as pose_lib
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.data.records import BadSampleError, Sample
+from a2gnn_jax.inference.recipe import get_recipe
 from a2gnn_jax.pose import LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate
 from a2gnn_jax.refinement import GuidedRefinement
 from conftest import REPO_ROOT, require_shared
@@ -196,13 +198,13 @@ def test_lo_ransac_run_records_its_solver_and_keeps_the_oracle(fox, monkeypatch)
     1 px a little better: its refinement is not OpenCV's)."""
     dataset, official = fox
     seen = []
-    solve = evaluation.run.estimate_pose
+    solve = pose_lib.estimate_pose     # the solve path's (`inference.solve`) PnP call
 
     def recording(*args, **options):
         seen.append(options)
         return solve(*args, **options)
 
-    monkeypatch.setattr(evaluation.run, "estimate_pose", recording)
+    monkeypatch.setattr(pose_lib, "estimate_pose", recording)
     run = evaluation.evaluate_run(evaluation.OracleMatcher(), dataset,
                                   evaluation.RunSettings(ransac=LO_RANSAC), progress=False)
     assert seen and all(options == LO_RANSAC.options() for options in seen)
@@ -350,7 +352,7 @@ def test_merge_best_keeps_an_image_whose_set_has_more_inliers(monkeypatch):
             return PoseEstimate(False, None, None, np.zeros(len(bvs), bool), "too few")
         return PoseEstimate(True, R, t, inliers)
 
-    monkeypatch.setattr(evaluation.run, "estimate_pose", half_right_solver)
+    monkeypatch.setattr(pose_lib, "estimate_pose", half_right_solver)
     first_ten = np.eye(num_2d, dtype=bool) & (np.arange(num_2d) < 10)[None, :]
     rest = np.eye(num_2d, dtype=bool) & ~first_ten
     item = evaluation.QueryItem("s", "q", [wrong, right])
@@ -570,6 +572,25 @@ def test_bad_arguments_are_refused_before_any_query(tmp_path, capsys, bad):
     assert exit_info.value.code == 2
     assert bad[0] in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_the_no_argument_run_is_the_demo_with_its_baselines(tmp_path, monkeypatch):
+    """`python evaluate.py`: the shipped weights on the demo scene, oracle and SIFT beside
+    them (`check_shipped_benchmark` in test_readme.py runs it whole, under `slow`); the
+    baselines alone here, against the demo's own ground truth."""
+    argv = evaluate.shipped_args()
+    assert argv[argv.index("--data") + 1] == "demo" and "--no-baselines" not in argv
+    args = evaluate.parse_args(argv)
+    assert args.inference == get_recipe("reference") and args.topks == [1]
+    out = tmp_path / "demo"
+    assert evaluate.main(["--oracle", "--sift", "--data", "demo", "--out", str(out),
+                          "--no-progress"]) == 0
+    runs = json.loads((out / "results.json").read_text())["runs"]
+    assert [run["checkpoint"] for run in runs] == ["oracle", "sift_mutual_nn"]
+    scenes = evaluation.demo_dataset().scenes
+    assert all(run["n_queries"] == sum(len(scene.query_ids) for scene in scenes) for run in runs)
+    assert runs[0]["auc_px"]["5"] > 85.0           # ground-truth matches: the poses are right
+    assert all(run["recipe"] == get_recipe("reference").resolved().to_dict() for run in runs)
 
 
 def test_out_naming_a_file_is_refused_before_the_data_is_read(tmp_path, capsys, monkeypatch):

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import os
 import pathlib
 
@@ -31,6 +32,8 @@ from a2gnn_jax import pose as pose_lib
 from a2gnn_jax.convert import load_any_checkpoint
 from a2gnn_jax.data import colmap, gomatch_format
 from a2gnn_jax.data.samples import ground_truth_matches
+from a2gnn_jax.inference import solve
+from a2gnn_jax.inference.recipe import InferenceRecipe, get_recipe
 from conftest import require_shared
 from small_model import SMALL_MODEL, save_random_checkpoint
 
@@ -42,6 +45,8 @@ DETECTION = colmap.PrepareOptions(max_keypoints=MAX_KEYPOINTS)
 # The random classifier's probabilities here lie in about 0.05..0.42 (median 0.26): this
 # threshold accepts about half of the mutual-assignment pairs.
 MATCH_THRESHOLD = 0.25
+# localize's recipe, with the test's database images per query and threshold.
+RECIPE = get_recipe("default", topk=TOPK, match_threshold=MATCH_THRESHOLD)
 
 
 @pytest.fixture(scope="module")
@@ -103,11 +108,9 @@ def evaluated(prepared, checkpoint):
     """evaluate's per-query records (name -> record) on the prepared subset."""
     root, _ = prepared
     dataset = evaluation.load_released_dataset(root, "test")
-    matcher = evaluation.NetworkMatcher(checkpoint[1], SMALL_MODEL, "small", MATCH_THRESHOLD)
-    # localize's default merge, solver and refinement.
-    settings = evaluation.RunSettings(topk=TOPK, merge=localize.DEFAULT_MERGE, batch_size=BATCH_SIZE,
-                                      ransac=localize.DEFAULT_RANSAC,
-                                      refinement=localize.DEFAULT_REFINEMENT)
+    matcher = evaluation.NetworkMatcher.from_recipe(checkpoint[1], SMALL_MODEL, RECIPE, "small")
+    # localize's recipe: its merge, solver and refinement.
+    settings = evaluation.RunSettings.from_recipe(RECIPE, batch_size=BATCH_SIZE)
     # Stage timing compiles four more functions; it is not what is compared here.
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(evaluation.run, "TIMING_BATCHES", 0)   # read by evaluate_run there
@@ -150,6 +153,10 @@ def localized(fox_dir, subset, prepared, checkpoint, tmp_path_factory):
 def test_cli_poses_give_the_errors_evaluate_reports(localized, evaluated, prepared,
                                                     fox_model):
     _, scene = prepared
+    # The poses' recipe is written beside them: localize's, as given on the command line.
+    written = json.loads(localize.recipe_path(localized).read_text())
+    assert InferenceRecipe.from_dict(written) == dataclasses.replace(
+        RECIPE, min_inliers=1, min_inlier_ratio=0.0).resolved()
     poses = localize.read_poses(localized)
     status = read_status(localize.status_path(localized))
     gt = {image.name: image for image in fox_model.images.values()}
@@ -212,9 +219,10 @@ def test_dataset_map_has_the_database_of_the_colmap_map(prepared, colmap_map):
 
 def test_without_pairs_keeps_the_images_with_most_accepted_matches(subset, colmap_map,
                                                                    checkpoint):
-    matcher = localize.Matcher(checkpoint[1], SMALL_MODEL, BATCH_SIZE, MATCH_THRESHOLD)
+    recipe = get_recipe("default", topk=2, match_threshold=MATCH_THRESHOLD)
+    matcher = localize.Matcher(checkpoint[1], SMALL_MODEL, recipe, BATCH_SIZE)
     path = subset["image_dir"] / subset["queries"][1]
-    result = localize.localize_query(path, colmap_map, matcher, topk=2)
+    result = localize.localize_query(path, colmap_map, matcher, recipe)
     query = localize.prepare_query(path, colmap_map)
     candidates = [d for d in colmap_map.database if d.name != query.name]
     counts = {d.name: int((scores > 0).sum()) for d, scores in zip(candidates,
@@ -250,7 +258,7 @@ def test_ground_truth_matches_give_the_colmap_pose(subset, colmap_map, fox_model
     name = subset["queries"][query_index]
     gt = next(image for image in fox_model.images.values() if image.name == name)
     result = localize.localize_query(subset["image_dir"] / name, colmap_map,
-                                     GroundTruthMatcher((gt.R, gt.t)), topk=TOPK)
+                                     GroundTruthMatcher((gt.R, gt.t)), RECIPE)
     assert result.success, result.reason
     assert result.num_inliers > 50
     out = tmp_path / "poses.txt"
@@ -285,7 +293,7 @@ def test_quaternion_matches_pycolmap(seed):
     (150, 215, True),
 ])
 def test_default_acceptance_counts_inliers_not_their_ratio(inliers, matches, accepted):
-    reason = localize.AcceptanceRule().rejects(inliers, matches)
+    reason = get_recipe("default").rejects(inliers, matches, 1)
     assert (reason == "") == accepted
     if not accepted:
         assert "fewer than --min-inliers 8" in reason
@@ -297,27 +305,27 @@ def test_default_acceptance_counts_inliers_not_their_ratio(inliers, matches, acc
 ])
 def test_default_acceptance_asks_more_of_merges_with_more_chance_inliers(merge, num_images,
                                                                           needed):
-    rule = localize.AcceptanceRule()
-    assert rule.rejects(needed, 500, merge, num_images) == ""
-    assert f"fewer than --min-inliers {needed}" in rule.rejects(needed - 1, 500, merge, num_images)
+    rule = get_recipe("default", merge=merge)
+    assert rule.rejects(needed, 500, num_images) == ""
+    assert f"fewer than --min-inliers {needed}" in rule.rejects(needed - 1, 500, num_images)
     # A rule the user set holds for every merge.
-    assert localize.AcceptanceRule(min_inliers=5).rejects(5, 500, merge, num_images) == ""
+    assert get_recipe("default", merge=merge, min_inliers=5).rejects(5, 500, num_images) == ""
     args = localize.build_parser().parse_args(["--map", "m", "--queries", "q.jpg",
                                                "--checkpoint", "c", "--out", "o.txt"])
     assert args.min_inliers is None
 
 
 @pytest.mark.parametrize("rule,reason", [
-    (localize.AcceptanceRule(min_inliers=10**6), "fewer than --min-inliers 1000000"),
-    (localize.AcceptanceRule(min_inliers=1, min_inlier_ratio=1.0), "below --min-inlier-ratio 1"),
+    (dict(min_inliers=10**6), "fewer than --min-inliers 1000000"),
+    (dict(min_inliers=1, min_inlier_ratio=1.0), "below --min-inlier-ratio 1"),
 ])
 def test_a_pose_below_the_acceptance_rule_is_not_reported(subset, colmap_map, fox_model,
                                                           tmp_path, rule, reason):
     name = subset["queries"][0]
     gt = next(image for image in fox_model.images.values() if image.name == name)
     result = localize.localize_query(subset["image_dir"] / name, colmap_map,
-                                     GroundTruthMatcher((gt.R, gt.t)), topk=TOPK,
-                                     acceptance=rule)
+                                     GroundTruthMatcher((gt.R, gt.t)),
+                                     dataclasses.replace(RECIPE, **rule))
     assert not result.success and reason in result.reason
     assert result.num_inliers > 50 and result.R is None     # the inliers stay in the status
     out = tmp_path / "poses.txt"
@@ -335,7 +343,7 @@ def test_truncated_query_image_is_refused_with_the_reason(subset, colmap_map, fo
     gt = next(image for image in fox_model.images.values() if image.name == name)
 
     result = localize.localize_query(truncated, colmap_map, GroundTruthMatcher((gt.R, gt.t)),
-                                     topk=TOPK)
+                                     RECIPE)
     assert not result.success
     assert "truncated or corrupt image file" in result.reason and "truncated.jpg" in result.reason
 
@@ -347,7 +355,7 @@ def test_query_name_with_white_space_is_failed_up_front(colmap_map, tmp_path):
     def matcher(query, databases):
         raise AssertionError("a query the pose file cannot hold was matched")
 
-    result = localize.localize_query(path, colmap_map, matcher)
+    result = localize.localize_query(path, colmap_map, matcher, RECIPE)
     assert not result.success and "white space" in result.reason
     out = tmp_path / "poses.txt"
     localize.write_results(out, [result])
@@ -378,7 +386,7 @@ def test_poses_are_written_as_they_come(tmp_path, monkeypatch):
     monkeypatch.setattr(localize, "Matcher", lambda *args, **kwargs: None)
     monkeypatch.setattr(localize, "localize_query", localize_query)
     out = tmp_path / "poses.txt"
-    args = localize.build_parser().parse_args([
+    args = localize.parse_args([
         "--map", str(tmp_path), "--queries", "a.jpg", "b.jpg", "c.jpg", "--checkpoint",
         str(tmp_path), "--out", str(out), "--no-database-cache"])
     with pytest.raises(RuntimeError, match="crash"):
@@ -409,7 +417,7 @@ def test_pose_file_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize("num_images,num_2d", [(1, 5), (3, 7), (4, 2)])
-def test_merge_matches_is_the_union_by_point_id(num_images, num_2d):
+def test_merged_matches_are_the_union_by_point_id(num_images, num_2d):
     rng = np.random.default_rng(num_images)
     xyz_of = rng.normal(size=(12, 3)).astype(np.float32)
     databases, probabilities = [], []
@@ -428,21 +436,28 @@ def test_merge_matches_is_the_union_by_point_id(num_images, num_2d):
     expected_ids, expected_2d = np.nonzero(dense > 0)
     accepted_scores = [np.where(probability > 0.5, probability, 0.0)
                        for probability in probabilities]
-    ids, keypoints, xyz = localize.merge_matches(databases, accepted_scores, "after")
-    np.testing.assert_array_equal(ids, expected_ids)
+    ids, rows, xyz = solve.merged_points([image.point_ids for image in databases],
+                                         [image.xyz for image in databases])
+    np.testing.assert_array_equal(xyz, xyz_of[ids])
+
+    def matches(merge):
+        (match_set,) = solve.match_sets(rows, accepted_scores, len(ids), merge)
+        point_rows, keypoints = np.nonzero(match_set.cells)
+        return ids[point_rows], keypoints
+
+    point_ids, keypoints = matches("after")
+    np.testing.assert_array_equal(point_ids, expected_ids)
     np.testing.assert_array_equal(keypoints, expected_2d)
-    np.testing.assert_array_equal(xyz, xyz_of[expected_ids])
-    # "mutual" (the default): the dense table's cells that are the best of their point's
-    # row and of their keypoint's column (ties: the first).
+    # "mutual" (localize's default): the dense table's cells that are the best of their
+    # point's row and of their keypoint's column (ties: the first).
     expected_mutual = [(point_id, j) for point_id, j in zip(expected_ids, expected_2d)
                        if dense[point_id].argmax() == j and dense[:, j].argmax() == point_id]
-    ids, keypoints, xyz = localize.merge_matches(databases, accepted_scores)
-    assert list(zip(ids.tolist(), keypoints.tolist())) == expected_mutual
-    np.testing.assert_array_equal(xyz, xyz_of[ids])
+    point_ids, keypoints = matches("mutual")
+    assert list(zip(point_ids.tolist(), keypoints.tolist())) == expected_mutual
 
 
 @pytest.mark.parametrize("right_first", [True, False])
-def test_solve_pose_best_keeps_the_image_whose_matches_hold_the_pose(right_first):
+def test_solve_best_keeps_the_image_whose_matches_hold_the_pose(right_first):
     rng = np.random.default_rng(5)
     n = 25
     xyz_cam = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(3, 8, n)])
@@ -463,11 +478,18 @@ def test_solve_pose_best_keeps_the_image_whose_matches_hold_the_pose(right_first
     # keypoint j <-> each image's point j; the wrong image surer, so the merged table's
     # mutual best cells are all its own (and no pose).
     scores = [np.eye(n) * (0.6 if image is right else 0.9) for image in databases]
-    _, keypoints, _, used = localize.solve_pose(query, databases, scores, "mutual",
-                                                pose_lib.LO_RANSAC)
+    # RANSAC's pose alone (no refinement), every pose accepted: the solving is tested.
+    recipe = get_recipe("default", refine_pose=False, min_inliers=1)
+
+    def solve_pose(scores, merge):
+        solution, merged_xyz = localize.solve_query(query, databases, scores,
+                                                    dataclasses.replace(recipe, merge=merge))
+        return (solution.estimate, solution.keypoint_index, merged_xyz[solution.point_rows],
+                [databases[index] for index in solution.images])
+
+    _, keypoints, _, used = solve_pose(scores, "mutual")
     assert len(keypoints) == n and len(used) == 2
-    estimate, keypoints, xyz, used = localize.solve_pose(query, databases, scores, "best",
-                                                         pose_lib.LO_RANSAC)
+    estimate, keypoints, xyz, used = solve_pose(scores, "best")
     # Kept: the merged cells (the first of the candidates with all n right matches as
     # inliers), solved on both images' matches.
     assert estimate.success and estimate.inliers.sum() == n and len(keypoints) == 2 * n
@@ -489,8 +511,7 @@ def test_solve_pose_best_keeps_the_image_whose_matches_hold_the_pose(right_first
                 for image in databases]
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(pose_lib, "estimate_pose", half_right_solver)
-        estimate, keypoints, xyz, used = localize.solve_pose(query, databases, disjoint, "best",
-                                                             pose_lib.LO_RANSAC)
+        estimate, keypoints, xyz, used = solve_pose(disjoint, "best")
     assert estimate.success and estimate.inliers.sum() == 10
     assert [image.name for image in used] == ["right.jpg"]
     np.testing.assert_array_equal(keypoints, np.arange(10))
@@ -498,7 +519,7 @@ def test_solve_pose_best_keeps_the_image_whose_matches_hold_the_pose(right_first
     # No candidate with enough matches: a failure that says so.
     # One match per image: three distinct sets (merged, each image's), none with PnP's 4.
     none = [np.eye(n)[:, ::-1] * (np.arange(n) == 0) * 0.9, np.eye(n) * (np.arange(n) == 1) * 0.9]
-    estimate, *_ = localize.solve_pose(query, databases, none, "best", pose_lib.LO_RANSAC)
+    estimate, *_ = solve_pose(none, "best")
     assert not estimate.success
     assert estimate.reason.startswith("no candidate match set gave a pose")
 
@@ -506,10 +527,10 @@ def test_solve_pose_best_keeps_the_image_whose_matches_hold_the_pose(right_first
 def test_merge_flag_takes_the_merges_localize_can_solve(tmp_path):
     base = ["--map", str(tmp_path), "--queries", "a.jpg", "--checkpoint", str(tmp_path),
             "--out", str(tmp_path / "poses.txt")]
-    assert localize.build_parser().parse_args(base).merge == localize.DEFAULT_MERGE == "mutual"
-    assert localize.build_parser().parse_args(base + ["--merge", "best"]).merge == "best"
+    assert localize.parse_args(base).inference.merge == "mutual"      # the default recipe's
+    assert localize.parse_args(base + ["--merge", "best"]).inference.merge == "best"
     with pytest.raises(SystemExit):   # "before" merges the points before matching: evaluate's
-        localize.build_parser().parse_args(base + ["--merge", "before"])
+        localize.parse_args(base + ["--merge", "before"])
 
 
 @pytest.mark.parametrize("width,height,focal", [(576, 1024, None), (640, 480, None),

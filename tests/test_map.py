@@ -17,7 +17,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from a2gnn_jax import localize, viz
+from a2gnn_jax import localize, outputs, viz
 from a2gnn_jax.data import colmap
 from a2gnn_jax.map import __main__ as map_cli
 from a2gnn_jax.map import build, mapfile
@@ -83,7 +83,7 @@ def test_build_registers_the_photos_and_writes_the_map(built, photos, model):
     assert (out / map_cli.TOP_VIEW).read_bytes()[:8] == PNG_MAGIC
     assert (built["work"] / build.DATABASE_NAME).is_file()     # --keep-work
     assert sorted(path.name for path in out.iterdir()) == sorted(
-        ["sparse", mapfile.FILE_NAME, map_cli.TOP_VIEW, map_cli.HELD_OUT])
+        ["sparse", mapfile.FILE_NAME, map_cli.TOP_VIEW, map_cli.HELD_OUT, outputs.MARKER])
     assert len(model.cameras) == 1                     # --camera-mode single (default)
 
 
@@ -188,13 +188,15 @@ def test_localize_cli_against_the_map_with_pictures(built, photos, checkpoint, t
     prior.write_text(" ".join([query.name, *map(repr, quaternion.tolist()),
                                *map(repr, map_file.image_t[0].tolist())]) + "\n")
     out = tmp_path / "poses.txt"
-    assert localize.main([
+    code = localize.main([
         "--map", str(built["out"]), "--checkpoint", str(checkpoint), "--max-points", "128",
         "--max-keypoints", str(MAX_KEYPOINTS), "--match-threshold", "0", "--topk", "2",
         "--queries", str(query), str(photos / prior_name), "--out", str(out),
-        "--prior-poses", str(prior), "--viz", str(tmp_path / "viz")]) == 0
+        "--prior-poses", str(prior), "--viz", str(tmp_path / "viz")])
 
     status = read_status(localize.status_path(out))
+    # Random weights: exit 1 (nothing useful produced) exactly when no query was localised.
+    assert code == (0 if any(row["status"] == "localized" for row in status.values()) else 1)
     assert list(status) == [query.as_posix(), (photos / prior_name).as_posix()]
     row = status[query.as_posix()]
     assert row["intrinsics"].startswith("prior") and int(row["matches"]) > 0

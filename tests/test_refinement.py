@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from a2gnn_jax import cli
+from a2gnn_jax.inference import solve
 from a2gnn_jax.pose import LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate, estimate_pose
 from a2gnn_jax.refinement import (GuidedRefinement, guided_matches, refine_pose, support)
 from helpers import axis_angle_rotation
@@ -143,10 +144,11 @@ def test_settings_are_checked(bad, field):
 @pytest.mark.parametrize("argv, refined", [([], False), (["--pose-solver", "colmap"], True),
                                            (["--pose-solver", "colmap", "--no-refine-pose"], False),
                                            (["--refine-pose"], True)])
-def test_cli_refines_with_lo_ransac_unless_told(argv, refined):
+def test_evaluate_refines_with_lo_ransac_unless_told(argv, refined):
+    """evaluate.py's recipe (`reference`: AP3P, the protocol, unrefined) and its flags."""
     parser = argparse.ArgumentParser()
-    cli.add_ransac_arguments(parser, default_method="ap3p")
-    settings = cli.refinement_settings(parser.parse_args(argv))
+    cli.add_recipe_arguments(parser, default_recipe="reference")
+    settings = solve.refinement_of(cli.recipe_from_args(parser, parser.parse_args(argv)))
     assert (settings == GuidedRefinement()) if refined else settings is None
 
 
@@ -154,7 +156,7 @@ def test_cli_refines_with_lo_ransac_unless_told(argv, refined):
                                            (["--pose-solver", "ap3p"], False)])
 def test_localize_refines_its_poses_by_default(argv, refined):
     from a2gnn_jax import localize
-    args = localize.build_parser().parse_args(
+    args = localize.parse_args(
         ["--map", "m", "--queries", "q.jpg", "--checkpoint", "c", "--out", "p.txt", *argv])
-    settings = cli.refinement_settings(args)
-    assert (settings == localize.DEFAULT_REFINEMENT) if refined else settings is None
+    settings = solve.refinement_of(args.inference)
+    assert (settings == GuidedRefinement()) if refined else settings is None

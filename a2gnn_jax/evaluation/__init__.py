@@ -2,8 +2,8 @@
 
 One module per concern (imports run one way: report -> run -> datasets; matchers alone):
 
-- `datasets`: the scenes to evaluate (`Dataset`, `load_released_dataset`,
-  `synthetic_dataset`), the samples of one query (`QueryItem`) and their descriptors;
+- `datasets`: the scenes to evaluate (`Dataset`, `load_released_dataset`, the real scene
+  shipped with the package `demo_dataset`, `synthetic_dataset`), the samples of one query (`QueryItem`) and their descriptors;
 - `matchers`: `NetworkMatcher`, `OracleMatcher`, `DescriptorMatcher`, the union over
   query rolls and pruned second passes (`match_with_rolls`, `pruning`), the network as
   four stages (`stage_functions`) and `load_checkpoint`;
@@ -17,8 +17,8 @@ the like work; private helpers stay in their module (`evaluation.matchers._Compi
 A re-export is a second reference: to monkeypatch a name, patch the module that reads
 it (`evaluation.run.TIMING_BATCHES`, `evaluation.run.evaluate_run`), not this package.
 """
-from a2gnn_jax.evaluation.datasets import (Dataset, QueryItem, load_released_dataset,
-                                           synthetic_dataset)
+from a2gnn_jax.evaluation.datasets import (Dataset, QueryItem, demo_dataset, demo_path,
+                                           load_released_dataset, synthetic_dataset)
 from a2gnn_jax.evaluation.matchers import (DESCRIPTOR_FALLBACK_MAX, DescriptorMatcher,
                                            NetworkMatcher, OracleMatcher, load_checkpoint,
                                            match_with_rolls, stage_functions)
@@ -31,7 +31,8 @@ from a2gnn_jax.evaluation.report import (OUTPUT_FILES, check_output_dir, default
 
 __all__ = [
     # datasets
-    "Dataset", "QueryItem", "load_released_dataset", "synthetic_dataset",
+    "Dataset", "QueryItem", "demo_dataset", "demo_path", "load_released_dataset",
+    "synthetic_dataset",
     # matchers
     "DESCRIPTOR_FALLBACK_MAX", "DescriptorMatcher", "NetworkMatcher", "OracleMatcher",
     "load_checkpoint", "match_with_rolls", "stage_functions",

@@ -29,6 +29,7 @@ from a2gnn_jax import geometry, matching, pruning
 from a2gnn_jax import model as model_lib
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.convert import load_any_checkpoint
+from a2gnn_jax.inference.recipe import InferenceRecipe, check_query_rolls
 
 DESCRIPTOR_FALLBACK_MAX = 12       # A2-GNN's mutual_assignment fallback (<= 12 mutual: union)
 
@@ -99,15 +100,6 @@ def _accepted_cells(match_probs: jax.Array, threshold: float) -> tuple[jax.Array
     accepted = inner >= 0.0 if threshold <= 0 else inner > threshold
     # A probability can underflow to 0; keep an accepted cell's merged score positive.
     return accepted, jnp.where(accepted, jnp.maximum(inner, 1e-30), 0.0)
-
-
-def check_query_rolls(rolls_deg: Sequence[float]) -> tuple[float, ...]:
-    """The roll angles as a tuple of distinct finite degrees (empty: one plain pass)."""
-    rolls = tuple(float(angle) for angle in rolls_deg)
-    if not all(np.isfinite(rolls)) or len(set(rolls)) != len(rolls):
-        raise ValueError(f"query rolls {list(rolls_deg)}: expected distinct finite angles "
-                         "in degrees")
-    return rolls
 
 
 def match_with_rolls(module: model_lib.A2GNN, params, inputs: dict,
@@ -198,6 +190,20 @@ class NetworkMatcher:
 
         self._forward = _CompiledByShape(forward)
         self.stages = stage_functions(config)
+
+    @classmethod
+    def from_recipe(cls, params, config: ModelConfig, recipe: InferenceRecipe, label: str,
+                    database_cache=None) -> "NetworkMatcher":
+        """The matcher of `recipe` (the one way every tool builds it): its match
+        threshold (None: the checkpoint's), query rolls and pruning. The precision is
+        the config's (`load_checkpoint(path, recipe.precision)` sets it)."""
+        if config.compute_dtype != recipe.precision:
+            raise ValueError(f"{label}: the model runs in {config.compute_dtype}, the recipe "
+                             f"asks for {recipe.precision} (load the checkpoint with the "
+                             "recipe's precision)")
+        return cls(params, config, label, threshold=recipe.match_threshold,
+                   database_cache=database_cache, query_rolls_deg=recipe.query_rolls,
+                   prune_query=recipe.prune_query)
 
     def inputs(self, batch: dict) -> dict:
         """The model's inputs. When the batch's real samples are one query against

@@ -53,8 +53,9 @@ from a2gnn_jax.data.records import BadSampleError
 from a2gnn_jax.data.samples import (EVAL_NPTS, EVAL_OUTLIER_RATE, build_sample,
                                      from_retrieval_rank)
 from a2gnn_jax.evaluation.datasets import Dataset, QueryItem, _sample_descriptors
-from a2gnn_jax import pose as pose_lib
-from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings, estimate_pose
+from a2gnn_jax.inference import solve as solve_lib
+from a2gnn_jax.inference.recipe import InferenceRecipe
+from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings
 
 EVAL_SEED = 933                    # the reference evaluator's seed_everything(933)
 TIMING_BATCHES = 3                 # batches whose stages are timed separately
@@ -99,6 +100,9 @@ class RunSettings:
       refinement: None (the protocol) or the guided-matching refinement of every pose
         RANSAC finds (`refinement.GuidedRefinement`; over all of the query's keypoints and
         its merged 3D points).
+      recipe: the `InferenceRecipe` the settings came from (`from_recipe`), recorded with
+        each run (its topk and merge replaced by the run's); None for settings built
+        field by field.
     """
 
     topk: int = 1
@@ -113,6 +117,15 @@ class RunSettings:
     num_threads: int = 2
     ransac: RansacSettings = PROTOCOL_RANSAC
     refinement: Optional[refinement_lib.GuidedRefinement] = None
+    recipe: Optional[InferenceRecipe] = None
+
+    @classmethod
+    def from_recipe(cls, recipe: InferenceRecipe, **fields) -> "RunSettings":
+        """The settings of `recipe` (top-k, merge, RANSAC, refinement, point budget);
+        `fields` sets the others (batch size, threads, retrieval rank, seed, ...)."""
+        return cls(topk=recipe.topk, merge=recipe.merge, npts=(EVAL_NPTS[0], recipe.max_points),
+                   ransac=recipe.ransac(), refinement=solve_lib.refinement_of(recipe),
+                   recipe=recipe, **fields)
 
     def __post_init__(self):
         merging.check_merge(self.merge, "RunSettings: merge")
@@ -179,11 +192,24 @@ class _QueryMatches:
     t: np.ndarray
     gt_i3d: np.ndarray         # ground-truth pairs, row-major
     gt_i2d: np.ndarray
-    est_i3d: np.ndarray        # estimated pairs, row-major (the order RANSAC sees)
-    est_i2d: np.ndarray
-    # merge "best": the candidate match sets solved apart, (label, est_i3d, est_i2d) each
-    # (`merging.candidate_matches`); est_i3d / est_i2d are then the merged cells.
-    candidates: Optional[list[tuple[str, np.ndarray, np.ndarray]]] = None
+    sets: list[solve_lib.MatchSet]   # the match sets to solve (`solve.match_sets`)
+    merge: str = "after"
+
+    @property
+    def est_i3d(self) -> np.ndarray:
+        """The first set's pairs, row-major (the order RANSAC sees): the merged cells."""
+        return np.nonzero(self.sets[0].cells)[0]
+
+    @property
+    def est_i2d(self) -> np.ndarray:
+        return np.nonzero(self.sets[0].cells)[1]
+
+    @property
+    def candidates(self) -> Optional[list[tuple[str, np.ndarray, np.ndarray]]]:
+        """Merge "best": the candidate sets as (label, est_i3d, est_i2d); None otherwise."""
+        if self.merge != merging.BEST:
+            return None
+        return [(match_set.label, *np.nonzero(match_set.cells)) for match_set in self.sets]
 
 
 def merge_query_matches(item: QueryItem, accepted: Sequence[np.ndarray],
@@ -194,40 +220,32 @@ def merge_query_matches(item: QueryItem, accepted: Sequence[np.ndarray],
       item: the query's samples (all with the same keypoints, in the same order).
       accepted, scores: per sample, (N_i, M) accepted cells and their scores.
       merge: "before": one sample, its accepted cells are the matches. "after" /
-        "mutual": the samples' score tables merged over the union of their points
-        (`merging.merged_scores`), the matches `merging.merged_matches`. "best": the
-        candidate tables of `merging.candidate_matches`, kept apart (`candidates`).
+        "mutual" / "best": the accepted cells' scores merged over the union of the
+        samples' points, the sets of `solve.match_sets`.
     """
     samples = item.samples
     first = samples[0]
     merging.check_merge(merge)
-    point_ids, rows = merging.union_of_points(
-        [first.point_ids] if merge == "before" else [sample.point_ids for sample in samples])
-    world = np.zeros((len(point_ids), 3), np.float32)
-    gt = np.zeros((len(point_ids), first.num_2d), bool)
-    for sample, sample_rows in zip(samples, rows):
+    merged = [first] if merge == "before" else samples
+    for sample in samples:
         if sample.num_2d != first.num_2d or not np.array_equal(sample.pts2d, first.pts2d):
             raise ValueError(f"{item.scene}/{item.name}: the samples of a query must share "
                              "their keypoints")
-        world[sample_rows] = sample.pts3d_world
+    point_ids, rows, world = solve_lib.merged_points(
+        [sample.point_ids for sample in merged], [sample.pts3d_world for sample in merged])
+    gt = np.zeros((len(point_ids), first.num_2d), bool)
+    for sample, sample_rows in zip(merged, rows):
         gt[sample_rows] |= sample.matches_bin[:-1, :-1]
-    candidates = None
-    accepted_scores = [np.where(cells, values, 0.0) for cells, values in zip(accepted, scores)]
     if merge == "before":
-        estimated = np.asarray(accepted[0], bool)
-    elif merge == merging.BEST:
-        tables = merging.candidate_matches(rows, accepted_scores, len(point_ids))
-        candidates = [(label, *np.nonzero(cells)) for label, _, cells in tables]
-        estimated = tables[0][2]          # the first set: the merged cells ("after")
+        sets = [solve_lib.MatchSet("", (0,), np.asarray(accepted[0], bool))]
     else:
-        table = merging.merged_scores(rows, accepted_scores, len(point_ids))
-        estimated = merging.merged_matches(table, merge)
+        accepted_scores = [np.where(cells, values, 0.0)
+                           for cells, values in zip(accepted, scores)]
+        sets = solve_lib.match_sets(rows, accepted_scores, len(point_ids), merge)
     gt_i3d, gt_i2d = np.nonzero(gt)
-    est_i3d, est_i2d = np.nonzero(estimated)
     return _QueryMatches(item=item, pts2d=first.pts2d, pts2d_pix=first.pts2d_pix,
                          pts3d_world=world, K=first.K, R=first.R, t=first.t,
-                         gt_i3d=gt_i3d, gt_i2d=gt_i2d, est_i3d=est_i3d, est_i2d=est_i2d,
-                         candidates=candidates)
+                         gt_i3d=gt_i3d, gt_i2d=gt_i2d, sets=sets, merge=merge)
 
 
 def _num_correct(query: _QueryMatches, est_i3d: np.ndarray, est_i2d: np.ndarray) -> int:
@@ -239,40 +257,31 @@ def _num_correct(query: _QueryMatches, est_i3d: np.ndarray, est_i2d: np.ndarray)
 def score_query(query: _QueryMatches, match_ms: float,
                 ransac: RansacSettings = PROTOCOL_RANSAC,
                 refinement: Optional[refinement_lib.GuidedRefinement] = None) -> dict:
-    """PnP-RANSAC on the estimated matches and the per-query record of `metrics`.
+    """The solve path (`solve.solve`, every pose scored: no acceptance rule) and the
+    per-query record of `metrics`.
 
-    With `candidates` (merge "best") every candidate set is solved and the pose with the
-    most inliers is kept (`pose_from`: its label, "" when none gave a pose; n_matches /
-    n_correct / n_inliers are its set's). With `refinement` the pose is refined by guided
-    matching over all of the query's keypoints and merged points
-    (`refinement.refine_pose`; n_support: the pairs it explains), its time apart.
+    With merge "best" every candidate set is solved and the pose with the most inliers is
+    kept (`pose_from`: its label, "" when none gave a pose; n_matches / n_correct /
+    n_inliers are its set's). With `refinement` the pose is refined by guided matching
+    over all of the query's keypoints and merged points (n_support: the pairs it
+    explains), its time apart.
     """
-    start = time.perf_counter()
-    candidates = (query.candidates if query.candidates is not None
-                  else [("", query.est_i3d, query.est_i2d)])
-    estimates = [estimate_pose(query.pts2d[i2d], query.pts3d_world[i3d], **ransac.options())
-                 for _, i3d, i2d in candidates]
-    chosen, pose = pose_lib.best_estimate(estimates)
-    pnp_ms = 1000.0 * (time.perf_counter() - start)
-    R, t, n_support = pose.R, pose.t, None
-    timings = {"match": match_ms, "pnp_ransac": pnp_ms}
-    if refinement is not None and pose.success:
-        start = time.perf_counter()
-        refined = refinement_lib.refine_pose(query.pts2d, query.pts3d_world, pose, ransac,
-                                             refinement)
-        timings["refinement"] = 1000.0 * (time.perf_counter() - start)
-        R, t, n_support = refined.R, refined.t, refined.support_after
-    label, i3d, i2d = candidates[max(chosen, 0)]
-    record = dict(name=query.item.name, scene=query.item.scene, success=pose.success,
+    solution = solve_lib.solve(query.pts2d, query.pts3d_world, query.sets, ransac, refinement)
+    timings = {"match": match_ms, "pnp_ransac": solution.pnp_ms}
+    if solution.refinement_ms is not None:
+        timings["refinement"] = solution.refinement_ms
+    i3d, i2d = solution.point_rows, solution.keypoint_index
+    record = dict(name=query.item.name, scene=query.item.scene, success=solution.success,
                   R_err=None, t_err=None, reproj_err_px=math.inf,
                   n2d=len(query.pts2d), n3d=len(query.pts3d_world), n_gt=len(query.gt_i3d),
                   n_matches=len(i3d), n_correct=_num_correct(query, i3d, i2d),
-                  n_inliers=int(pose.inliers.sum()), reason=pose.reason, time_ms=timings)
-    if query.candidates is not None:
-        record["pose_from"] = label if chosen >= 0 else ""
-    if n_support is not None:
-        record["n_support"] = n_support
-    if pose.success:
+                  n_inliers=solution.num_inliers, reason=solution.reason, time_ms=timings)
+    if query.merge == merging.BEST:
+        record["pose_from"] = solution.label if solution.chosen >= 0 else ""
+    if solution.num_support is not None:
+        record["n_support"] = solution.num_support
+    if solution.success:
+        R, t = solution.R, solution.t
         record["R_err"] = float(metrics.rotation_error_deg(query.R, R))
         record["t_err"] = float(metrics.translation_error(query.t, t))
         record["reproj_err_px"] = metrics.mean_reprojection_error_px(
@@ -405,6 +414,9 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
         "query_rolls_deg": list(getattr(matcher, "query_rolls_deg", ())),
         "prune_query": int(getattr(matcher, "prune_query", 0)),
         "precision": matcher.config.compute_dtype if matcher.network else None,
+        "recipe": (dataclasses.replace(settings.recipe, topk=settings.topk,
+                                       merge=settings.merge).resolved().to_dict()
+                   if settings.recipe is not None else None),
         "n_queries": summary["n_queries"],
         "failed": summary["failed"],
         "auc_px": summary["auc_px"],

@@ -1,0 +1,7 @@
+"""Inference: from a query's matches to its pose, under a named recipe.
+
+`recipe` holds every test-time choice (`InferenceRecipe`, the named presets `RECIPES`);
+`solve` takes a query's per-image match scores to a pose under a recipe (merge, PnP-RANSAC,
+keep the best candidate, accept, refine): evaluate.py, localize and training validation
+all solve through it.
+"""

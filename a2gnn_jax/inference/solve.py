@@ -1,0 +1,186 @@
+"""One query's pose from its database images' match scores: the one solve path.
+
+    sets = solve.match_sets(rows, scores, num_points, merge)
+    solution = solve.solve(bearings, points_xyz, sets, ransac, refinement, acceptance)
+
+The steps, the same for evaluate.py, localize and training validation:
+
+1. merge: the k database images' points are united by 3D point id (`merged_points`, the
+   reference's sorted `np.unique`) and their (n_i, M) score tables merged onto the union
+   by the maximum (`merging.merged_scores`). The match sets to solve (`match_sets`):
+   merge "after" one set, every accepted cell of the merged table (the reference);
+   "mutual" its mutual best cells; "best" the merged cells, their mutual best ones and
+   each image's own (`merging.candidate_matches`);
+2. PnP-RANSAC on each set (`pose.estimate_pose`, row-major order over (3D, 2D): the
+   order the reference's RANSAC samples in); the set whose pose has the most inliers is
+   kept (`pose.best_estimate`; the earlier one on ties);
+3. acceptance (optional: `localize` reports a pose as a localisation only when the
+   recipe accepts it; evaluate.py scores every pose, as the protocol does);
+4. refinement (optional): the guided-matching refinement of the pose over all of the
+   query's keypoints and the merged points (`refinement.refine_pose`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Optional, Sequence
+
+import numpy as np
+
+from a2gnn_jax import merging
+from a2gnn_jax import pose as pose_lib
+from a2gnn_jax import refinement as refinement_lib
+from a2gnn_jax.inference.recipe import InferenceRecipe
+
+
+@dataclasses.dataclass(frozen=True)
+class MatchSet:
+    """One candidate set of matches on the merged points.
+
+    Attributes:
+      label: "" for the merged table's set; for merge "best" `merging.candidate_matches`'s
+        label ("after", "mutual", "image 0", ...).
+      images: positions of the database images the set's matches come from.
+      cells: (P, M) bool, the matches on the merged points x the query's keypoints.
+    """
+
+    label: str
+    images: tuple[int, ...]
+    cells: np.ndarray
+
+
+def merged_points(point_ids: Sequence[np.ndarray], xyz: Sequence[np.ndarray]
+                  ) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """The union of the images' 3D points by id (`merging.union_of_points`).
+
+    Args:
+      point_ids: per image its (n_i,) point ids; xyz: per image its (n_i, 3) points.
+    Returns:
+      ids (P,) sorted, each image's (n_i,) rows in the union, and (P, 3) float32 points.
+    """
+    ids, rows = merging.union_of_points(list(point_ids))
+    points = np.zeros((len(ids), 3), np.float32)
+    for image_xyz, image_rows in zip(xyz, rows):
+        points[image_rows] = image_xyz
+    return ids, rows, points
+
+
+def match_sets(rows: Sequence[np.ndarray], scores: Sequence[np.ndarray], num_points: int,
+               merge: str) -> list[MatchSet]:
+    """The match sets a merge solves (module doc, step 1).
+
+    Args:
+      rows: per image its rows in the merged points (`merged_points`).
+      scores: per image its (n_i, M) scores, > 0 where the image accepted the cell (a
+        bool array counts as score 1).
+      merge: "after", "mutual" or "best" ("before" merges points before the network:
+        its one sample's accepted cells are the set, `MatchSet("", (0,), cells)`).
+    """
+    merging.check_merge(merge)
+    if merge == "before":
+        raise ValueError("match_sets: merge 'before' has one sample; its accepted cells are "
+                         "the match set")
+    if merge == merging.BEST:
+        return [MatchSet(label, tuple(images), cells)
+                for label, images, cells in merging.candidate_matches(rows, scores, num_points)]
+    table = merging.merged_scores(rows, scores, num_points)
+    return [MatchSet("", tuple(range(len(rows))), merging.merged_matches(table, merge))]
+
+
+@dataclasses.dataclass
+class Solution:
+    """A query's pose after the solve path.
+
+    Attributes:
+      estimate: RANSAC's estimate on the kept set (`pose.PoseEstimate`).
+      chosen: the position of the kept set in the sets solved; -1 when none gave a pose.
+      label, images: the kept set's (the first set's when none gave a pose).
+      point_rows, keypoint_index: (P,) int64 matches of the kept set, row-major.
+      success: a pose was found (and accepted, when an acceptance rule was given).
+      reason: why not ("" on success).
+      R, t: (3, 3), (3,) the final world-to-camera pose (refined when refined), None on
+        failure.
+      num_support: the pairs the refined pose explains (`refinement.support`); None when
+        the pose was not refined.
+      pnp_ms, refinement_ms: host times of the two steps (refinement_ms None when none).
+    """
+
+    estimate: pose_lib.PoseEstimate
+    chosen: int
+    label: str
+    images: tuple[int, ...]
+    point_rows: np.ndarray
+    keypoint_index: np.ndarray
+    success: bool
+    reason: str
+    R: Optional[np.ndarray] = None
+    t: Optional[np.ndarray] = None
+    num_support: Optional[int] = None
+    pnp_ms: float = 0.0
+    refinement_ms: Optional[float] = None
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.estimate.inliers.sum())
+
+    @property
+    def num_matches(self) -> int:
+        return len(self.keypoint_index)
+
+
+def solve(bearings: np.ndarray, points_xyz: np.ndarray, sets: Sequence[MatchSet],
+          ransac: pose_lib.RansacSettings,
+          refinement: Optional[refinement_lib.GuidedRefinement] = None,
+          acceptance: Optional[InferenceRecipe] = None, num_images: int = 1,
+          num_threads: int = 1) -> Solution:
+    """Solves the sets, keeps the best, accepts and refines (module doc, steps 2-4).
+
+    Args:
+      bearings: (M, 2) the query's bearing vectors (all of its keypoints).
+      points_xyz: (P, 3) the merged points.
+      sets: the match sets (`match_sets`), at least one.
+      ransac: the PnP-RANSAC; refinement: the guided refinement, None for none.
+      acceptance: a recipe whose acceptance rule (`InferenceRecipe.rejects`) a pose must
+        pass before it is refined and reported; None: every RANSAC pose is the answer.
+      num_images: the database images matched (the acceptance rule asks more inliers of
+        a merge over several).
+      num_threads: threads solving the sets side by side (the solvers release the GIL;
+        estimates as serial ones).
+    """
+    if not sets:
+        raise ValueError("solve: no match set")
+    start = time.perf_counter()
+    pairs = [np.nonzero(match_set.cells) for match_set in sets]
+    if num_threads > 1 and len(sets) > 1:
+        with pose_lib.PoseSolverPool(num_threads, **ransac.options()) as pool:
+            futures = [pool.submit(bearings[i2d], points_xyz[i3d]) for i3d, i2d in pairs]
+            estimates = [future.result() for future in futures]
+    else:
+        estimates = [pose_lib.estimate_pose(bearings[i2d], points_xyz[i3d], **ransac.options())
+                     for i3d, i2d in pairs]
+    chosen, estimate = pose_lib.best_estimate(estimates)
+    pnp_ms = 1000.0 * (time.perf_counter() - start)
+    kept = sets[max(chosen, 0)]
+    i3d, i2d = pairs[max(chosen, 0)]
+    solution = Solution(estimate=estimate, chosen=chosen, label=kept.label,
+                        images=kept.images if chosen >= 0 else sets[0].images,
+                        point_rows=i3d.astype(np.int64), keypoint_index=i2d.astype(np.int64),
+                        success=estimate.success, reason=estimate.reason, pnp_ms=pnp_ms)
+    if solution.success and acceptance is not None:
+        solution.reason = acceptance.rejects(solution.num_inliers, solution.num_matches,
+                                             num_images)
+        solution.success = not solution.reason
+    if not solution.success:
+        return solution
+    solution.R, solution.t = estimate.R, estimate.t
+    if refinement is not None:
+        start = time.perf_counter()
+        refined = refinement_lib.refine_pose(bearings, points_xyz, estimate, ransac, refinement)
+        solution.refinement_ms = 1000.0 * (time.perf_counter() - start)
+        solution.R, solution.t, solution.num_support = refined.R, refined.t, refined.support_after
+    return solution
+
+
+def refinement_of(recipe: InferenceRecipe) -> Optional[refinement_lib.GuidedRefinement]:
+    """The recipe's guided refinement (None when it does not refine)."""
+    return refinement_lib.GuidedRefinement() if recipe.refines else None
