@@ -424,16 +424,19 @@ def _structure_problem(stored: dict, config: ModelConfig, path: pathlib.Path) ->
     desc3d, knn_idx = stored["desc3d"], stored["knn_idx"]
     dim, k = config.feature_dim, config.num_neighbors
     expected = {"digests": (digests, "U", 1), "counts": (counts, "i", 1),
-                "entry_sha256": (sums, "U", 1), "entries_sha256": (stored["entries_sha256"], "U", 0),
+                "entry_sha256": (sums, "U", 1),
+                "entries_sha256": (stored["entries_sha256"], "U", 0),
                 "desc3d": (desc3d, "f", 2), "knn_idx": (knn_idx, "i", 2)}
     for name, (array, kind, ndim) in expected.items():
         if array.dtype.kind != kind or array.ndim != ndim:
             return f"{path}: array {name!r} is {array.dtype} {array.shape}, expected kind " \
                    f"{kind!r} with {ndim} dimension(s)"
     if desc3d.dtype != np.float32 or desc3d.shape[1] != dim:
-        return f"{path}: array 'desc3d' is {desc3d.dtype} {desc3d.shape}, expected float32 (n, {dim})"
+        return (f"{path}: array 'desc3d' is {desc3d.dtype} {desc3d.shape}, expected float32 "
+                f"(n, {dim})")
     if knn_idx.dtype != np.int32 or knn_idx.shape[1] != k:
-        return f"{path}: array 'knn_idx' is {knn_idx.dtype} {knn_idx.shape}, expected int32 (n, {k})"
+        return (f"{path}: array 'knn_idx' is {knn_idx.dtype} {knn_idx.shape}, expected int32 "
+                f"(n, {k})")
     if not len(digests) == len(counts) == len(sums):
         return (f"{path}: arrays 'digests', 'counts', 'entry_sha256' have {len(digests)}, "
                 f"{len(counts)}, {len(sums)} rows")

@@ -176,22 +176,28 @@ def test_checkpoint_without_digest_loads_with_a_notice(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("name", ["a2gnn", "gomatch"])
-def test_shipped_weights_load(name, capsys, monkeypatch):
-    """The shipped weights load (with the notice when they carry no digest file), and
-    their values are bit-identical to their digest file when they carry one."""
+def test_shipped_weights_are_verified_and_unchanged(name, tmp_path, capsys, monkeypatch):
+    """The shipped weights carry a digest file; every digest equals the sha256 of the
+    array loaded (computed here with hashlib), they load without a notice, and a copy
+    without the digest file (how they shipped before) loads bit-identical arrays with
+    the one-line notice."""
     monkeypatch.setattr(orbax_io, "_UNVERIFIED_NOTICED", set())
     directory = REPO_ROOT / "weights" / name
-    params, _, _ = orbax_io.restore_params(directory)
+    params, config, extra = orbax_io.restore_params(directory)
+    flat = jax.tree_util.tree_flatten_with_path(params)[0]
+    leaves = json.loads((directory / orbax_io.DIGEST_FILE).read_text())["leaves"]
+    assert {"/".join(str(k.key) for k in path): sha256_of(np.asarray(leaf))
+            for path, leaf in flat} == leaves
+    assert "notice" not in capsys.readouterr().err
+
+    plain = tmp_path / name
+    shutil.copytree(directory, plain, ignore=shutil.ignore_patterns(
+        orbax_io.DIGEST_FILE, "*.png", "metrics.jsonl"))
+    unverified, plain_config, plain_extra = orbax_io.restore_params(plain)
+    assert_identical(unverified, params)
+    assert (plain_config, plain_extra) == (config, extra)
     notices = [line for line in capsys.readouterr().err.splitlines() if "notice" in line]
-    digest_path = directory / orbax_io.DIGEST_FILE
-    if digest_path.is_file():
-        leaves = json.loads(digest_path.read_text())["leaves"]
-        flat = jax.tree_util.tree_flatten_with_path(params)[0]
-        assert {"/".join(str(k.key) for k in path): sha256_of(np.asarray(leaf))
-                for path, leaf in flat} == leaves
-        assert notices == []
-    else:
-        assert len(notices) == 1 and str(directory) in notices[0]
+    assert len(notices) == 1 and str(plain) in notices[0]
 
 
 # ------------------------------------------------------------------------ database cache

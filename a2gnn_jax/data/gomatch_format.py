@@ -28,7 +28,7 @@ import argparse
 import collections
 import dataclasses
 import pathlib
-from typing import Iterable, Iterator, Optional, Sequence
+from typing import Iterable, Iterator, Optional
 
 import numpy as np
 import yaml

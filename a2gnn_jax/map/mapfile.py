@@ -193,19 +193,13 @@ def camera_param_count(model: str) -> int | None:
     return len(pycolmap.Camera.create_from_model_id(0, model_id, 1.0, 1, 1).params)
 
 
-def _first_row(bad: np.ndarray) -> int:
-    """The first row holding a True of a per-value mask."""
-    return int(np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1))[0])
-
-
 def _check_finite(arrays: dict[str, np.ndarray], name: str, where: str) -> None:
     array = arrays[name]
-    bad = ~np.isfinite(array)
-    if bad.any():
-        row = _first_row(bad)
+    bad_rows = (~np.isfinite(array)).reshape(len(array), -1).any(axis=1)
+    if bad_rows.any():
+        row = int(np.flatnonzero(bad_rows)[0])
         raise MapFormatError(f"{where}: field '{name}' row {row} is not finite: "
-                             f"{array[row].tolist()} ({int(bad.reshape(len(bad), -1).any(axis=1).sum())}"
-                             " row(s) in all)")
+                             f"{array[row].tolist()} ({int(bad_rows.sum())} row(s) in all)")
 
 
 def _check_cameras(cameras, where: str) -> None:
