@@ -8,10 +8,11 @@ threshold of 0.001 in normalised units, 1000 iterations and confidence 0.99, the
 NaN translation count as a failed query. `RansacSettings` chooses the solver:
 `PROTOCOL_RANSAC` is the above, `LO_RANSAC` COLMAP's LO-RANSAC (pycolmap, what hloc
 localises with) with 10000 trials, which finds the pose where the matches are too few
-percent inliers for 1000 samples of the protocol (docs/results.md, session 8). Where the
-matches are the union of several network passes (query rolls, pruning) the right ones
-are diluted further (british_museum: 8 right of 174), and LO-RANSAC's default budget is
-`UNITED_PASSES_TRIALS`, COLMAP's own default (docs/results.md, session 13).
+percent inliers for 1000 samples of the protocol (docs/results.md, "The pose solver").
+Where the matches are the union of several network passes (query rolls, pruning) the
+right ones are diluted further (british_museum: 8 right of 174), and LO-RANSAC's default
+budget is `UNITED_PASSES_TRIALS`, COLMAP's own default (docs/results.md, "The RANSAC
+budget, and the seed of the draws").
 
 OpenCV drops the GIL inside its solvers and seeds its RANSAC generator afresh on
 every call, so `PoseSolverPool` can run many estimates on threads while the device

@@ -1,9 +1,9 @@
 """Query pruning: match again on the query keypoints the first pass finds matchable.
 
 A query photo has a keypoint at every corner it detects, and most of them have no 3D
-point in the database image: 74-85 % of the validation queries' keypoints (docs/
-training.md, session 6), where the network's training samples have 50-90 % and at most
-256 points a side. At 50 % the shipped weights localise british_museum as well as the
+point in the database image: 74-85 % of the validation queries' keypoints
+(docs/training.md, "The recipe and what each choice rests on"), where the network's
+training samples have 50-90 % and at most 256 points a side. At 50 % the shipped weights localise british_museum as well as the
 oracle; at its own 85 % they do not. The first pass's transport plan says which
 keypoints are likely to have a partner: the share of a keypoint's column outside the
 dustbin. A second pass on the `keep` keypoints with the largest share meets the network

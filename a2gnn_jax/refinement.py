@@ -13,7 +13,7 @@ Active Search, here with bearing vectors and no descriptor.
 A refined pose replaces the first only when it explains at least as many points: its
 support, the mutual pairs within the RANSAC threshold over all of the image's points
 and keypoints, not only the matches. A wrong first pose finds few pairs and stays as it
-was (the refinement cannot rescue it; docs/results.md, session 14).
+was (the refinement cannot rescue it; docs/results.md, "Pose refinement by guided matching").
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ COLMAP's LO-RANSAC for each trial budget and each seed (`pose.RansacSettings`), 
 pose refined by guided matching as evaluate.py refines it (`--no-refine-pose`: RANSAC's
 pose, the session-13 figures). A scene's
 figure pools its queries over the ranks (as `scripts/pool_results.py --pool-ranks`); the
-printed figure is the mean over the scenes (docs/results.md, session 13). It separates what
+printed figure is the mean over the scenes (docs/results.md, "The RANSAC budget, and the seed of the draws"). It separates what
 a setting gains from what one seed's draws give: `evaluate.py` solves with seed 0.
 """
 from __future__ import annotations

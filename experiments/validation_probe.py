@@ -5,7 +5,7 @@
         --seed 1] [--retrieval-ranks 1 2 3]
     python scripts/pool_results.py outputs/probe_mean/* --pool-ranks
 
-A diagnostic of what a scene's matches depend on (docs/training.md, session 11). Each
+A diagnostic of what a scene's matches depend on (docs/training.md, "What the measurements say about the gap"). Each
 dataset is matched at top-1 from each retrieval rank, every query as evaluate.py does,
 with COLMAP's LO-RANSAC (10000 trials, the validation's solver), after one change:
 

@@ -6,7 +6,7 @@
 
 The spread of the score over weights that differ from a checkpoint by noise alone: the
 neighbourhood a fine-tune's checkpoints must be told apart from, and the yardstick for a
-trained move (docs/training.md, session 15). Each leaf of the parameters gets Gaussian
+trained move (docs/training.md, "What the measurements say about the gap"). Each leaf of the parameters gets Gaussian
 noise of `noise` times that leaf's own rms, drawn from `seed`. Scored as training's
 validation scores checkpoints (`configs/real_a2gnn.yaml`: one pass per (query, image)
 pair, COLMAP LO-RANSAC with 10000 trials, seed 0, no refinement), each scene pooled over
