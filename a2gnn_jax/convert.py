@@ -125,6 +125,7 @@ def load_any_checkpoint(path: str | pathlib.Path, architecture: str = "auto",
     if path.is_file():
         _, params, model_config = convert_checkpoint(read_checkpoint(path), architecture,
                                                      config_path)
+        orbax_io.check_finite(params, str(path))     # as a restored orbax directory is
         return params, model_config
     raise FileNotFoundError(f"{path}: no such checkpoint (an orbax directory or a torch file)")
 

@@ -178,3 +178,14 @@ def test_model_yaml_that_does_not_fit_the_parameters_is_refused(tmp_path, small_
         convert.load_any_checkpoint(copy)
     params, config = convert.load_any_checkpoint(small_checkpoint)   # the original still loads
     assert config.use_color_encoder and "color_encoder" in params
+
+
+def test_a_torch_checkpoint_with_non_finite_parameters_is_refused(tmp_path, monkeypatch):
+    """Read straight from a .ckpt (evaluate, localize), as a restored orbax folder is."""
+    path = tmp_path / "broken.ckpt"
+    path.write_bytes(b"stand-in")
+    params = {"encoder": {"kernel": np.array([[0.5, np.nan], [1.0, 2.0]], np.float32)}}
+    monkeypatch.setattr(convert, "read_checkpoint", lambda p: object())
+    monkeypatch.setattr(convert, "convert_checkpoint", lambda *args: (None, params, None))
+    with pytest.raises(ValueError, match=r"broken\.ckpt.*encoder.kernel.*non-finite"):
+        convert.load_any_checkpoint(path)
