@@ -121,11 +121,12 @@ def test_python_configs_are_held_to_the_same_ranges():
 def test_every_setting_declares_its_range():
     # Nested settings classes (SyntheticConfig, ColorJitter, RansacSettings) check their own.
     for cls in (ModelConfig, SourceConfig, DataConfig, TrainConfig):
-        hints = {field.name: field.type for field in dataclasses.fields(cls)}
         for field in dataclasses.fields(cls):
             nested = dataclasses.is_dataclass(field.default)
             assert nested or config_lib.SPEC in field.metadata, f"{cls.__name__}.{field.name}"
-        assert hints
+    # The architecture fields a model YAML must name: all but the execution setting.
+    assert set(config_lib.ARCHITECTURE_FIELDS) == \
+        {field.name for field in dataclasses.fields(ModelConfig)} - {"compute_dtype"}
 
 
 # ------------------------------------------------------------------- model YAML files
