@@ -98,10 +98,10 @@ def test_wrapper_draws_angles_in_range_deterministically(max_deg):
 def test_bad_angle_is_refused():
     with pytest.raises(ValueError, match="max_deg"):
         QueryRollSource(_Fixed(), 0.0)
-    config = load_experiment(REPO_ROOT / "configs" / "synthetic_quick.yaml",
-                             ["data.query_roll_deg=-3"])
+    # Refused where the setting is read: the config, before any source is built.
     with pytest.raises(ConfigError, match="data.query_roll_deg=-3"):
-        sources.build_source(config.data.train, config.data, "train", seed=0)
+        load_experiment(REPO_ROOT / "configs" / "synthetic_quick.yaml",
+                        ["data.query_roll_deg=-3"])
 
 
 def test_config_turns_it_on_for_training_only():
