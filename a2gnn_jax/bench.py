@@ -45,6 +45,9 @@ Timing does not depend on the parameter values (fixed Sinkhorn iterations, fixed
 pair slots), so by default the parameters are drawn at random in the shapes of the
 configured model; `--checkpoint` times a real one. The last line of the output is
 `bench: n=<largest> batch=1 ms_per_query=<x>` (`bench: train n=... ` with `--train`).
+
+Its length is the benchmark's own: one subprocess worker and one driver that time
+the same configurations, kept side by side so the two cannot drift apart.
 """
 from __future__ import annotations
 

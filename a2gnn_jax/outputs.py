@@ -24,6 +24,9 @@ Rules (every command line tool that writes a folder or a file follows them):
   file); it is written to a hidden temporary sibling and renamed into place.
 
 Plain Python and pathlib only (no JAX): the checks run before any heavy import.
+
+Its length is the rules' own: every tool's output checks in one module, so no tool
+keeps a weaker copy of them.
 """
 from __future__ import annotations
 

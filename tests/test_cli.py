@@ -81,3 +81,19 @@ def test_os_error_without_the_file_in_its_text_gets_it():
     error = FileNotFoundError(2, "No such file or directory", "/x/y.npz")
     assert cli.error_line(error) == "error: [Errno 2] No such file or directory: '/x/y.npz'"
     assert cli.error_line(PermissionError("denied")) == "error: denied"
+
+
+def test_every_console_script_is_a_tool_main():
+    """pyproject's [project.scripts]: each names a module's `main`, wrapped by `cli.tool`
+    (the one handler), and the repository's train.py / evaluate.py run the same mains."""
+    import tomllib
+    scripts = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert {"a2gnn-evaluate", "a2gnn-train", "a2gnn-localize", "a2gnn-map",
+            "a2gnn-prepare", "a2gnn-convert"} <= set(scripts)
+    for name, target in scripts.items():
+        module_name, function = target.split(":")
+        main = getattr(importlib.import_module(module_name), function)
+        assert callable(main) and hasattr(main, "__wrapped__"), name   # functools.wraps
+    assert _script("train").main is importlib.import_module("a2gnn_jax.train").main
+    assert _script("evaluate").parse_args is importlib.import_module(
+        "a2gnn_jax.evaluate").parse_args

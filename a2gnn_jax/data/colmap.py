@@ -24,6 +24,10 @@ Two choices differ from the released files by default, both switchable back:
 Colours are always read at the detected (distorted) location, at the pixel that contains
 it: `floor` of the coordinates in the chosen convention (in the "opencv" convention this is
 the reference tool's truncation `int(x)`).
+
+Its length is the whole COLMAP-to-`Scene` recipe (reading, detection, tying, retrieval,
+the recorded detection options) in one place, so a dataset prepared here and a map
+prepared in memory by `localize` cannot tie points differently.
 """
 from __future__ import annotations
 

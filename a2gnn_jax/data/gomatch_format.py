@@ -21,6 +21,9 @@ descriptor per keypoint) and ids that resolve (observed points, queries, retriev
 lists). Bad input is reported by file, item, field and value: with `on_bad="raise"` as a
 `BadSampleError`; with `on_bad="skip"` the item is left out and counted in a `SkipCounter`.
 A file that cannot be read at all always raises.
+
+Its length is one format's reader and writer, kept together so that what is written
+is what is read (the tests round-trip it).
 """
 from __future__ import annotations
 

@@ -29,6 +29,9 @@ A scene is built in three steps, each cheap in numpy:
 Outliers therefore arise as in real data: database points outside the query's view,
 occluded or not detected there, query detections of untriangulated texture, trees and
 transients, and pixel noise beyond the ground-truth threshold.
+
+Its length is one generator read top-down: geometry, cameras, detection and the
+samples; splitting it would scatter the constants each step shares.
 """
 from __future__ import annotations
 

@@ -1,0 +1,173 @@
+"""Localisation benchmark of A2-GNN / GoMatch checkpoints (the reference's benchmark protocol).
+
+    python evaluate.py --checkpoint CKPT [--checkpoint CKPT2 ...] --data DATASET
+        [--recipe reference|default|accurate] [--topk 1 10] [--merge after|mutual|before|best]
+        [--retrieval-rank 1] [--outlier-rates 0 0.25 0.5 0.75 1]
+        [--match-threshold 0.5] [--pose-solver ap3p|colmap|poselib] [--ransac-iterations N]
+        [--refine-pose | --no-refine-pose] [--query-rolls DEG ...] [--prune-query K]
+        [--oracle] [--sift] [--out DIR] [--overwrite]
+
+(The same command as `python -m a2gnn_jax.evaluate` and the `a2gnn-evaluate` entry point,
+which look for the shipped weights in the repository's weights/.)
+
+CKPT: our orbax parameter directory or a reference `.ckpt`. DATASET: a folder in the
+released GoMatch format holding its `datasets.yml` (all scenes of `--split`), `demo` (the
+real scene shipped with the package: cyprus_arch, 10 photos no training or checkpoint
+choice saw, `a2gnn_jax/demo/README.md`) or `synthetic` (the built-in synthetic benchmark). The test-time choices are a named recipe (`a2gnn_jax/inference/recipe.py`),
+by default `reference`: the papers' evaluation (top-1, matches merged "after", OpenCV
+AP3P PnP-RANSAC with 1000 iterations, no refinement); `--recipe accurate` the best
+held-out accuracy (query rolls, pruning, COLMAP's LO-RANSAC with 100000 trials, guided
+refinement). Each recipe flag overrides one field; `--topk` may list several runs.
+`--match-threshold 0` (alias `--or-threshold`) keeps every mutual-assignment pair (no
+outlier rejection).
+With checkpoints, an oracle row (ground-truth matches) and, when the dataset has
+descriptors, a SIFT mutual-nearest-neighbour row are added (`--no-baselines` drops them);
+`--oracle` / `--sift` ask for them alone; every row is solved by the same recipe. Writes
+results.json (each run with its resolved recipe), results.md and PNG plots under --out
+(refusing existing results unless --overwrite) and prints the table.
+
+With no arguments: the shipped weights (weights/a2gnn/, and weights/gomatch/ if present)
+on the demo scene, top-1, with the oracle and SIFT rows beside them.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import sys
+
+from a2gnn_jax import cli, database_cache, evaluation
+
+# The shipped weights live in the repository (a source checkout or an editable install),
+# wherever the command is run from; the top-level evaluate.py passes its own folder's.
+WEIGHTS_ROOT = pathlib.Path(__file__).resolve().parents[1] / "weights"
+SHIPPED_NAMES = ("a2gnn", "gomatch")
+SHIPPED_SYNTHETIC_QUERIES = 6
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", action="append", default=[],
+                        help="orbax directory or reference .ckpt (repeatable)")
+    parser.add_argument("--data", help="released-format folder with datasets.yml, 'demo' (the "
+                                       "real scene shipped with the package) or 'synthetic'")
+    parser.add_argument("--dataset-entry", help="datasets.yml entry (when it has several)")
+    parser.add_argument("--split", default="test")
+    cli.add_recipe_arguments(parser, default_recipe="reference", topk_nargs="+")
+    parser.add_argument("--retrieval-rank", type=cli.positive_int, default=1, metavar="R",
+                        help="match each query from its R-th retrieved database image on "
+                             "(default 1, the protocol; with --topk 1, R = 2, 3 give more "
+                             "(query, image) pairs from scenes of few photos)")
+    parser.add_argument("--outlier-rates", type=cli.unit_interval, nargs="*", default=[])
+    parser.add_argument("--oracle", action="store_true", help="evaluate ground-truth matches")
+    parser.add_argument("--sift", action="store_true", help="evaluate SIFT mutual nearest neighbours")
+    parser.add_argument("--no-baselines", action="store_true",
+                        help="with checkpoints, do not add the oracle / SIFT rows")
+    parser.add_argument("--synthetic-queries", type=cli.positive_int,
+                        default=SHIPPED_SYNTHETIC_QUERIES)
+    parser.add_argument("--seed", type=cli.seed, default=None,
+                        help="sampling seed (default 933 as the reference evaluator)")
+    parser.add_argument("--batch-size", type=cli.positive_int, default=4)
+    parser.add_argument("--threads", type=cli.positive_int, default=2, help="PnP-RANSAC threads")
+    parser.add_argument("--out", type=pathlib.Path, default=None)
+    parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--database-cache", type=pathlib.Path, default=None, metavar="DIR",
+                        help="keep the database images' part of the network (per checkpoint, "
+                             "precision and image data) in DIR and reuse it (default: none)")
+    args = parser.parse_args(argv)
+    args.inference = cli.recipe_from_args(parser, args)
+    args.topks = args.topk or [args.inference.topk]
+    return args
+
+
+def shipped_args(weights_root: pathlib.Path = WEIGHTS_ROOT) -> list[str]:
+    """The no-argument run: shipped weights on the demo scene, with the baselines."""
+    shipped = [weights_root / name for name in SHIPPED_NAMES]
+    if not shipped[0].is_dir():
+        print(f"error: no shipped weights at {shipped[0]} (train with "
+              "`python train.py --config ...` and save the parameters there)", file=sys.stderr)
+        raise SystemExit(2)
+    argv = []
+    for weights in shipped:
+        if weights.is_dir():
+            argv += ["--checkpoint", str(weights)]
+    return argv + ["--data", "demo", "--topk", "1"]
+
+
+def run(argv, weights_root: pathlib.Path = WEIGHTS_ROOT) -> int:
+    """The benchmark of `argv` (no arguments: `shipped_args(weights_root)`)."""
+    args = parse_args(argv if argv else shipped_args(weights_root))
+    if not args.data:
+        print("error: --data is required (a released-format folder, 'demo' or 'synthetic')",
+              file=sys.stderr)
+        return 2
+    if not (args.checkpoint or args.oracle or args.sift):
+        print("error: give --checkpoint, --oracle or --sift", file=sys.stderr)
+        return 2
+
+    recipe = args.inference
+    # Every argument and the output folder are checked before the first query runs.
+    out_dir = evaluation.check_output_dir(args.out or evaluation.default_out_dir(),
+                                          args.overwrite)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if args.data == "demo":
+        dataset = evaluation.demo_dataset()
+    elif args.data == "synthetic":
+        dataset = evaluation.synthetic_dataset(args.synthetic_queries, seed=0)
+    else:
+        dataset = evaluation.load_released_dataset(args.data, args.split, args.dataset_entry)
+
+    matchers = []
+    caches = []
+    for checkpoint in args.checkpoint:
+        params, config = evaluation.load_checkpoint(checkpoint, recipe.precision)
+        cache = None
+        if args.database_cache is not None:
+            cache, cache_path, status = database_cache.open_in_folder(
+                args.database_cache, params, config)
+            caches.append((cache, cache_path))
+            print(status)
+        label = str(checkpoint) + ("" if recipe.precision == "float32" else f" [{recipe.precision}]")
+        matchers.append(evaluation.NetworkMatcher.from_recipe(params, config, recipe, label,
+                                                              database_cache=cache))
+    baselines = bool(args.checkpoint) and not args.no_baselines
+    if args.oracle or baselines:
+        matchers.append(evaluation.OracleMatcher())
+    if args.sift or baselines:
+        if dataset.has_descriptors:
+            matchers.append(evaluation.DescriptorMatcher())
+        elif args.sift:
+            print(f"error: --sift: dataset {dataset.name} has no descriptors", file=sys.stderr)
+            return 2
+
+    settings = evaluation.RunSettings.from_recipe(
+        recipe, batch_size=args.batch_size, num_threads=args.threads,
+        retrieval_rank=args.retrieval_rank)
+    if args.seed is not None:
+        settings = dataclasses.replace(settings, seed=args.seed)
+    # Each finished run is written at once (a later failure keeps it); plots at the end.
+    results = evaluation.run_benchmark(
+        matchers, dataset, topks=args.topks, merge=recipe.merge,
+        outlier_rates=args.outlier_rates, settings=settings, progress=not args.no_progress,
+        on_run=lambda so_far: evaluation.write_results(so_far, out_dir, overwrite=True,
+                                                       plots=False))
+    paths = evaluation.write_results(results, out_dir, overwrite=True)
+    for cache, cache_path in caches:
+        cache.save(cache_path)
+        print(f"database cache {cache_path}: {len(cache.used)} images, {cache.nbytes / 1e6:.1f} MB "
+              f"({cache.computed} computed in this run)")
+    print(f"dataset {dataset.name}: {dataset.num_queries} queries")
+    print(evaluation.results_table(results))
+    print(f"\n{evaluation.TIMING_METHOD}")
+    print("wrote " + ", ".join(str(path) for path in paths))
+    return 0
+
+
+@cli.tool
+def main(argv=None) -> int:
+    return run(sys.argv[1:] if argv is None else list(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
