@@ -15,6 +15,8 @@ from a2gnn_jax import config as config_lib
 from a2gnn_jax.config import ConfigError, ModelConfig, check_settings, setting
 from a2gnn_jax.data.augment import ColorJitter
 from a2gnn_jax.data.synthetic import SyntheticConfig
+from a2gnn_jax.inference.recipe import (RECIPES, InferenceRecipe, check_prune_query,
+                                        check_query_rolls, get_recipe)
 from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings
 
 CONFIG_DIR = pathlib.Path(__file__).resolve().parents[1] / "configs"
@@ -164,15 +166,20 @@ class TrainConfig:
     init_from: str = setting("")    # fine-tune from our orbax dir or a reference .ckpt
     distributed: bool = setting(False)   # call jax.distributed.initialize() (multi-host)
     pose_threads: int = setting(2, low=1)   # host threads solving PnP during validation
-    # The PnP-RANSAC of validation's pose estimates (pose.RansacSettings; default the
-    # reference's protocol, AP3P with 1000 iterations).
+    # The inference recipe validation solves its poses with (`inference.recipe.RECIPES`;
+    # `validation_inference()`): its PnP-RANSAC, query rolls and pruning, top-1 (each
+    # validation sample is one database image), RANSAC's pose unrefined. Default the
+    # papers' protocol, AP3P with 1000 iterations. The three fields below override it.
+    validation_recipe: str = setting("reference", choices=tuple(sorted(RECIPES)))
+    # The PnP-RANSAC of validation's pose estimates (pose.RansacSettings), when it is
+    # not the protocol's: replaces the recipe's solver, trials, threshold and seed.
     validation_ransac: RansacSettings = PROTOCOL_RANSAC
     # Test-time query rolls of validation's matching, as evaluate.py's --query-rolls
     # (one pass per angle, the accepted pairs united; losses from the plain pass), so
-    # checkpoints are ranked as they will be used; () one plain pass.
+    # checkpoints are ranked as they will be used; () the recipe's.
     validation_query_rolls: tuple[float, ...] = setting(())
     # Test-time query pruning of validation's matching, as evaluate.py's --prune-query
-    # (each pass followed by one on the K most matchable query keypoints); 0 off.
+    # (each pass followed by one on the K most matchable query keypoints); 0 the recipe's.
     validation_prune_query: int = setting(0, low=0)
 
     def __post_init__(self):
@@ -185,21 +192,46 @@ class TrainConfig:
             raise ConfigError(f"train.anchor_weight={self.anchor_weight!r}: with train.lr="
                               f"{self.lr!r} the pull toward the start overshoots and grows "
                               "every step; expected lr * anchor_weight < 2")
-        from a2gnn_jax.evaluation.matchers import check_query_rolls   # deferred: JAX
         try:
             check_query_rolls(self.validation_query_rolls)
         except (TypeError, ValueError) as error:
             raise ConfigError(f"train.validation_query_rolls={list(self.validation_query_rolls)!r}: "
-                              "expected distinct finite angles in degrees") from error
-        from a2gnn_jax.pruning import check_keep   # deferred: JAX
+                              "expected distinct finite angles in degrees within [-180, 180]"
+                              ) from error
         try:
-            check_keep(self.validation_prune_query)
+            check_prune_query(self.validation_prune_query)
         except (TypeError, ValueError) as error:
             raise ConfigError(f"train.validation_prune_query={self.validation_prune_query!r}: "
                               f"{error}") from error
+        self.validation_inference()     # a combination the recipe refuses is refused here
         if not self.best_metric.startswith("val_"):
             raise ConfigError(f"train.best_metric={self.best_metric!r}: expected a validation "
                               "metric (val_loss, val_auc_5px, ...)")
+
+    def validation_inference(self) -> InferenceRecipe:
+        """The recipe validation solves with: `validation_recipe` at top-1 (merge
+        "after": one database image per sample), unrefined (checkpoints are ranked on
+        the network's matches), its solver replaced by `validation_ransac` when that is
+        not the protocol's, its rolls / pruning by the validation_* fields when set."""
+        changes: dict = dict(topk=1, merge="after", refine_pose=False)
+        ransac = self.validation_ransac
+        if ransac != PROTOCOL_RANSAC:
+            changes.update(pose_solver=ransac.method, ransac_iterations=ransac.iterations,
+                           ransac_threshold=ransac.threshold, ransac_seed=ransac.seed)
+        if self.validation_query_rolls:
+            changes["query_rolls"] = tuple(self.validation_query_rolls)
+        if self.validation_prune_query:
+            changes["prune_query"] = self.validation_prune_query
+        try:
+            recipe = get_recipe(self.validation_recipe, **changes)
+        except ValueError as error:
+            raise ConfigError(f"train.validation_recipe={self.validation_recipe!r}: {error}") \
+                from None
+        if ransac != PROTOCOL_RANSAC and recipe.ransac().confidence != ransac.confidence:
+            raise ConfigError(f"train.validation_ransac.confidence={ransac.confidence!r}: a "
+                              f"recipe's {ransac.method} solver stops at confidence "
+                              f"{recipe.ransac().confidence}; expected that")
+        return recipe
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,9 +21,14 @@ Work directory layout:
   metrics.jsonl    one JSON object per logged step (appended, never rewritten)
   params/          the best step's parameters, or their moving average with
                    train.ema_decay (`orbax_io.save_params`), for evaluate.py
+
+Its length is the training program of one `train()` call, in the order it runs
+(state, steps, validation, checkpoints, the loop); each part is a pure function the
+tests call on its own.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import json
@@ -46,7 +51,6 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from a2gnn_jax import losses
 from a2gnn_jax import metrics as metrics_lib
-from a2gnn_jax import pose as pose_lib
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ConfigError, ModelConfig, to_dict
 from a2gnn_jax.data.batching import SampleLoader
@@ -54,6 +58,8 @@ from a2gnn_jax.data.pipeline import TrainPipeline, process_sum
 from a2gnn_jax.data.gomatch_format import SkipCounter
 from a2gnn_jax.data.sources import build_source
 from a2gnn_jax.experiment import ExperimentConfig, load_experiment
+from a2gnn_jax.inference import solve
+from a2gnn_jax.inference.recipe import RECIPES, InferenceRecipe
 from a2gnn_jax.model import A2GNN, init_params, required_keys
 
 CONFIG_FILE = "config.yaml"
@@ -450,20 +456,20 @@ def compiled_steps(model_config: ModelConfig, optimizer_settings: float | Optimi
 
 # ----------------------------------------------------------------------- validation
 def _sample_record(batch: Mapping[str, np.ndarray], out: Mapping[str, np.ndarray], b: int,
-                   estimate: pose_lib.PoseEstimate, n_matches: int, scene: str = "val") -> dict:
+                   solution: solve.Solution, n_matches: int, scene: str = "val") -> dict:
     n, m = int(batch["mask3d"][b].sum()), int(batch["mask2d"][b].sum())
     gt_i3d, gt_i2d = np.nonzero(batch["matches_bin"][b, :n, :m])
-    record = {"name": str(int(batch["index"][b])), "scene": scene, "success": estimate.success,
+    record = {"name": str(int(batch["index"][b])), "scene": scene, "success": solution.success,
               "R_err": None, "t_err": None, "reproj_err_px": math.inf, "n2d": m, "n3d": n,
               "n_gt": len(gt_i3d), "n_matches": n_matches}
-    if estimate.success:
+    if solution.success:
         R_gt, t_gt = batch["R"][b], batch["t"][b]
-        record["R_err"] = float(metrics_lib.rotation_error_deg(R_gt, estimate.R))
-        record["t_err"] = float(metrics_lib.translation_error(t_gt, estimate.t))
+        record["R_err"] = float(metrics_lib.rotation_error_deg(R_gt, solution.R))
+        record["t_err"] = float(metrics_lib.translation_error(t_gt, solution.t))
         if len(gt_i3d):
             record["reproj_err_px"] = metrics_lib.mean_reprojection_error_px(
                 batch["pts2d_pix"][b, gt_i2d], batch["pts3d_world"][b, gt_i3d],
-                batch["K"][b], estimate.R, estimate.t)
+                batch["K"][b], solution.R, solution.t)
     return record
 
 
@@ -502,7 +508,7 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
              mesh: Mesh, pose_threads: int = 2,
              scene_of: Optional[Callable[[int], str]] = None,
              rank_of: Optional[Callable[[int], int]] = None,
-             ransac: pose_lib.RansacSettings = pose_lib.PROTOCOL_RANSAC,
+             recipe: InferenceRecipe = RECIPES["reference"],
              matcher: Optional[Callable[[Any, Mapping], np.ndarray]] = None) -> dict:
     """Validation metrics over padded host batches (with `pts2d_pix`, `K`, `index`).
 
@@ -516,7 +522,9 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
     counts the same, however many queries it has). With `rank_of` (sample index -> the
     retrieval rank of its entry) giving ranks above 1, also val_protocol_auc_5px_<scene>
     and val_protocol_scene_mean_auc_5px over the rank-1 samples alone (evaluate.py's
-    top-1 protocol). `ransac`: the PnP-RANSAC of the pose estimates. `matcher`
+    top-1 protocol). `recipe`: the poses are solved by the one solve path
+    (`inference.solve`) with its PnP-RANSAC (`TrainConfig.validation_inference`), every
+    pose scored, unrefined unless the recipe refines. `matcher`
     (`validation_matcher`: evaluate.py's --query-rolls / --prune-query): the matches are
     its accepted cells instead of the eval step's pairs; the losses and classifier
     figures stay the plain pass's; PnP runs on the original bearing vectors.
@@ -524,7 +532,8 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
     sums = {key: 0.0 for key in ("loss", "loss_m", "loss_or", "cls_precision", "cls_recall")}
     n_finite = n_nonfinite = 0
     futures = []
-    with pose_lib.PoseSolverPool(pose_threads, **ransac.options()) as pool:
+    ransac, refinement = recipe.ransac(), solve.refinement_of(recipe)
+    with concurrent.futures.ThreadPoolExecutor(pose_threads, thread_name_prefix="pnp") as pool:
         for batch in batches:
             out = jax.device_get(eval_step(params, shard_batch(batch, mesh)))
             cells = None if matcher is None else matcher(params, batch)
@@ -535,10 +544,16 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
             n_finite += int(finite.sum())
             n_nonfinite += int((valid & ~finite).sum())
             for b in np.flatnonzero(valid):
-                # np.nonzero is row-major over (3D, 2D), as `_accepted_matches`.
-                i3d, i2d = _accepted_matches(out, b) if cells is None else np.nonzero(cells[b])
-                future = pool.submit(batch["pts2d"][b, i2d], batch["pts3d_world"][b, i3d])
+                if cells is None:
+                    n_pad, m_pad = np.shape(batch["matches_bin"])[1:]
+                    sample_cells = np.zeros((n_pad - 1, m_pad - 1), bool)
+                    sample_cells[_accepted_matches(out, b)] = True
+                else:
+                    sample_cells = np.asarray(cells[b], bool)
+                i3d, i2d = np.nonzero(sample_cells)   # row-major: the order RANSAC sees
                 n_correct = int(np.asarray(batch["matches_bin"])[b, i3d, i2d].sum())
+                future = pool.submit(solve.solve, batch["pts2d"][b], batch["pts3d_world"][b],
+                                     [solve.MatchSet("", (0,), sample_cells)], ransac, refinement)
                 futures.append((batch, out, b, future, len(i3d), n_correct))
         records = [dict(_sample_record(batch, out, b, future.result(), n_matches,
                                        scene_of(int(batch["index"][b])) if scene_of else "val"),
@@ -918,8 +933,9 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
             bad_samples = int(data_state.get("bad_samples", 0))
         start = int(jax.device_get(state.step))
         val_batches: Optional[list] = None
-        val_matcher = validation_matcher(config.model, train_config.validation_query_rolls,
-                                         train_config.validation_prune_query)
+        val_recipe = train_config.validation_inference()
+        val_matcher = validation_matcher(config.model, val_recipe.query_rolls,
+                                         val_recipe.prune_query)
 
         def run_validation() -> dict:
             nonlocal val_batches
@@ -929,7 +945,7 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
                             train_config.pose_threads,
                             validation_scene_names(val_loader.source, config.data.val),
                             validation_ranks(val_loader.source, config.data.val),
-                            train_config.validation_ransac, val_matcher)
+                            val_recipe, val_matcher)
 
         total = train_config.steps
         last_row: dict = {}

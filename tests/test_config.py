@@ -93,3 +93,36 @@ def test_nested_settings_errors_name_their_place():
                               "train.validation_ransac.iterations=10000"])
     assert (config.train.validation_ransac.method,
             config.train.validation_ransac.iterations) == ("colmap", 10000)
+
+
+def test_validation_names_its_recipe():
+    """train.validation_recipe: the preset validation solves with, at top-1, unrefined;
+    validation_ransac / _query_rolls / _prune_query override its fields."""
+    from a2gnn_jax import pose as pose_lib
+    from a2gnn_jax.inference.recipe import get_recipe
+    plain = load_experiment(REPO_CONFIGS / "synthetic_quick.yaml").train.validation_inference()
+    assert plain == get_recipe("reference", refine_pose=False)
+    assert plain.ransac() == pose_lib.PROTOCOL_RANSAC
+    accurate = load_experiment(REPO_CONFIGS / "synthetic_quick.yaml",
+                               ["train.validation_recipe=accurate"]).train.validation_inference()
+    assert (accurate.query_rolls, accurate.prune_query, accurate.refines) == (
+        (-12.0, 0.0, 12.0), 256, False)
+    assert accurate.ransac() == dataclasses.replace(pose_lib.LO_RANSAC, iterations=100000)
+    # The shipped recipe's validation: LO-RANSAC with 10000 trials, as its config names.
+    real = load_experiment(REPO_CONFIGS / "real_a2gnn.yaml").train.validation_inference()
+    assert real.ransac() == pose_lib.LO_RANSAC and not real.refines
+    rolled = load_experiment(REPO_CONFIGS / "synthetic_quick.yaml",
+                             ["train.validation_query_rolls=[-5, 5]"]).train
+    assert rolled.validation_inference().query_rolls == (-5.0, 5.0)
+
+
+@pytest.mark.parametrize("override,named", [
+    ("train.validation_recipe=fast", "train.validation_recipe"),
+    ("train.validation_ransac.confidence=0.5", "train.validation_ransac"),
+])
+def test_a_validation_recipe_that_cannot_be_built_is_refused(override, named):
+    overrides = [override]
+    if "confidence" in override:
+        overrides.append("train.validation_ransac.method=colmap")
+    with pytest.raises(ConfigError, match=named.replace(".", r"\.")):
+        load_experiment(REPO_CONFIGS / "synthetic_quick.yaml", overrides)
