@@ -220,7 +220,7 @@ def random_params(config: ModelConfig, seed: int = 0):
     import jax
     import numpy as np
 
-    from a2gnn_jax import model as model_lib
+    from a2gnn_jax.network import model as model_lib
 
     batch = model_lib.dummy_batch(config)
     shapes = jax.eval_shape(lambda: model_lib.A2GNN(config).init(jax.random.PRNGKey(0), batch))
@@ -272,7 +272,7 @@ def matmul_roofline(rows: int, dim: int, runs: int, seed: int = 0,
     import jax
     import numpy as np
 
-    from a2gnn_jax.layers import dense
+    from a2gnn_jax.network.layers import dense
 
     rng = np.random.default_rng(seed)
     matmul = jax.jit(lambda a, b: dense(a, b, precision))
@@ -312,7 +312,7 @@ def measure_inference(spec: dict) -> dict:
     """
     import jax
 
-    from a2gnn_jax import model as model_lib
+    from a2gnn_jax.network import model as model_lib
 
     params, config = _load_model(spec)
     n2d, n3d, batch_size, topk = spec["n2d"], spec["n3d"], spec["batch"], spec["topk"]
@@ -442,7 +442,7 @@ def measure_training(spec: dict) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from a2gnn_jax import model as model_lib
+    from a2gnn_jax.network import model as model_lib
     from a2gnn_jax import training
 
     params, config = _load_model(spec)

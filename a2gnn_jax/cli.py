@@ -18,8 +18,8 @@ from typing import Callable, Optional, Sequence
 
 import yaml
 
-from a2gnn_jax import merging
-from a2gnn_jax import pose as pose_lib
+from a2gnn_jax.inference import merging
+from a2gnn_jax.inference import pose as pose_lib
 from a2gnn_jax.inference import recipe as recipe_lib
 
 DEBUG_FLAG = "--debug"
@@ -174,7 +174,7 @@ def add_refinement_argument(parser: argparse.ArgumentParser) -> None:
 def refinement_settings(args: argparse.Namespace):
     """The `refinement.GuidedRefinement` of `--refine-pose`, or None (no refinement), for
     tools without a recipe; unset, it follows `--pose-solver` (colmap when absent)."""
-    from a2gnn_jax import refinement
+    from a2gnn_jax.inference import refinement
     method = getattr(args, "pose_solver", None) or "colmap"
     refine = args.refine_pose if args.refine_pose is not None else method != "ap3p"
     return refinement.GuidedRefinement() if refine else None

@@ -36,7 +36,8 @@ import dataclasses
 import pathlib
 import sys
 
-from a2gnn_jax import cli, database_cache, evaluation
+from a2gnn_jax import cli, evaluation
+from a2gnn_jax.inference import database_cache
 
 # The shipped weights live in the repository (a source checkout or an editable install),
 # wherever the command is run from; the top-level evaluate.py passes its own folder's.

@@ -17,7 +17,7 @@ from a2gnn_jax.data.augment import ColorJitter
 from a2gnn_jax.data.synthetic import SyntheticConfig
 from a2gnn_jax.inference.recipe import (RECIPES, InferenceRecipe, check_prune_query,
                                         check_query_rolls, get_recipe)
-from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings
+from a2gnn_jax.inference.pose import PROTOCOL_RANSAC, RansacSettings
 
 CONFIG_DIR = pathlib.Path(__file__).resolve().parents[1] / "configs"
 

@@ -77,9 +77,10 @@ import cv2
 import numpy as np
 import tqdm
 
-from a2gnn_jax import convert, database_cache, evaluation, viz
-from a2gnn_jax import geometry
-from a2gnn_jax import merging
+from a2gnn_jax import convert, evaluation, viz
+from a2gnn_jax.inference import database_cache
+from a2gnn_jax.network import geometry
+from a2gnn_jax.inference import merging
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.data import colmap
 from a2gnn_jax.data.batching import DEFAULT_BUCKETS, bucket_size

@@ -33,7 +33,7 @@ from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
-from a2gnn_jax import geometry
+from a2gnn_jax.network import geometry
 
 AUC_THRESHOLDS_PX = (1, 5, 10)
 QUANTILES = (0.25, 0.5, 0.75)

@@ -42,8 +42,8 @@ import jax
 import numpy as np
 
 from a2gnn_jax import cli
-from a2gnn_jax import losses
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import losses
+from a2gnn_jax.network import model as model_lib
 from a2gnn_jax.checkpoints import torch_mapping, torch_reader
 from a2gnn_jax.config import ModelConfig, load_model_config
 from a2gnn_jax.convert import model_config_path

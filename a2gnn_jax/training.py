@@ -49,7 +49,7 @@ import optax
 import yaml
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from a2gnn_jax import losses
+from a2gnn_jax.network import losses
 from a2gnn_jax import metrics as metrics_lib
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ConfigError, ModelConfig, to_dict
@@ -60,7 +60,7 @@ from a2gnn_jax.data.sources import build_source
 from a2gnn_jax.experiment import ExperimentConfig, load_experiment
 from a2gnn_jax.inference import solve
 from a2gnn_jax.inference.recipe import RECIPES, InferenceRecipe
-from a2gnn_jax.model import A2GNN, init_params, required_keys
+from a2gnn_jax.network.model import A2GNN, init_params, required_keys
 
 CONFIG_FILE = "config.yaml"
 METRICS_FILE = "metrics.jsonl"

@@ -28,7 +28,11 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 WORKER = r'''
 import json, sys, time
 import jax, numpy as np
-from a2gnn_jax import bench, model as model_lib
+from a2gnn_jax import bench
+try:
+    from a2gnn_jax.network import model as model_lib
+except ImportError:          # commits before the layer folders
+    from a2gnn_jax import model as model_lib
 from a2gnn_jax.config import ModelConfig
 n, topk = int(sys.argv[1]), int(sys.argv[2])
 config = ModelConfig()

@@ -20,7 +20,7 @@ import sys
 import numpy as np
 
 from a2gnn_jax import evaluation
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import model as model_lib
 
 PRECISIONS = ("float32", "bfloat16")
 

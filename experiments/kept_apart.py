@@ -3,17 +3,19 @@ scenes and pooled over queries, with a bootstrap interval for the pooled AUC.
 
     python experiments/kept_apart.py OUT_DIR [OUT_DIR ...] [--kind SCENE=KIND ...]
         [--label NAME=CHECKPOINT ...] [--threshold 5] [--resamples 10000] [--seed 0]
+        [--scene-px PX]
 
 Reads each OUT_DIR/results.json that `evaluate.py` wrote and prints three markdown
 tables, one row per (recipe, matcher, top-k; a top-k run merged other than "after"
 shows its merge):
 
-1. AUC@1/5/10 px on each scene;
+1. AUC@1/5/10 px on each scene (`--scene-px PX`: the AUC@PX only);
 2. AUC@1/5/10 as the mean over scenes and over all queries pooled, and the pooled
    AUC@`--threshold` with its bootstrap interval: the queries of every scene pooled,
    drawn `--resamples` times with replacement (as many as there are), the AUC of each
    draw, and the 2.5th and 97.5th percentiles of those AUCs (`--confidence`);
-3. AUC@1/5/10 per kind of scene, the queries of the kind's scenes pooled.
+3. AUC@1/5/10 per kind of scene, the queries of the kind's scenes pooled (`--scene-px`
+   as in 1).
 
 A row lacking a scene the others have shows "-" there and no summary. A (row, scene)
 met in two folders is refused (the same scene counted twice would weigh it double).
@@ -126,11 +128,16 @@ def main(argv=None) -> int:
     parser.add_argument("--confidence", type=float, default=0.95,
                         help="coverage of the interval (default 0.95)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
+    parser.add_argument("--scene-px", type=float, default=None, metavar="PX",
+                        help="per-scene and per-kind cells give the AUC at PX px only "
+                             "(default: at 1/5/10 px)")
     args = parser.parse_args(argv)
     if not (np.isfinite(args.threshold) and args.threshold > 0):
         parser.error(f"--threshold {args.threshold}: expected a finite number of px > 0")
     if args.resamples < 1:
         parser.error(f"--resamples {args.resamples}: expected an integer >= 1")
+    if args.scene_px is not None and not (np.isfinite(args.scene_px) and args.scene_px > 0):
+        parser.error(f"--scene-px {args.scene_px}: expected a finite number of px > 0")
     if not 0.0 < args.confidence < 1.0:
         parser.error(f"--confidence {args.confidence}: expected a coverage in (0, 1)")
     labels = {checkpoint: name for name, checkpoint in args.label}
@@ -145,11 +152,14 @@ def main(argv=None) -> int:
     counts = {scene: max(len(per_scene[scene]) for per_scene in table.values()
                          if scene in per_scene) for scene in scenes}
 
-    print("AUC@1/5/10 px per scene (queries)\n")
+    scene_px = THRESHOLDS_PX if args.scene_px is None else (args.scene_px,)
+    at = "/".join(f"{px:g}" for px in scene_px)
+    scene_auc = lambda errors: _fmt(metrics.reprojection_auc(errors, scene_px))
+    print(f"AUC@{at} px per scene (queries)\n")
     print("| row | topk | " + " | ".join(f"{s} ({counts[s]})" for s in scenes) + " |")
     print("|---" * (len(scenes) + 2) + "|")
     for key in rows:
-        cells = [_fmt(metrics.reprojection_auc(table[key][s])) if s in table[key] else "-"
+        cells = [scene_auc(table[key][s]) if s in table[key] else "-"
                  for s in scenes]
         print(f"| {key[0]} | {key[1]} | " + " | ".join(cells) + " |")
 
@@ -166,14 +176,15 @@ def main(argv=None) -> int:
             print(f"| {key[0]} | {key[1]} | {len(per_scene)} | - | - | - | - |")
             continue
         pooled_errors = np.concatenate([per_scene[s] for s in scenes])
-        mean = np.mean([metrics.reprojection_auc(per_scene[s]) for s in scenes], axis=0)
-        pooled = metrics.reprojection_auc(pooled_errors)
+        mean = np.mean([metrics.reprojection_auc(per_scene[s], THRESHOLDS_PX) for s in scenes],
+                       axis=0)
+        pooled = metrics.reprojection_auc(pooled_errors, THRESHOLDS_PX)
         low, high = bootstrap_interval(pooled_errors, args.threshold, args.resamples,
                                        args.seed, args.confidence)
         print(f"| {key[0]} | {key[1]} | {len(scenes)} | {len(pooled_errors)} | {_fmt(mean)} "
               f"| {_fmt(pooled)} | [{low:.1f}, {high:.1f}] |")
 
-    print("\nAUC@1/5/10 px per kind of scene (queries of its scenes pooled)\n")
+    print(f"\nAUC@{at} px per kind of scene (queries of its scenes pooled)\n")
     members = {kind: [s for s in scenes if kinds.get(s, "other") == kind] for kind in kind_names}
     print("| row | topk | " + " | ".join(
         f"{kind} ({', '.join(members[kind])})" for kind in kind_names) + " |")
@@ -182,8 +193,7 @@ def main(argv=None) -> int:
         cells = []
         for kind in kind_names:
             if all(s in table[key] for s in members[kind]):
-                cells.append(_fmt(metrics.reprojection_auc(
-                    np.concatenate([table[key][s] for s in members[kind]]))))
+                cells.append(scene_auc(np.concatenate([table[key][s] for s in members[kind]])))
             else:
                 cells.append("-")
         print(f"| {key[0]} | {key[1]} | " + " | ".join(cells) + " |")

@@ -23,7 +23,7 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
 from a2gnn_jax import metrics  # noqa: E402
-from a2gnn_jax.pose import LO_RANSAC, PROTOCOL_RANSAC, RansacSettings, estimate_pose  # noqa: E402
+from a2gnn_jax.inference.pose import LO_RANSAC, PROTOCOL_RANSAC, RansacSettings, estimate_pose  # noqa: E402
 
 SOLVERS = {
     "ap3p 1000 (protocol)": PROTOCOL_RANSAC,

@@ -37,7 +37,7 @@ import time
 import jax
 
 from a2gnn_jax import bench
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import model as model_lib
 from a2gnn_jax.config import ModelConfig
 
 INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = (.+?) (\w[\w\-]*)\((.*)$")

@@ -28,7 +28,7 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
 from a2gnn_jax import cli, evaluation, metrics  # noqa: E402
-from a2gnn_jax.pose import LO_RANSAC, RansacSettings  # noqa: E402
+from a2gnn_jax.inference.pose import LO_RANSAC, RansacSettings  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:

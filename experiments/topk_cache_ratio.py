@@ -21,7 +21,7 @@ import time
 
 import jax
 
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import model as model_lib
 from a2gnn_jax.bench import random_batch
 from a2gnn_jax.evaluation import load_checkpoint
 

@@ -161,7 +161,8 @@ def main(argv=None) -> int:
     if any(rank < 1 for rank in args.retrieval_ranks):
         parser.error(f"--retrieval-ranks {args.retrieval_ranks}: ranks start at 1")
 
-    from a2gnn_jax import evaluation, experiment, pose
+    from a2gnn_jax import evaluation, experiment
+    from a2gnn_jax.inference import pose
 
     jitter = None
     if change[0] == "jitter":

@@ -29,7 +29,7 @@ sys.path.insert(0, str(REPO_ROOT))
 sys.path.insert(0, str(REPO_ROOT / "experiments"))
 
 from a2gnn_jax import cli, evaluation, metrics  # noqa: E402
-from a2gnn_jax.pose import LO_RANSAC  # noqa: E402   # colmap, 10000 trials, seed 0
+from a2gnn_jax.inference.pose import LO_RANSAC  # noqa: E402   # colmap, 10000 trials, seed 0
 from ransac_budget import matched_queries  # noqa: E402
 
 

@@ -16,7 +16,7 @@ import ml_dtypes
 import numpy as np
 import pytest
 
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import model as model_lib
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.data.records import BadSampleError, Sample
 from a2gnn_jax.data.synthetic import SyntheticConfig

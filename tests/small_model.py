@@ -5,7 +5,7 @@ import pathlib
 import jax
 import numpy as np
 
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import model as model_lib
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ModelConfig
 

@@ -98,7 +98,7 @@ def test_nested_settings_errors_name_their_place():
 def test_validation_names_its_recipe():
     """train.validation_recipe: the preset validation solves with, at top-1, unrefined;
     validation_ransac / _query_rolls / _prune_query override its fields."""
-    from a2gnn_jax import pose as pose_lib
+    from a2gnn_jax.inference import pose as pose_lib
     from a2gnn_jax.inference.recipe import get_recipe
     plain = load_experiment(REPO_CONFIGS / "synthetic_quick.yaml").train.validation_inference()
     assert plain == get_recipe("reference", refine_pose=False)

@@ -7,9 +7,9 @@ import jax
 import numpy as np
 import pytest
 
-from a2gnn_jax import database_cache as cache_lib
+from a2gnn_jax.inference import database_cache as cache_lib
 from a2gnn_jax import evaluation
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import model as model_lib
 from helpers import A2GNN_SMALL, make_sample, one_query_against_three, pad_batch, random_params
 
 BUCKETS = (16, 32)

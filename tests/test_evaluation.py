@@ -9,14 +9,15 @@ import jax
 import numpy as np
 import pytest
 
+from a2gnn_jax import evaluate as evaluate_app
 from a2gnn_jax import evaluation
-from a2gnn_jax import model as model_lib
-from a2gnn_jax import pose as pose_lib
+from a2gnn_jax.network import model as model_lib
+from a2gnn_jax.inference import pose as pose_lib
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.data.records import BadSampleError, Sample
 from a2gnn_jax.inference.recipe import get_recipe
-from a2gnn_jax.pose import LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate
-from a2gnn_jax.refinement import GuidedRefinement
+from a2gnn_jax.inference.pose import LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate
+from a2gnn_jax.inference.refinement import GuidedRefinement
 from conftest import REPO_ROOT, require_shared
 
 # evaluate.py is a top-level script, not part of the package.
@@ -544,12 +545,11 @@ def test_load_checkpoint_reads_a_reference_ckpt():
 
 
 def test_no_arguments_without_shipped_weights_exits_2(tmp_path, monkeypatch, capsys):
-    missing = (tmp_path / "weights" / "a2gnn", tmp_path / "weights" / "gomatch")
-    monkeypatch.setattr(evaluate, "SHIPPED_WEIGHTS", missing)
+    missing = tmp_path / "weights"
     with pytest.raises(SystemExit) as exit_info:
-        evaluate.main([])
+        evaluate_app.run([], missing)
     assert exit_info.value.code == 2
-    assert f"no shipped weights yet at {missing[0]}" in capsys.readouterr().err
+    assert f"no shipped weights at {missing / 'a2gnn'}" in capsys.readouterr().err
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path):

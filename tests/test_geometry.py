@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a2gnn_jax import geometry
+from a2gnn_jax.network import geometry
 from conftest import require_shared
 
 

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a2gnn_jax import graph
+from a2gnn_jax.network import graph
 from conftest import require_shared
 
 

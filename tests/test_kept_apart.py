@@ -66,6 +66,12 @@ def test_per_scene_mean_pooled_and_kind_against_closed_form(tmp_path, capsys):
     assert _floats(pooled) == pytest.approx([0.0, 22.5, 23.75], abs=0.051)
     # One kind holding both scenes: its figure is the pooled one.
     assert _floats(per_kind[row][0]) == pytest.approx([0.0, 22.5, 23.75], abs=0.051)
+    # --scene-px 5: the per-scene and per-kind cells at 5 px only, the summary unchanged.
+    assert kept_apart.main([a, b, "--kind", "A=outside", "--kind", "B=outside",
+                            "--resamples", "20", "--scene-px", "5"]) == 0
+    per_scene, summary, per_kind = _tables(capsys.readouterr().out)
+    assert per_scene[row][:2] == ["90.0", "0.0"] and per_kind[row] == ["22.5"]
+    assert _floats(summary[row][2]) == pytest.approx([0.0, 45.0, 47.5])
 
 
 def test_bootstrap_interval_against_the_enumerated_distribution():

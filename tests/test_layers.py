@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a2gnn_jax import graph, layers
+from a2gnn_jax.network import graph, layers
 
 
 def numpy_instance_norm(x, mask, eps=1e-5):

@@ -28,7 +28,7 @@ import pycolmap
 import pytest
 
 from a2gnn_jax import evaluation, localize, metrics
-from a2gnn_jax import pose as pose_lib
+from a2gnn_jax.inference import pose as pose_lib
 from a2gnn_jax.convert import load_any_checkpoint
 from a2gnn_jax.data import colmap, gomatch_format
 from a2gnn_jax.data.samples import ground_truth_matches

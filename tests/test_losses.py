@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a2gnn_jax import losses, matching, sinkhorn
+from a2gnn_jax.network import losses, matching, sinkhorn
 from conftest import require_shared
 from helpers import pad_dustbin_matrix
 

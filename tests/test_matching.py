@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a2gnn_jax import matching
+from a2gnn_jax.network import matching
 from conftest import require_shared
 from helpers import pad_dustbin_matrix
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from a2gnn_jax import merging
+from a2gnn_jax.inference import merging
 
 
 def _brute_mutual(table: np.ndarray) -> np.ndarray:

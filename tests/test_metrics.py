@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from a2gnn_jax import metrics
-from a2gnn_jax.pose import estimate_pose
+from a2gnn_jax.inference.pose import estimate_pose
 from conftest import require_shared
 from helpers import axis_angle_rotation
 

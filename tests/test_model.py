@@ -10,8 +10,8 @@ import jax
 import numpy as np
 import pytest
 
-from a2gnn_jax import losses
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import losses
+from a2gnn_jax.network import model as model_lib
 
 from helpers import (A2GNN_SMALL, CONFIGS, GOMATCH_SMALL, M_MAX, N_MAX, SIZES,
                      make_sample, one_query_against_three, pad_batch, random_params)

@@ -7,8 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a2gnn_jax import graph, layers, losses, parity
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import graph, layers, losses
+from a2gnn_jax import parity
+from a2gnn_jax.network import model as model_lib
 from a2gnn_jax.checkpoints import torch_mapping, torch_reader
 from a2gnn_jax.config import ModelConfig, load_model_config
 from conftest import REPO_ROOT, require_shared

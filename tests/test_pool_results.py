@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from a2gnn_jax.pose import LO_RANSAC, PROTOCOL_RANSAC
+from a2gnn_jax.inference.pose import LO_RANSAC, PROTOCOL_RANSAC
 from conftest import REPO_ROOT
 
 _spec = importlib.util.spec_from_file_location("pool_results",

@@ -7,7 +7,7 @@ import chex
 import numpy as np
 import pytest
 
-from a2gnn_jax.pose import (LO_RANSAC, PROTOCOL_RANSAC, UNITED_PASSES_TRIALS, PoseEstimate,
+from a2gnn_jax.inference.pose import (LO_RANSAC, PROTOCOL_RANSAC, UNITED_PASSES_TRIALS, PoseEstimate,
                             PoseSolverPool, RansacSettings, best_estimate, estimate_pose,
                             most_inliers)
 from helpers import axis_angle_rotation

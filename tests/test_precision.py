@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from a2gnn_jax import evaluation
-from a2gnn_jax import layers
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import layers
+from a2gnn_jax.network import model as model_lib
 from a2gnn_jax import training
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ConfigError, ModelConfig

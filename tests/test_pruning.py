@@ -9,8 +9,9 @@ import jax
 import numpy as np
 import pytest
 
-from a2gnn_jax import cli, evaluation, pruning
-from a2gnn_jax import model as model_lib
+from a2gnn_jax import cli, evaluation
+from a2gnn_jax.inference import pruning
+from a2gnn_jax.network import model as model_lib
 from helpers import CONFIGS, M_MAX, N_MAX, SIZES, make_sample, one_query_against_three, \
     pad_batch, random_params
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from a2gnn_jax import geometry
+from a2gnn_jax.network import geometry
 from a2gnn_jax.config import ConfigError
 from a2gnn_jax.data import sources
 from a2gnn_jax.data.query_roll import QueryRollSource, roll_sample

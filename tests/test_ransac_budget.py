@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from a2gnn_jax import evaluation
-from a2gnn_jax.pose import LO_RANSAC
+from a2gnn_jax.inference.pose import LO_RANSAC
 from conftest import REPO_ROOT, require_shared
 
 _spec = importlib.util.spec_from_file_location("ransac_budget",

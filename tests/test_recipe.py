@@ -9,8 +9,8 @@ import json
 import pytest
 
 from a2gnn_jax import cli
-from a2gnn_jax import model as model_lib
-from a2gnn_jax import pose as pose_lib
+from a2gnn_jax.network import model as model_lib
+from a2gnn_jax.inference import pose as pose_lib
 from a2gnn_jax.inference import recipe as recipe_lib
 from a2gnn_jax.inference.recipe import InferenceRecipe, get_recipe
 

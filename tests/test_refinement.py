@@ -9,8 +9,8 @@ import pytest
 
 from a2gnn_jax import cli
 from a2gnn_jax.inference import solve
-from a2gnn_jax.pose import LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate, estimate_pose
-from a2gnn_jax.refinement import (GuidedRefinement, guided_matches, refine_pose, support)
+from a2gnn_jax.inference.pose import LO_RANSAC, PROTOCOL_RANSAC, PoseEstimate, estimate_pose
+from a2gnn_jax.inference.refinement import (GuidedRefinement, guided_matches, refine_pose, support)
 from helpers import axis_angle_rotation
 
 

@@ -1,4 +1,4 @@
-"""The allow-list unpickler (a2gnn_jax/safe_pickle.py) as the data-file reader uses it:
+"""The allow-list unpickler (a2gnn_jax/checkpoints/safe_pickle.py) as the data-file reader uses it:
 what numpy itself wrote comes back as numpy's own loader gives it, nothing else runs.
 
 The reference is `pickle.loads` / `np.load(allow_pickle=True)` on trusted files."""
@@ -13,7 +13,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from a2gnn_jax import safe_pickle
+from a2gnn_jax.checkpoints import safe_pickle
 from a2gnn_jax.checkpoints.torch_reader import CheckpointError, read_checkpoint
 from a2gnn_jax.data import gomatch_format as gf
 from a2gnn_jax.data.records import BadSampleError

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from a2gnn_jax import sinkhorn as sk
+from a2gnn_jax.network import sinkhorn as sk
 from conftest import require_shared
 from helpers import pad_dustbin_matrix
 

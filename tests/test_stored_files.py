@@ -18,7 +18,7 @@ import orbax.checkpoint as ocp
 import pytest
 import yaml
 
-from a2gnn_jax import database_cache as cache_lib
+from a2gnn_jax.inference import database_cache as cache_lib
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ModelConfig, to_dict
 from a2gnn_jax.data import gomatch_format as gf
@@ -421,7 +421,7 @@ def test_cache_key_covers_the_code_and_the_format(matcher, saved_cache, monkeypa
     for module in cache_lib.ENTRY_CODE:
         digest.update(f"{module.__name__}:".encode() + pathlib.Path(module.__file__).read_bytes())
     assert cache.key["code_sha256"] == digest.hexdigest()
-    assert {"a2gnn_jax.model", "a2gnn_jax.layers", "a2gnn_jax.graph"} <= {
+    assert {"a2gnn_jax.network.model", "a2gnn_jax.network.layers", "a2gnn_jax.network.graph"} <= {
         module.__name__ for module in cache_lib.ENTRY_CODE}
     monkeypatch.setattr(cache_lib, "_CODE_DIGEST", ["another version of the code"])
     assert fresh(matcher).load(path) == "stale"

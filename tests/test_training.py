@@ -29,13 +29,14 @@ import numpy as np
 import optax
 import pytest
 
-from a2gnn_jax import evaluation, losses, training
-from a2gnn_jax import pose as pose_lib
+from a2gnn_jax import evaluation, training
+from a2gnn_jax.network import losses
+from a2gnn_jax.inference import pose as pose_lib
 from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.config import ConfigError, ModelConfig, load_model_config
 from a2gnn_jax.experiment import SourceConfig, TrainConfig, load_experiment
 from a2gnn_jax.plot import read_metrics
-from a2gnn_jax.model import A2GNN
+from a2gnn_jax.network.model import A2GNN
 from conftest import subprocess_xla_flags
 from helpers import LR, POINTS, RPTHRES, TINY, TINY_FIELDS, leaves, tiny_experiment
 
@@ -470,9 +471,10 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
 # sign depends on the summation order.
 TWO_DEVICE_SCRIPT = textwrap.dedent("""
     import jax, numpy as np, optax
-    from a2gnn_jax import geometry, training
+    from a2gnn_jax import training
     from a2gnn_jax.config import ModelConfig
-    from a2gnn_jax.model import init_params
+    from a2gnn_jax.network import geometry
+    from a2gnn_jax.network.model import init_params
     assert len(jax.devices()) == 2, jax.devices()
     config = ModelConfig(**MODEL_FIELDS)
     arrays = np.load(INPUTS)

@@ -76,7 +76,7 @@ def detect_architecture(keys: Iterable[str]) -> str:
 def param_shapes(config: ModelConfig) -> dict:
     """The Flax parameter tree of the configured network, each leaf its shape tuple
     (traced once per config: no arrays are created)."""
-    from a2gnn_jax import model as model_lib   # deferred: model imports the whole network
+    from a2gnn_jax.network import model as model_lib  # deferred: model imports the whole network
     net = model_lib.A2GNN(config)
     batch = model_lib.dummy_batch(config)
     shapes = jax.eval_shape(lambda: net.init(jax.random.PRNGKey(0), batch)["params"])

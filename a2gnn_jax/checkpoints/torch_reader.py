@@ -32,7 +32,7 @@ from typing import Any
 import ml_dtypes
 import numpy as np
 
-from a2gnn_jax import safe_pickle
+from a2gnn_jax.checkpoints import safe_pickle
 
 __all__ = [
     "CheckpointError",

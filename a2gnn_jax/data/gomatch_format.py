@@ -36,7 +36,7 @@ from typing import Iterable, Iterator, Optional
 import numpy as np
 import yaml
 
-from a2gnn_jax import safe_pickle
+from a2gnn_jax.checkpoints import safe_pickle
 from a2gnn_jax.data.records import BadSampleError, ImageRecord, Scene
 from a2gnn_jax.data.samples import align_database_points
 

@@ -17,7 +17,7 @@ from typing import Optional
 
 import numpy as np
 
-from a2gnn_jax import geometry
+from a2gnn_jax.network import geometry
 from a2gnn_jax.data.records import Sample
 
 

@@ -29,7 +29,7 @@ from typing import Optional, Sequence, Union
 import numpy as np
 from scipy.spatial import cKDTree
 
-from a2gnn_jax import geometry
+from a2gnn_jax.network import geometry
 from a2gnn_jax.data.records import BadSampleError, ImageRecord, Sample, Scene
 
 RandomGenerator = Union[np.random.Generator, np.random.RandomState]

@@ -41,7 +41,7 @@ from typing import Optional
 
 import numpy as np
 
-from a2gnn_jax import geometry
+from a2gnn_jax.network import geometry
 from a2gnn_jax.config import ConfigError
 from a2gnn_jax.data.records import ImageRecord, Sample, Scene
 from a2gnn_jax.data.samples import align_database_points, build_sample

@@ -25,8 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from a2gnn_jax import geometry, matching, pruning
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import geometry, matching
+from a2gnn_jax.inference import pruning
+from a2gnn_jax.network import model as model_lib
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.convert import load_any_checkpoint
 from a2gnn_jax.inference.recipe import InferenceRecipe, check_query_rolls

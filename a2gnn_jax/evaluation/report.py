@@ -16,7 +16,7 @@ import numpy as np
 
 from a2gnn_jax import outputs
 from a2gnn_jax.evaluation.run import TIMING_METHOD
-from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings
+from a2gnn_jax.inference.pose import PROTOCOL_RANSAC, RansacSettings
 
 OUTPUT_FILES = ("results.json", "results.md", "recall_curves.png", "auc_vs_outlier_rate.png")
 

@@ -45,9 +45,9 @@ from typing import Callable, Iterator, Optional, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from a2gnn_jax import merging
+from a2gnn_jax.inference import merging
 from a2gnn_jax import metrics
-from a2gnn_jax import refinement as refinement_lib
+from a2gnn_jax.inference import refinement as refinement_lib
 from a2gnn_jax.data.batching import DEFAULT_BUCKETS, pad_batch
 from a2gnn_jax.data.records import BadSampleError
 from a2gnn_jax.data.samples import (EVAL_NPTS, EVAL_OUTLIER_RATE, build_sample,
@@ -55,7 +55,7 @@ from a2gnn_jax.data.samples import (EVAL_NPTS, EVAL_OUTLIER_RATE, build_sample,
 from a2gnn_jax.evaluation.datasets import Dataset, QueryItem, _sample_descriptors
 from a2gnn_jax.inference import solve as solve_lib
 from a2gnn_jax.inference.recipe import InferenceRecipe
-from a2gnn_jax.pose import PROTOCOL_RANSAC, RansacSettings
+from a2gnn_jax.inference.pose import PROTOCOL_RANSAC, RansacSettings
 
 EVAL_SEED = 933                    # the reference evaluator's seed_everything(933)
 TIMING_BATCHES = 3                 # batches whose stages are timed separately

@@ -29,8 +29,8 @@ import importlib.util
 import math
 from typing import Any, Mapping, Optional
 
-from a2gnn_jax import merging
-from a2gnn_jax import pose as pose_lib
+from a2gnn_jax.inference import merging
+from a2gnn_jax.inference import pose as pose_lib
 
 PRECISIONS = ("float32", "bfloat16")
 MIN_INLIERS = 8           # the acceptance rule's default

@@ -27,9 +27,9 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from a2gnn_jax import merging
-from a2gnn_jax import pose as pose_lib
-from a2gnn_jax import refinement as refinement_lib
+from a2gnn_jax.inference import merging
+from a2gnn_jax.inference import pose as pose_lib
+from a2gnn_jax.inference import refinement as refinement_lib
 from a2gnn_jax.inference.recipe import InferenceRecipe
 
 

@@ -18,8 +18,8 @@ import numpy as np
 import pycolmap
 import yaml
 
-from a2gnn_jax import geometry
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import geometry
+from a2gnn_jax.network import model as model_lib
 from a2gnn_jax.data import colmap
 from a2gnn_jax.data import gomatch_format
 from a2gnn_jax.data.records import Scene

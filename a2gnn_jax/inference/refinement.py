@@ -22,8 +22,8 @@ from typing import Optional
 
 import numpy as np
 
-from a2gnn_jax import geometry
-from a2gnn_jax import pose as pose_lib
+from a2gnn_jax.network import geometry
+from a2gnn_jax.inference import pose as pose_lib
 from a2gnn_jax.data.samples import mutual_nearest_neighbors
 
 MIN_DEPTH = 1e-6       # points at or behind the camera centre take no part

@@ -20,10 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from a2gnn_jax import graph as graph_lib
-from a2gnn_jax import layers
-from a2gnn_jax import matching
-from a2gnn_jax import sinkhorn
+from a2gnn_jax.network import graph as graph_lib
+from a2gnn_jax.network import layers
+from a2gnn_jax.network import matching
+from a2gnn_jax.network import sinkhorn
 from a2gnn_jax.config import ModelConfig
 
 # The reference builds k = min(k, n - 1) graphs and is only defined from here on.

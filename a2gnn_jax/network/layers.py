@@ -25,7 +25,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from a2gnn_jax import graph as graph_lib
+from a2gnn_jax.network import graph as graph_lib
 from a2gnn_jax.config import ModelConfig
 
 INSTANCE_NORM_EPS = 1e-5

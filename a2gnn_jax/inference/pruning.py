@@ -21,7 +21,7 @@ from typing import Mapping
 import jax
 import jax.numpy as jnp
 
-from a2gnn_jax.model import MIN_POINTS_PER_SIDE as MIN_KEEP   # `model.check_batch`'s
+from a2gnn_jax.network.model import MIN_POINTS_PER_SIDE as MIN_KEEP   # `model.check_batch`'s
 
 
 def check_keep(keep: int) -> int:

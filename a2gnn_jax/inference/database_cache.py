@@ -43,9 +43,9 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 import jax
 import numpy as np
 
-from a2gnn_jax import graph as graph_lib
-from a2gnn_jax import layers as layers_lib
-from a2gnn_jax import model as model_lib
+from a2gnn_jax.network import graph as graph_lib
+from a2gnn_jax.network import layers as layers_lib
+from a2gnn_jax.network import model as model_lib
 from a2gnn_jax.config import ModelConfig, to_dict
 from a2gnn_jax.data.batching import DEFAULT_BUCKETS, bucket_size
 
