@@ -7,6 +7,7 @@ in CI (`CI` set) it is a failure, so a broken checkout cannot pass by skipping.
 from __future__ import annotations
 
 import atexit
+import fnmatch
 import os
 import pathlib
 import shutil
@@ -15,6 +16,46 @@ import tempfile
 import pytest
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+# The test tiers. The default run (`python -m pytest -q`, pyproject's addopts: `-m 'not
+# slow and not heavy'`) covers every module in at most 10 minutes on 2 cores. `heavy`:
+# larger or slower variants of default tests (the same module is covered by a lighter
+# one), run by .ci/run after the default run (`python -m pytest -q -m heavy`). `slow`
+# (marked where the test is): the README's hour-long commands and the GPU check, run by
+# hand (`-m slow`). The heavy tests are named here, in one place (node ids, fnmatch).
+HEAVY = (
+    "tests/test_distributed.py::test_two_processes_equal_one_process",
+    "tests/test_training.py::test_microbatched_step_is_the_mean_of_chunk_gradients*",
+    "tests/test_training.py::test_a_run_with_a_moving_average_validates_and_exports_it",
+    "tests/test_training.py::test_moving_average_is_the_closed_form_and_skips_with_the_step",
+    "tests/test_training.py::test_validation_matcher_is_evaluate_pys_matcher[[]rolls1-10]",
+    "tests/test_training.py::test_a_resumed_run_keeps_pulling_toward_its_first_start",
+    "tests/test_training.py::test_one_step_on_two_devices_is_the_global_batch_gradient",
+    "tests/test_settings.py::test_nonfinite_parameters_stop_the_run_and_are_never_exported",
+    "tests/test_readme.py::test_readme_command_runs[[]train.py_--config_configs_synthetic_quick*",
+    "tests/test_readme.py::test_readme_command_runs[[]train.py_--config_configs_*_megadepth*",
+    "tests/test_readme.py::test_readme_command_runs[[]parity_*",
+    "tests/test_readme.py::test_readme_command_runs[[]plot_runs_quick]",   # trains first
+    "tests/test_pruning.py::test_pruning_in_the_shared_query_layout",
+    "tests/test_pruning.py::test_pruned_matcher_unites_a_second_pass_on_the_kept_keypoints[[]gomatch]",
+    "tests/test_matcher_rolls.py::test_union_of_the_rolled_passes[[]gomatch-*",
+    "tests/test_precision.py::test_bfloat16_forward_close_to_float32[[]a2gnn]",
+    "tests/test_parity.py::test_gradient_cases_match_reference_padded[[]parity_gomatch]",
+    "tests/test_bench.py::test_cli_both_precisions_with_database_cache_and_query_rolls",
+    "tests/test_bench.py::test_cli_training_smoke_run",
+    "tests/test_ab_compare.py::*",
+)
+
+
+def is_heavy(nodeid: str) -> bool:
+    return any(fnmatch.fnmatchcase(nodeid, pattern) for pattern in HEAVY)
+
+
+@pytest.hookimpl(tryfirst=True)     # before `-m` deselects by marker
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if is_heavy(item.nodeid):
+            item.add_marker(pytest.mark.heavy)
 
 
 # LLVM's optimisation level for the tests' XLA programs (XLA's own HLO passes, fusion

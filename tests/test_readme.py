@@ -54,7 +54,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import REPO_ROOT, default_xla_env, require_shared
+from conftest import REPO_ROOT, default_xla_env, is_heavy, require_shared
 
 README = REPO_ROOT / "README.md"
 # The docs whose commands a user runs as written; the other docs' commands reproduce
@@ -612,11 +612,14 @@ def test_covering_tests_exist_and_run_by_default(test_id):
                    if isinstance(node, ast.FunctionDef) and node.name == name]
     markers = [ast.unparse(decorator) for decorator in function.decorator_list]
     assert not any("slow" in marker or "skip" in marker for marker in markers), markers
+    assert not is_heavy(test_id), f"{test_id} is in the heavy tier (tests/conftest.py)"
 
 
 def test_readme_test_command_is_what_ci_runs():
     ci_lines = [line.strip() for line in CI_SCRIPT.read_text().splitlines()]
-    assert [line for line in ci_lines if line.startswith("python -m pytest")] == [TEST_COMMAND]
+    # The README's command (the default tier), then the heavier tier (tests/conftest.py).
+    assert [line for line in ci_lines if line.startswith("python -m pytest")] == [
+        TEST_COMMAND, TEST_COMMAND + " -m heavy"]
     # The README's install target is the one CI installs.
     (install,) = [line for line in ci_lines if line.startswith("python -m pip install")]
     readme_target = shlex.split("pip install -e '.[test]'")[-1]
