@@ -231,7 +231,7 @@ def metrics_rows(workdir: pathlib.Path) -> list[dict]:
 PROTOCOL_RECIPE = {"name": "reference", "merge": "after", "pose_solver": "ap3p",
                    "ransac_iterations": 1000, "refine_pose": False, "query_rolls": [],
                    "prune_query": 0}
-ACCURATE_RECIPE = {"name": "accurate", "topk": 1, "pose_solver": "colmap",
+ACCURATE_RECIPE = {"name": "accurate", "topk": 1, "merge": "after", "pose_solver": "colmap",
                    "ransac_iterations": 100000, "refine_pose": True,
                    "query_rolls": [-12.0, 0.0, 12.0], "prune_query": 256}
 LOCALIZE_RECIPE = {"name": "default", "topk": 10, "merge": "mutual", "pose_solver": "colmap",
