@@ -96,6 +96,16 @@ def shipped_args(weights_root: pathlib.Path = WEIGHTS_ROOT) -> list[str]:
     return argv + ["--data", "demo", "--topk", "1"]
 
 
+def check_retrieval_rank(dataset, rank: int) -> None:
+    """Refuses a `--retrieval-rank` past every query's retrieval list (each query would
+    fail alike) before any query runs."""
+    lengths = [0 if scene.images[query].topk is None else len(scene.images[query].topk)
+               for scene in dataset.scenes for query in scene.query_ids]
+    if rank > 1 and lengths and rank > max(lengths):
+        raise ValueError(f"--retrieval-rank {rank}: the queries of {dataset.name} retrieve at "
+                         f"most {max(lengths)} database images each")
+
+
 def run(argv, weights_root: pathlib.Path = WEIGHTS_ROOT) -> int:
     """The benchmark of `argv` (no arguments: `shipped_args(weights_root)`)."""
     args = parse_args(argv if argv else shipped_args(weights_root))
@@ -118,6 +128,7 @@ def run(argv, weights_root: pathlib.Path = WEIGHTS_ROOT) -> int:
         dataset = evaluation.synthetic_dataset(args.synthetic_queries, seed=0)
     else:
         dataset = evaluation.load_released_dataset(args.data, args.split, args.dataset_entry)
+    check_retrieval_rank(dataset, args.retrieval_rank)
 
     matchers = []
     caches = []

@@ -593,6 +593,18 @@ def test_the_no_argument_run_is_the_demo_with_its_baselines(tmp_path, monkeypatc
     assert all(run["recipe"] == get_recipe("reference").resolved().to_dict() for run in runs)
 
 
+def test_a_retrieval_rank_past_every_list_is_refused_before_any_query(tmp_path, capsys):
+    # The demo's ten photos: each query retrieves the other nine.
+    longest = max(len(scene.images[q].topk) for scene in evaluation.demo_dataset().scenes
+                  for q in scene.query_ids)
+    out = tmp_path / "out"
+    assert evaluate.main(["--oracle", "--data", "demo", "--retrieval-rank", str(longest + 1),
+                          "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"--retrieval-rank {longest + 1}" in err and f"at most {longest}" in err
+    assert not (out / "results.json").exists()
+
+
 def test_out_naming_a_file_is_refused_before_the_data_is_read(tmp_path, capsys, monkeypatch):
     out = tmp_path / "results"
     out.write_text("mine")
