@@ -235,7 +235,8 @@ def error_line(error: BaseException) -> str:
     filename = getattr(error, "filename", None)
     if isinstance(error, OSError) and filename and str(filename) not in message:
         message = f"{filename}: {message}"
-    return f"error: {message}"
+    # One line, whatever the library wrote (YAML's and pybind's messages span several).
+    return "error: " + " ".join(message.split())
 
 
 def tool(main: Callable[[Optional[Sequence[str]]], int]) -> Callable[[Optional[Sequence[str]]], int]:

@@ -97,3 +97,16 @@ def test_every_console_script_is_a_tool_main():
     assert _script("train").main is importlib.import_module("a2gnn_jax.train").main
     assert _script("evaluate").parse_args is importlib.import_module(
         "a2gnn_jax.evaluate").parse_args
+
+
+def test_a_broken_model_yaml_is_one_error_line(tmp_path, capsys):
+    """YAML's parser error spans several lines (the offending text, a caret): the handler
+    prints one, still naming the file."""
+    import shutil
+    checkpoint = tmp_path / "ckpt"
+    shutil.copytree(REPO_ROOT / "weights" / "a2gnn", checkpoint)
+    (checkpoint / "model.yaml").write_text("feature_dim: [\n")
+    assert _module("evaluate").main(["--checkpoint", str(checkpoint), "--data", "demo",
+                                     "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and "model.yaml" in err
