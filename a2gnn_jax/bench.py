@@ -506,6 +506,9 @@ def run_worker(spec: dict) -> dict:
     command = [sys.executable, "-m", "a2gnn_jax.bench", "--worker", json.dumps(spec)]
     completed = subprocess.run(command, stdout=subprocess.PIPE, text=True)
     lines = [line for line in completed.stdout.splitlines() if line.startswith(RESULT_PREFIX)]
+    if completed.returncode == cli.BAD_INPUT_EXIT:
+        # A bad input (a checkpoint, a config): the worker printed its one error line.
+        raise SystemExit(cli.BAD_INPUT_EXIT)
     if completed.returncode != 0 or not lines:
         raise RuntimeError(f"bench: the worker for {spec['mode']} n2d={spec['n2d']} "
                            f"n3d={spec['n3d']} batch={spec['batch']} failed with exit code "

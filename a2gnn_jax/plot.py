@@ -25,6 +25,12 @@ def image_format(path: pathlib.Path) -> str:
     return path.suffix.lstrip(".").lower() or "png"
 
 
+def supported_formats() -> list[str]:
+    """The image formats matplotlib writes (`--out`'s suffix must be one)."""
+    from matplotlib.backend_bases import FigureCanvasBase   # deferred: matplotlib
+    return sorted(FigureCanvasBase.get_supported_filetypes())
+
+
 def read_metrics(path: pathlib.Path) -> list[dict]:
     """Rows of a metrics.jsonl file, de-duplicated by step (last row wins per key).
 
@@ -165,6 +171,11 @@ def main(argv=None) -> int:
         print("error: --out FILE is required when comparing several runs", file=sys.stderr)
         return 2
     out = args.out or args.workdirs[0] / DEFAULT_NAME
+    supported = supported_formats()
+    if image_format(out) not in supported:
+        print(f"error: --out {out}: matplotlib writes no '{image_format(out)}' images; "
+              f"expected one of {', '.join(supported)}", file=sys.stderr)
+        return 2
     try:
         outputs.check_output_file(out, "plot", flag="--out", overwrite=args.overwrite,
                                   inputs=[("WORKDIR", workdir / "metrics.jsonl")

@@ -169,3 +169,18 @@ def test_cli_training_smoke_run(tmp_path):
     small = ModelConfig(encoder_blocks=1, classifier_blocks=1, feature_dim=32)
     assert result["gflop_per_step"] == pytest.approx(
         3 * 2 * bench.model_flops(small, 32, 32)["total"] / GIGA)
+
+
+def test_a_bad_checkpoint_is_one_error_line_and_exit_2(tmp_path):
+    """The worker's bad-input line is the command's: no driver traceback after it."""
+    checkpoint = tmp_path / "ckpt"
+    checkpoint.mkdir()
+    (checkpoint / "model.yaml").write_text("feature_dim: [\n")
+    result = subprocess.run([sys.executable, "-m", "a2gnn_jax.bench", "--checkpoint",
+                             str(checkpoint), "--sizes", "16", "--runs", "1", "--warmup", "0"],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [line for line in
+                                                  result.stderr.strip().splitlines()
+                                                  if line.startswith("error: ")]
+    assert "model.yaml" in result.stderr and "Traceback" not in result.stderr

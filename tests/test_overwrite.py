@@ -599,3 +599,11 @@ def test_kept_work_folder_is_replaced_only_with_overwrite(tmp_path):
     with pytest.raises(outputs.OutputRefused, match=r"is an output of map build \(work folder\)"):
         outputs.OutputFolder(tmp_path / "work", "map build", flag="--out", overwrite=True,
                              layout=map_cli.MAP_LAYOUT).check()
+
+
+def test_plot_refuses_a_format_matplotlib_cannot_write_before_drawing(workdir, capsys):
+    out = workdir / "curves.xyz"
+    assert plot.main([str(workdir), "--out", str(out)]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert f"--out {out}" in line and "'xyz'" in line and "png" in line
+    assert not out.exists()
