@@ -643,3 +643,52 @@ def test_released_data_without_sense_is_refused(released, corruption):
     (scene,) = gf.load_scenes(root, config, "test", load_descriptors=True, on_bad="skip",
                               skipped=skipped)
     assert 1 not in scene.images and skipped.counts["bad image"] == 1
+
+
+# ------------------------------------------------------------- training checkpoints
+def saved_training_step(root: pathlib.Path, step: int = 5) -> tuple[pathlib.Path, dict]:
+    """One training checkpoint of `checkpoint_params` as the state (written at once)."""
+    state = checkpoint_params()
+    with orbax_io.make_checkpoint_manager(root, async_save=False) as manager:
+        assert orbax_io.save_train_state(manager, step, state, {"position": 3})
+    return root / str(step), state
+
+
+def restore_training_step(root: pathlib.Path, step: int = 5):
+    with orbax_io.make_checkpoint_manager(root, async_save=False) as manager:
+        template = jax.tree.map(np.asarray, checkpoint_params(1))   # 0-d arrays, not scalars
+        return orbax_io.restore_step(manager, step, template)
+
+
+def test_a_training_step_keeps_its_arrays_digests_and_reads_back_whole(tmp_path):
+    _, state = saved_training_step(tmp_path / "run")
+    restored, data_state = restore_training_step(tmp_path / "run")
+    assert_identical(restored, state)
+    assert data_state == {"position": 3}         # the digests are not the loader's state
+
+
+@pytest.mark.parametrize("seed", FLIP_SEEDS)
+def test_byte_flips_in_a_training_step_are_refused(tmp_path, seed):
+    step_dir, _ = saved_training_step(tmp_path / "run")
+    files = [path for path in (step_dir / "state").rglob("*") if path.is_file()]
+    blob = max(files, key=lambda path: path.stat().st_size)
+    flip(blob, int(np.random.default_rng(seed).integers(blob.stat().st_size)))
+    with pytest.raises(orbax_io.CheckpointError) as info:
+        restore_training_step(tmp_path / "run")
+    message = str(info.value)
+    assert str(step_dir) in message and len(message) < 600
+    assert "cannot restore the training state" in message or "'encoder/kernel'" in message
+    assert "Unsupported type" not in message            # refused for the damage, not the template
+
+
+def test_a_training_step_whose_values_differ_from_their_digest_is_refused(tmp_path):
+    """The values read back whole but are not the ones saved (the digest edited stands in
+    for a silent change of the values): the first differing array is named."""
+    step_dir, _ = saved_training_step(tmp_path / "run")
+    (json_file,) = [path for path in (step_dir / "data_state").rglob("*")
+                    if path.is_file() and "sha256" in path.read_text(errors="ignore")]
+    stored = json.loads(json_file.read_text())
+    stored["_state_sha256"]["encoder/bias"] = "0" * 64
+    json_file.write_text(json.dumps(stored))
+    with pytest.raises(orbax_io.CheckpointError, match=r"'encoder/bias' does not match"):
+        restore_training_step(tmp_path / "run")

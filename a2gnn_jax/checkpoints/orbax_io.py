@@ -62,6 +62,7 @@ PARAMS_DIR = "params"
 MODEL_FILE = "model.yaml"
 EXTRA_FILE = "extra.json"
 DIGEST_FILE = "params.sha256.json"
+_STATE_DIGESTS = "_state_sha256"   # key of a training step's data state: its arrays' digests
 DIGEST_FORMAT = "a2gnn-jax parameter digests v1"
 _STATE_ITEM = "state"
 _DATA_STATE_ITEM = "data_state"
@@ -399,6 +400,11 @@ def save_train_state(manager: TrainCheckpointManager, step: int, state: Any, dat
     if manager.keep_best_metric is not None and manager.keep_best_metric not in metrics:
         raise KeyError(f"step {step}: metrics {sorted(metrics)} lack {manager.keep_best_metric!r}, "
                        "the metric checkpoints are ranked by")
+    if _STATE_DIGESTS in data_state:
+        raise ValueError(f"data_state: {_STATE_DIGESTS!r} is reserved for the state's digests")
+    if all(getattr(leaf, "is_fully_addressable", True) for leaf in jax.tree.leaves(state)):
+        # Written in the same step as the state, checked by `restore_step`.
+        data_state = {**data_state, _STATE_DIGESTS: leaf_digests(state)}
     args = ocp.args.Composite(**{_STATE_ITEM: ocp.args.StandardSave(state),
                                  _DATA_STATE_ITEM: ocp.args.JsonSave(data_state)})
     return manager._manager.save(int(step), args=args, metrics=metrics or None)
@@ -413,8 +419,23 @@ def restore_step(manager: TrainCheckpointManager, step: int,
                                 f"have {manager.all_steps()}")
     args = ocp.args.Composite(**{_STATE_ITEM: ocp.args.StandardRestore(template_state),
                                  _DATA_STATE_ITEM: ocp.args.JsonRestore()})
-    restored = manager._manager.restore(int(step), args=args)
-    return restored[_STATE_ITEM], restored[_DATA_STATE_ITEM]
+    where = manager.directory / str(int(step))
+    try:
+        restored = manager._manager.restore(int(step), args=args)
+    except Exception as err:  # noqa: BLE001 - any failure of orbax / tensorstore to read
+        raise CheckpointError(f"{where}: cannot restore the training state ({_short(err)})") \
+            from err
+    state, data_state = restored[_STATE_ITEM], dict(restored[_DATA_STATE_ITEM])
+    stored = data_state.pop(_STATE_DIGESTS, None)
+    if stored is not None:
+        found = leaf_digests(state)
+        differing = sorted(name for name in set(stored) | set(found)
+                           if stored.get(name) != found.get(name))
+        if differing:
+            raise CheckpointError(f"{where}: the training state's {differing[0]!r} does not "
+                                  f"match the sha256 saved with it ({len(differing)} of "
+                                  f"{len(stored)} arrays differ); the checkpoint is damaged")
+    return state, data_state
 
 
 def restore_latest(manager: TrainCheckpointManager,
