@@ -9,6 +9,7 @@ traceback. Anything else (a bug) always shows its traceback.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import math
 import os
@@ -119,29 +120,19 @@ def add_recipe_arguments(parser: argparse.ArgumentParser, default_recipe: str,
                              "(default: 1024, the largest padding bucket)")
 
 
-RECIPE_FLAG_NAMES = {   # recipe field -> its flag
-    "topk": "--topk", "merge": "--merge", "pose_solver": "--pose-solver",
-    "ransac_iterations": "--ransac-iterations", "ransac_seed": "--ransac-seed",
-    "refine_pose": "--refine-pose", "query_rolls": "--query-rolls",
-    "prune_query": "--prune-query", "match_threshold": "--match-threshold",
-    "min_inliers": "--min-inliers", "min_inlier_ratio": "--min-inlier-ratio",
-    "precision": "--precision", "max_points": "--max-points",
-}
-RECIPE_FLAGS = {   # recipe field -> the argparse destination of its flag
-    "topk": "topk", "merge": "merge", "pose_solver": "pose_solver",
-    "ransac_iterations": "ransac_iterations", "ransac_seed": "ransac_seed",
-    "refine_pose": "refine_pose", "query_rolls": "query_rolls", "prune_query": "prune_query",
-    "match_threshold": "match_threshold", "min_inliers": "min_inliers",
-    "min_inlier_ratio": "min_inlier_ratio", "precision": "precision",
-    "max_points": "max_points",
-}
+# Every recipe field has a flag `--<field with dashes>` whose argparse destination is the
+# field itself (`add_recipe_arguments`), but its name and the RANSAC threshold (the
+# protocol's, 0.001 in normalised units).
+RECIPE_FLAGS = {field.name: "--" + field.name.replace("_", "-")
+                for field in dataclasses.fields(recipe_lib.InferenceRecipe)
+                if field.name not in ("name", "ransac_threshold")}
 
 
 def recipe_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
     """The `InferenceRecipe` of `--recipe` with the flags given (`add_recipe_arguments`);
     a combination the recipe refuses (a seed for AP3P, too many points) is a parse error.
     A --topk of several values (evaluate.py) keeps the first in the recipe."""
-    overrides = {field: getattr(args, dest, None) for field, dest in RECIPE_FLAGS.items()}
+    overrides = {field: getattr(args, field, None) for field in RECIPE_FLAGS}
     if isinstance(overrides["topk"], list):
         overrides["topk"] = overrides["topk"][0]
     if overrides["query_rolls"] is not None:
@@ -149,7 +140,7 @@ def recipe_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
     try:
         return recipe_lib.get_recipe(args.recipe, **overrides)
     except ValueError as error:
-        given = [flag for field, flag in RECIPE_FLAG_NAMES.items()
+        given = [flag for field, flag in RECIPE_FLAGS.items()
                  if overrides.get(field) is not None and _names_field(str(error), field)]
         parser.error(f"{' '.join(given) or '--recipe ' + args.recipe}: {error}")
 

@@ -2,7 +2,7 @@
 
 A2-GNN matches on colour as well as geometry. A 3D point's colour is the mean over the
 images that saw it, while a query photo taken with another camera, exposure or light
-sees it brighter, darker or tinted. Scenes shot with one camera in one session barely
+sees it brighter, darker or tinted. Scenes shot with one camera at one time barely
 show this (the median colour difference of a ground-truth pair is 0.02-0.03 in [0, 1]
 units on the single-camera scenes of ../shared/data), internet photos do (0.11 on
 british_museum, mostly a per-photo brightness and white balance: 0.04 is left after a
