@@ -14,10 +14,23 @@ Per query:
 1. keypoints detected as the map's were (detector, pixel convention, undistortion; a
    prepared dataset records them beside its keypoints, released ones use the released
    recipe);
-2. intrinsics from the map when the image is one of its images (its camera only, never its
-   pose; the image is then also left out of its own database), else a pinhole camera with
-   `--focal` or COLMAP's prior 1.2 * max(width, height) and the principal point at the
-   image centre;
+2. intrinsics, the first of (the status table's `intrinsics` column says which):
+   a. "map": the map's camera of the image when it is one of the map's images (its
+      camera only, never its pose; the image is then also left out of its own database);
+   b. "--focal": a pinhole camera of that focal length;
+   c. "exif (...)": a pinhole camera of the photo's EXIF focal length
+      (`FocalLengthIn35mmFilm`, else `FocalLength` with `FocalPlaneXResolution`:
+      `data.exif`);
+   d. "map camera WxH (n images)": the map's camera of the photo's image size, when the
+      map's cameras of that size agree on their focal length within 1 %
+      (`inference.focal.map_camera_of_size`; off with `--no-map-camera-by-size`);
+   e. "estimated (f=...)": the focal length estimated from the matches: the query is
+      matched and solved with COLMAP's prior 1.2 * max(width, height), the focal and
+      pose estimated from those matches (P4Pf LO-RANSAC, `inference.focal`), and the
+      query matched and solved again with that focal. When the estimate fails (or with
+      `--no-estimate-focal`) the prior stays ("prior 1.2*max(w,h)", with the reason).
+   Pinhole cameras (b, c, e) have their principal point at the image centre and no lens
+   distortion;
 3. database images from an hloc pairs file (`query db` per line, best first), by
    co-visibility with a pose prior (`--prior-poses`: the database images with the most
    tied points seen from the prior pose, `map.retrieval`), or, without either, every
@@ -75,6 +88,7 @@ from typing import Callable, Optional, Sequence
 
 import cv2
 import numpy as np
+import pycolmap
 import tqdm
 
 from a2gnn_jax import convert, evaluation, viz
@@ -83,6 +97,7 @@ from a2gnn_jax.network import geometry
 from a2gnn_jax.inference import merging
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.data import colmap
+from a2gnn_jax.data import exif
 from a2gnn_jax.data.batching import DEFAULT_BUCKETS, bucket_size
 from a2gnn_jax.data.records import BadSampleError
 from a2gnn_jax.data.samples import EVAL_NPTS
@@ -93,6 +108,7 @@ from a2gnn_jax.map.database import (MIN_POINTS, DatabaseImage, LocalizationMap,
                                     colors_to_unit_range, find_model_images, is_colmap_model,
                                     load_colmap_map, load_dataset_map, load_map_file)
 from a2gnn_jax.map.retrieval import rank_by_prior_pose
+from a2gnn_jax.inference import focal as focal_lib
 from a2gnn_jax.inference import solve
 from a2gnn_jax.inference.recipe import InferenceRecipe
 
@@ -124,9 +140,12 @@ class QueryImage:
       map_name: the name of the same image in the map, if it is one (its intrinsics were
         used; it is left out of its own database).
       K: (3, 3) float64 pinhole intrinsics of the keypoints.
-      intrinsics: where K came from ("map", "--focal", "prior 1.2*max(w,h)").
+      intrinsics: where K came from ("map", "--focal", "exif (...)", "map camera ...",
+        "estimated (f=...)", "prior 1.2*max(w,h)"; module doc, step 2).
       pts2d: (M, 2) float32 bearing vectors; color2d: (M, 3) float32 in [-1, 1].
       image_size: (width, height) in pixels.
+      prior_focal: K's focal is COLMAP's prior, no source gave one (`localize_query`
+        estimates it).
     """
 
     name: str
@@ -136,10 +155,25 @@ class QueryImage:
     pts2d: np.ndarray
     color2d: np.ndarray
     image_size: tuple[int, int] = (0, 0)
+    prior_focal: bool = False
 
     @property
     def num_keypoints(self) -> int:
         return len(self.pts2d)
+
+    def pixels(self, index: Optional[np.ndarray] = None) -> np.ndarray:
+        """(P, 2) float64 keypoints in pixels of K (undistorted), those of `index` or all."""
+        bearings = self.pts2d if index is None else self.pts2d[index]
+        return bearings.astype(np.float64) @ self.K[:2, :2].T + self.K[:2, 2]
+
+    def with_focal(self, focal: float, intrinsics: str) -> "QueryImage":
+        """The same keypoints under a pinhole K of another focal length (same principal
+        point), with the bearing vectors that K gives them."""
+        K = self.K.copy()
+        K[0, 0] = K[1, 1] = focal
+        bearings = (self.pixels() - K[:2, 2]) / focal
+        return dataclasses.replace(self, K=K, intrinsics=intrinsics, prior_focal=False,
+                                   pts2d=bearings.astype(np.float32))
 
 
 def query_name(path: pathlib.Path, image_root: Optional[pathlib.Path]) -> str:
@@ -164,10 +198,41 @@ def image_size(path: pathlib.Path) -> tuple[int, int]:
     return int(image.shape[1]), int(image.shape[0])
 
 
+PRIOR_INTRINSICS = f"prior {colmap.DEFAULT_FOCAL_FACTOR:g}*max(w,h)"
+
+
+def query_camera(path: pathlib.Path, localization_map: LocalizationMap,
+                 map_name: Optional[str], focal: Optional[float] = None,
+                 map_camera_by_size: bool = True) -> tuple[pycolmap.Camera, str, bool]:
+    """The query's camera by the precedence of the module doc (step 2, a-d).
+
+    Returns:
+      the camera, where it came from (the status table's `intrinsics`), and whether its
+      focal is COLMAP's prior (no source gave one: to be estimated).
+    """
+    if map_name is not None:
+        return localization_map.cameras[map_name], "map", False
+    width, height = image_size(path)
+    if focal is not None:
+        return colmap.pinhole_prior_camera(width, height, focal), "--focal", False
+    from_exif = exif.focal_from_exif(path, width, height)
+    if from_exif is not None:
+        return (colmap.pinhole_prior_camera(width, height, from_exif.focal_px),
+                f"exif ({from_exif.source})", False)
+    note = ""
+    if map_camera_by_size:
+        camera, note = focal_lib.map_camera_of_size(localization_map.cameras, width, height)
+        if camera is not None:
+            return camera, note, False
+    intrinsics = PRIOR_INTRINSICS + (f" ({note})" if note else "")
+    return colmap.pinhole_prior_camera(width, height), intrinsics, True
+
+
 def prepare_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                   focal: Optional[float] = None, max_points: int = EVAL_NPTS[1],
-                  seed: int = 0) -> QueryImage:
-    """Detects the query's keypoints as the map's and gives it intrinsics.
+                  seed: int = 0, map_camera_by_size: bool = True) -> QueryImage:
+    """Detects the query's keypoints as the map's and gives it intrinsics
+    (`query_camera`; a prior focal is estimated later, by `localize_query`).
 
     Raises:
       QueryFailure: unreadable image, image size unlike its camera in the map, or fewer
@@ -176,13 +241,8 @@ def prepare_query(path: str | pathlib.Path, localization_map: LocalizationMap,
     path = pathlib.Path(path)
     name = query_name(path, localization_map.image_root)
     map_name = localization_map.find_camera_name(name)
-    if map_name is not None:
-        camera, intrinsics = localization_map.cameras[map_name], "map"
-    else:
-        width, height = image_size(path)
-        camera = colmap.pinhole_prior_camera(width, height, focal)
-        intrinsics = "--focal" if focal is not None else (
-            f"prior {colmap.DEFAULT_FOCAL_FACTOR:g}*max(w,h)")
+    camera, intrinsics, prior_focal = query_camera(path, localization_map, map_name, focal,
+                                                   map_camera_by_size)
     try:
         detected = colmap.detect_image(path, camera, localization_map.detection)
     except ValueError as error:
@@ -201,7 +261,8 @@ def prepare_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                       pts2d=geometry.bearing_vectors_from_pixels(keypoints, K).astype(
                           np.float32),
                       color2d=colors_to_unit_range(colors),
-                      image_size=(int(camera.width), int(camera.height)))
+                      image_size=(int(camera.width), int(camera.height)),
+                      prior_focal=prior_focal)
 
 
 # ---------------------------------------------------------------------------- matching
@@ -399,11 +460,23 @@ def retrieve(query: QueryImage, localization_map: LocalizationMap,
     return [candidates[i] for i in kept], [scores[i] for i in kept]
 
 
+def focal_of_matches(query: QueryImage, solution: solve.Solution, xyz: np.ndarray,
+                     settings: focal_lib.FocalEstimation, seed: int
+                     ) -> focal_lib.FocalEstimate:
+    """The focal length the solution's matches give (`inference.focal.estimate_focal`:
+    P4Pf LO-RANSAC on the kept set's matches, in pixels of the query's K)."""
+    return focal_lib.estimate_focal(query.pixels(solution.keypoint_index),
+                                    xyz[solution.point_rows], *query.image_size, settings,
+                                    seed)
+
+
 def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                    matcher: Matcher, recipe: InferenceRecipe,
                    pairs: Optional[dict[str, list[str]]] = None,
                    focal: Optional[float] = None, seed: int = 0,
-                   prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None
+                   prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None,
+                   estimate_focal: bool = True, map_camera_by_size: bool = True,
+                   focal_estimation: focal_lib.FocalEstimation = focal_lib.FocalEstimation()
                    ) -> Localization:
     """Localises one image file against the map (steps in the module docstring).
 
@@ -412,6 +485,13 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
     database images (`retrieve`; at most `recipe.topk`); `solve_query` merges, solves,
     accepts and refines under `recipe`. A RANSAC pose the recipe does not accept is
     reported as a failure, with its inliers.
+
+    A query with no known focal (`QueryImage.prior_focal`; unless `estimate_focal` is
+    False): its matches under the prior give a first estimate (`focal_of_matches`); the
+    query is matched again under it (the network sees the right bearings), and those
+    matches, more of them right, give the estimate the final pose is solved under (the
+    same matches, no third network pass). A failed first estimate keeps the prior's pose
+    (the label says why), a failed second one the first estimate's.
     """
     path = pathlib.Path(path)
     unwritable = unwritable_name_reason(query_name(path, localization_map.image_root))
@@ -419,25 +499,42 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
         return Localization(name=query_name(path, localization_map.image_root),
                             success=False, reason=unwritable)
     try:
-        query = prepare_query(path, localization_map, focal, recipe.max_points, seed)
+        query = prepare_query(path, localization_map, focal, recipe.max_points, seed,
+                              map_camera_by_size)
     except QueryFailure as failure:
         return Localization(name=query_name(path, localization_map.image_root),
                             success=False, reason=str(failure))
-    try:
+    def match_and_solve(query: QueryImage):
         databases, scores = retrieve(query, localization_map, pairs, recipe.topk, matcher,
                                      prior_poses)
+        return (databases, scores) + solve_query(query, databases, scores, recipe)
+
+    seed_of_ransac = recipe.ransac().seed
+    try:
+        databases, scores, solution, xyz = match_and_solve(query)
+        if query.prior_focal and estimate_focal:
+            first = focal_of_matches(query, solution, xyz, focal_estimation, seed_of_ransac)
+            if not first.success:
+                query = dataclasses.replace(query, intrinsics=f"{query.intrinsics} (focal "
+                                                              f"not estimated: {first.reason})")
+            else:
+                query = query.with_focal(first.focal, f"estimated (f={first.focal:.1f})")
+                databases, scores, solution, xyz = match_and_solve(query)
+                second = focal_of_matches(query, solution, xyz, focal_estimation,
+                                          seed_of_ransac)
+                if second.success:
+                    query = query.with_focal(second.focal, f"estimated (f={second.focal:.1f})")
+                    solution, xyz = solve_query(query, databases, scores, recipe)
     except QueryFailure as failure:
         return Localization(name=query.name, success=False, intrinsics=query.intrinsics,
                             reason=str(failure))
-    solution, xyz = solve_query(query, databases, scores, recipe)
     estimate = solution.estimate
     keypoint_index = solution.keypoint_index
     result = Localization(name=query.name, success=solution.success,
                           num_matches=solution.num_matches,
                           database=tuple(databases[index].name for index in solution.images),
                           intrinsics=query.intrinsics, reason=solution.reason, K=query.K,
-                          match_pixels=(query.pts2d[keypoint_index].astype(np.float64)
-                                        @ query.K[:2, :2].T + query.K[:2, 2]),
+                          match_pixels=query.pixels(keypoint_index),
                           match_xyz=xyz[solution.point_rows], inlier_mask=estimate.inliers)
     if estimate.success:
         result.num_inliers = solution.num_inliers
@@ -609,9 +706,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scene", default=None, help="scene of that split (default: its only one)")
     parser.add_argument("--focal", type=_positive_float, default=None,
                         help="focal length in pixels of queries that are not map images "
-                             "(default: COLMAP's prior 1.2 x max(width, height)); principal "
+                             "(default: the photo's EXIF focal, else the map's camera of "
+                             "its image size, else estimated from its matches); principal "
                              "point at the image centre; no lens distortion. Queries that "
                              "are map images use the map's camera")
+    parser.add_argument("--no-map-camera-by-size", dest="map_camera_by_size",
+                        action="store_false",
+                        help="do not give a photo without --focal or EXIF focal the map's "
+                             "camera of its image size (photos of another camera with the "
+                             "same size): estimate its focal instead")
+    parser.add_argument("--no-estimate-focal", dest="estimate_focal", action="store_false",
+                        help="keep COLMAP's prior 1.2 x max(width, height) for a photo no "
+                             "source gives a focal length (default: estimated from its "
+                             "matches, then matched again with it)")
     parser.add_argument("--features", choices=colmap.FEATURES, default=None,
                         help="keypoint detector (default: the map's: 'sift' for a COLMAP "
                              "model, as recorded for a prepared dataset)")
@@ -789,7 +896,8 @@ def run(args: argparse.Namespace) -> int:
     results = []
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
         results.append(localize_query(path, localization_map, matcher, recipe, pairs,
-                                      args.focal, args.seed, prior_poses))
+                                      args.focal, args.seed, prior_poses,
+                                      args.estimate_focal, args.map_camera_by_size))
         status = write_results(out, results)     # as they come: a later crash keeps them
     if args.viz is not None:
         pictures = write_pictures(args.viz, args.queries, results, localization_map)

@@ -192,7 +192,8 @@ def test_localize_cli_against_the_map_with_pictures(built, photos, checkpoint, t
         "--map", str(built["out"]), "--checkpoint", str(checkpoint), "--max-points", "128",
         "--max-keypoints", str(MAX_KEYPOINTS), "--match-threshold", "0", "--topk", "2",
         "--queries", str(query), str(photos / prior_name), "--out", str(out),
-        "--prior-poses", str(prior), "--viz", str(tmp_path / "viz")])
+        "--prior-poses", str(prior), "--viz", str(tmp_path / "viz"),
+        "--no-map-camera-by-size", "--no-estimate-focal"])      # the prior camera's K below
 
     status = read_status(localize.status_path(out))
     # Random weights: exit 1 (nothing useful produced) exactly when no query was localised.

@@ -1,0 +1,233 @@
+"""Where a query's intrinsics come from (`localize` step 2): the map image's camera,
+`--focal`, the photo's EXIF focal, the map's camera of the photo's size, or the focal
+estimated from its matches; and the status table's `intrinsics` column that says which.
+
+References are closed forms: EXIF focal = f35 / 36 * max(w, h) or FocalLength *
+FocalPlaneXResolution / unit; the estimated focal against the focal that projected a
+synthetic scene; poses against the pose that projected it.
+"""
+from __future__ import annotations
+
+import csv
+import pathlib
+
+import cv2
+import numpy as np
+import PIL.Image
+import pycolmap
+import pytest
+from PIL.ExifTags import IFD, Base
+
+from a2gnn_jax import localize
+from a2gnn_jax.data import colmap, exif
+from a2gnn_jax.inference import focal as focal_lib
+from a2gnn_jax.inference.recipe import get_recipe
+
+WIDTH, HEIGHT = 800, 600
+DETECTION = colmap.PrepareOptions(max_keypoints=256)
+
+
+def write_photo(path: pathlib.Path, tags: dict | None = None, size=(WIDTH, HEIGHT),
+                seed: int = 0) -> pathlib.Path:
+    """A textured JPEG (SIFT finds keypoints on it) with these Exif sub-IFD tags."""
+    rng = np.random.default_rng(seed)
+    noise = rng.uniform(0, 255, (size[1] // 8, size[0] // 8, 3)).astype(np.uint8)
+    image = PIL.Image.fromarray(cv2.resize(noise, size, interpolation=cv2.INTER_CUBIC))
+    metadata = PIL.Image.Exif()
+    for tag, value in (tags or {}).items():
+        metadata.get_ifd(IFD.Exif)[tag] = value
+    image.save(path, exif=metadata)
+    return path
+
+
+def camera(focal: float, size=(WIDTH, HEIGHT), k: float = 0.0) -> pycolmap.Camera:
+    return pycolmap.Camera(model="SIMPLE_RADIAL", width=size[0], height=size[1],
+                           params=[focal, size[0] / 2, size[1] / 2, k])
+
+
+def a_map(cameras: dict, image_root=None) -> localize.LocalizationMap:
+    return localize.LocalizationMap(name="m", database=[], cameras=cameras,
+                                    detection=DETECTION, image_root=image_root)
+
+
+# ------------------------------------------------------------------------------ EXIF
+@pytest.mark.parametrize("tags,expected", [
+    ({Base.FocalLengthIn35mmFilm: 28}, 28 / 36 * WIDTH),
+    ({Base.FocalLengthIn35mmFilm: 50, Base.FocalLength: 4.0,          # the 35 mm tag first
+      Base.FocalPlaneXResolution: 1000.0, Base.FocalPlaneResolutionUnit: 3}, 50 / 36 * WIDTH),
+    ({Base.FocalLength: 4.0, Base.FocalPlaneXResolution: 1000.0,      # 100 px / mm
+      Base.FocalPlaneResolutionUnit: 3}, 400.0),
+    ({Base.FocalLength: 4.0, Base.FocalPlaneXResolution: 2540.0}, 400.0),   # inch, default
+    ({Base.FocalLength: 4.0, Base.FocalPlaneXResolution: 250.0,
+      Base.FocalPlaneResolutionUnit: 4}, 1000.0),                      # mm
+    ({Base.FocalLength: 4.0}, None),                                    # no pixel pitch
+    ({Base.FocalLengthIn35mmFilm: 0}, None),                            # zero: unknown
+    ({}, None),
+])
+def test_exif_focal_from_written_tags(tmp_path, tags, expected):
+    path = write_photo(tmp_path / "photo.jpg", tags)
+    found = exif.focal_from_exif(path, WIDTH, HEIGHT)
+    if expected is None:
+        assert found is None
+    else:
+        assert found is not None and found.focal_px == pytest.approx(expected, rel=1e-9)
+
+
+def test_exif_focal_of_a_portrait_photo_uses_its_long_side(tmp_path):
+    path = write_photo(tmp_path / "portrait.jpg", {Base.FocalLengthIn35mmFilm: 26},
+                       size=(HEIGHT, WIDTH))
+    assert exif.focal_from_exif(path, HEIGHT, WIDTH).focal_px == pytest.approx(26 / 36 * WIDTH)
+
+
+def test_exif_of_a_file_pillow_cannot_read_is_none(tmp_path):
+    path = tmp_path / "not_an_image.jpg"
+    path.write_bytes(b"no image here")
+    assert exif.focal_from_exif(path, WIDTH, HEIGHT) is None
+
+
+# ------------------------------------------------------------------ map camera by size
+def test_map_camera_of_size_agreeing_cameras_give_the_median():
+    cameras = {"a.jpg": camera(1000.0), "b.jpg": camera(1004.0), "c.jpg": camera(1008.0),
+               "other.jpg": camera(500.0, size=(640, 480))}
+    found, label = focal_lib.map_camera_of_size(cameras, WIDTH, HEIGHT)
+    assert found.params[0] == 1004.0
+    assert label == f"map camera {WIDTH}x{HEIGHT} (3 images)"
+
+
+@pytest.mark.parametrize("size,fragment", [((WIDTH, HEIGHT), "disagree"), ((640, 480), "")])
+def test_map_camera_of_size_none_when_they_disagree_or_none_has_it(size, fragment):
+    cameras = {"a.jpg": camera(1000.0), "b.jpg": camera(1030.0)}   # 3 % apart
+    found, label = focal_lib.map_camera_of_size(cameras, *size)
+    assert found is None and fragment in label and (fragment or label == "")
+
+
+# ------------------------------------------------------------------------ precedence
+@pytest.mark.parametrize("case,expected_focal,label", [
+    ("map image", 900.0, "map"),
+    ("--focal", 777.0, "--focal"),
+    ("exif", 28 / 36 * WIDTH, "exif (FocalLengthIn35mmFilm 28 mm)"),
+    ("map camera", 1010.0, f"map camera {WIDTH}x{HEIGHT} (2 images)"),
+    ("disagreeing map cameras", 1.2 * WIDTH, "prior 1.2*max(w,h) (map cameras of 800x600 "
+                                             "disagree (f 1010.0..1100.0))"),
+    ("no map camera by size", 1.2 * WIDTH, "prior 1.2*max(w,h)"),
+])
+def test_intrinsics_precedence(tmp_path, case, expected_focal, label):
+    """map image > --focal > EXIF > map camera of the size > prior (to be estimated)."""
+    with_exif = case in ("map image", "--focal", "exif")
+    path = write_photo(tmp_path / "query.jpg",
+                       {Base.FocalLengthIn35mmFilm: 28} if with_exif else None)
+    cameras = {"m1.jpg": camera(1010.0), "m2.jpg": camera(1010.0)}
+    if case == "map image":
+        cameras["query.jpg"] = camera(900.0)
+    if case == "disagreeing map cameras":
+        cameras["m2.jpg"] = camera(1100.0)
+    focal = 777.0 if case in ("map image", "--focal") else None
+    query = localize.prepare_query(path, a_map(cameras, tmp_path), focal, max_points=256,
+                                   map_camera_by_size=case != "no map camera by size")
+    assert query.intrinsics == label
+    np.testing.assert_allclose(query.K, [[expected_focal, 0, WIDTH / 2],
+                                         [0, expected_focal, HEIGHT / 2], [0, 0, 1]])
+    assert query.prior_focal == label.startswith("prior")
+
+
+# -------------------------------------------------------------------- focal estimation
+def synthetic_matches(rng, focal: float, R: np.ndarray, t: np.ndarray, num_inliers: int,
+                      num_outliers: int, size=(1600, 1200), noise_px: float = 0.5):
+    """Pixels (N, 2) and points (N, 3) of a camera of `focal` (principal point at the
+    centre, x = K (R X + t)): inliers projected (with noise), outliers random pairs."""
+    width, height = size
+    centre = np.array([width / 2, height / 2])
+    pixels = rng.uniform([0, 0], [width, height], (num_inliers, 2))
+    depth = rng.uniform(3, 8, num_inliers)
+    in_camera = np.column_stack([(pixels - centre) / focal * depth[:, None], depth])
+    world = (in_camera - t) @ R                     # R^T (x - t), row by row
+    pixels = pixels + rng.normal(0, noise_px, pixels.shape)
+    outlier_world = rng.uniform(world.min(0), world.max(0), (num_outliers, 3))
+    outlier_pixels = rng.uniform([0, 0], [width, height], (num_outliers, 2))
+    return np.r_[pixels, outlier_pixels], np.r_[world, outlier_world]
+
+
+def rotation(seed: int) -> np.ndarray:
+    return cv2.Rodrigues(np.random.default_rng(seed).normal(0, 0.3, 3))[0]
+
+
+@pytest.mark.parametrize("true_focal,num_inliers,num_outliers", [
+    (1000.0, 150, 50), (1400.0, 60, 140), (2400.0, 40, 160), (900.0, 25, 175)])
+def test_estimated_focal_recovers_the_focal_of_the_scene(true_focal, num_inliers,
+                                                         num_outliers):
+    rng = np.random.default_rng(int(true_focal))
+    pixels, xyz = synthetic_matches(rng, true_focal, rotation(1), np.array([0.3, -0.1, 5.0]),
+                                    num_inliers, num_outliers)
+    order = rng.permutation(len(pixels))
+    estimate = focal_lib.estimate_focal(pixels[order], xyz[order], 1600, 1200)
+    assert estimate.success, estimate.reason
+    assert abs(estimate.focal / true_focal - 1) < 0.02
+    assert estimate.num_inliers >= 0.9 * num_inliers
+
+
+def test_focal_of_random_matches_is_not_estimated():
+    rng = np.random.default_rng(0)
+    pixels = rng.uniform([0, 0], [1600, 1200], (200, 2))
+    estimate = focal_lib.estimate_focal(pixels, rng.normal(size=(200, 3)) + [0, 0, 5],
+                                        1600, 1200)
+    assert not estimate.success and estimate.focal is None and estimate.reason
+
+
+# --------------------------------------------------------------- localize, status row
+TRUE_FOCAL = 620.0      # the prior 1.2 * 800 = 960 is 55 % too long
+
+
+class IdentityMatcher:
+    """Stands in for the network: keypoint j <-> the database image's point j."""
+
+    def __call__(self, query, databases):
+        return [np.eye(len(image.point_ids), query.num_keypoints) * 0.9 for image in databases]
+
+
+@pytest.mark.parametrize("source,label", [
+    ("estimated", "estimated (f="),
+    ("exif", "exif (FocalLengthIn35mmFilm"),
+    ("map camera", "map camera 800x600 (1 image)"),
+    ("--focal", "--focal"),
+    ("prior", "prior 1.2*max(w,h)"),
+])
+def test_status_row_names_the_source_of_the_intrinsics(tmp_path, monkeypatch, source, label):
+    """A synthetic query whose keypoints (monkeypatched detection) are the map's points
+    seen by a camera of focal TRUE_FOCAL: each source gives it that focal (the prior does
+    not, and its pose is off), and the status table says which."""
+    rng = np.random.default_rng(7)
+    R, t = rotation(3), np.array([0.2, 0.1, 4.0])
+    pixels, xyz = synthetic_matches(rng, TRUE_FOCAL, R, t, 150, 50, size=(WIDTH, HEIGHT))
+    keypoints = pixels.copy()
+    monkeypatch.setattr(colmap, "detect_image", lambda path, camera, options: (
+        keypoints, np.zeros((len(keypoints), 3), np.uint8), None))
+    tags = {Base.FocalLengthIn35mmFilm: TRUE_FOCAL / WIDTH * 36} if source == "exif" else None
+    path = write_photo(tmp_path / "query.jpg", tags)
+    n = len(xyz)
+    database = localize.DatabaseImage(image_id=1, name="db.jpg", point_ids=np.arange(n),
+                                      pts3d=np.zeros((n, 2), np.float32),
+                                      xyz=xyz.astype(np.float32),
+                                      color3d=np.zeros((n, 3), np.float32))
+    cameras = {"db.jpg": camera(TRUE_FOCAL)} if source == "map camera" else {}
+    localization_map = localize.LocalizationMap(name="m", database=[database], cameras=cameras,
+                                                detection=DETECTION)
+    result = localize.localize_query(path, localization_map, IdentityMatcher(),
+                                     get_recipe("default", topk=1),
+                                     focal=TRUE_FOCAL if source == "--focal" else None,
+                                     estimate_focal=source != "prior")
+    out = tmp_path / "poses.txt"
+    localize.write_results(out, [result])
+    with open(localize.status_path(out), newline="") as stream:
+        (row,) = list(csv.DictReader(stream, delimiter="\t"))
+    assert row["intrinsics"].startswith(label) and row["intrinsics"] == result.intrinsics
+    assert row["status"] == "localized", row["reason"]
+    focal = result.K[0, 0]
+    centre_error = np.linalg.norm(result.R.T @ result.t - R.T @ t)
+    if source == "prior":
+        assert focal == 1.2 * WIDTH and centre_error > 0.1 * np.linalg.norm(t)
+        return
+    assert abs(focal / TRUE_FOCAL - 1) < 0.02
+    if source == "estimated":
+        assert row["intrinsics"] == f"estimated (f={focal:.1f})"
+    rotation_error = np.degrees(np.arccos(np.clip((np.trace(R @ result.R.T) - 1) / 2, -1, 1)))
+    assert rotation_error < 0.5 and centre_error < 0.02 * np.linalg.norm(t)
