@@ -39,6 +39,14 @@ def positive_int(text: str) -> int:
     return value
 
 
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    value = float(text)
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {value}")
+    return value
+
+
 def seed(text: str) -> int:
     """argparse type: a random seed, an integer in [0, 2**32) (numpy's legacy generator)."""
     value = int(text)

@@ -1,6 +1,6 @@
 """Localise new images against a map with a trained matcher.
 
-    python -m a2gnn_jax.localize --map MAP --queries IMG [IMG ...] --checkpoint CKPT
+    python -m a2gnn_jax.localize --map MAP --queries IMG [IMG ...] [--checkpoint CKPT]
                                  --out poses.txt [--pairs FILE] [options]
 
 The map is a descriptor-free map file (`map.npz`, or the map folder holding it, written
@@ -103,7 +103,7 @@ from a2gnn_jax.data.records import BadSampleError
 from a2gnn_jax.data.samples import EVAL_NPTS
 from a2gnn_jax import cli
 from a2gnn_jax.cli import positive_int
-from a2gnn_jax.map import mapfile
+from a2gnn_jax.map import map_weights, mapfile
 from a2gnn_jax.map.database import (MIN_POINTS, DatabaseImage, LocalizationMap,
                                     colors_to_unit_range, find_model_images, is_colmap_model,
                                     load_colmap_map, load_dataset_map, load_map_file)
@@ -682,8 +682,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="query image files; named in the outputs (and looked up in "
                              "--pairs) by their path relative to the map's image folder "
                              "when they lie in it, else as given")
-    parser.add_argument("--checkpoint", required=True, type=pathlib.Path,
-                        help="our orbax parameter directory or a reference .ckpt file")
+    parser.add_argument("--checkpoint", type=pathlib.Path, default=None,
+                        help="our orbax parameter directory or a reference .ckpt file "
+                             "(default: the map's fine-tuned weights, MAP/finetuned, written "
+                             "by `map finetune`; required for a map without them)")
     parser.add_argument("--out", required=True, type=pathlib.Path,
                         help="hloc pose file to write; <stem>_status.tsv is written beside it")
     retrieval = parser.add_mutually_exclusive_group()
@@ -870,7 +872,10 @@ def run(args: argparse.Namespace) -> int:
               f"to write into it", file=sys.stderr)
         return 2
     try:
-        params, config = convert.load_any_checkpoint(args.checkpoint)
+        checkpoint, lines = map_weights.checkpoint_for_map(args.checkpoint, args.map)
+        for line in lines:
+            print(line)
+        params, config = convert.load_any_checkpoint(checkpoint)
         config = dataclasses.replace(config, compute_dtype=recipe.precision)
         localization_map = load_map(args)
         pairs = colmap.read_pairs(args.pairs) if args.pairs else None

@@ -227,7 +227,11 @@ def foreign_entries(folder: PathLike, tool: str, layout: Optional[Layout],
         if not marker_lists_entries and layout is not None:
             return _layout_foreign(folder, layout.entries)
         listed = set(marker["entries"])
-        return [entry for entry in _entries(folder) if entry not in listed]
+        # An entry "NAME/" lists the folder NAME with everything in it (what a later
+        # command of the same product keeps there, e.g. `map finetune`'s folders).
+        trees = tuple(entry for entry in listed if entry.endswith("/"))
+        return [entry for entry in _entries(folder) if entry not in listed
+                and not any(f"{entry}/".startswith(tree) for tree in trees)]
     everything = sorted(child.name for child in folder.iterdir())
     if layout is None or not everything:
         return everything

@@ -733,6 +733,9 @@ class TrainResult:
     best_metric: Optional[float]
     params_dir: Optional[pathlib.Path]
     last_row: dict
+    # Why the loop ended before train.steps: "deadline" (out of time), "patience" (no
+    # better validation for that many validations); "" when it ran them all.
+    stopped: str = ""
 
 
 # `model.init_params` jits a fresh function at every call (a recompile); this one keeps
@@ -886,7 +889,9 @@ def initialize_distributed(coordinator: Optional[str] = None,
 
 
 def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bool = True,
-          stop_after: Optional[int] = None, devices: Optional[Iterable] = None) -> TrainResult:
+          stop_after: Optional[int] = None, devices: Optional[Iterable] = None,
+          deadline: Optional[float] = None, patience: Optional[int] = None,
+          validate_start: bool = False) -> TrainResult:
     """Runs (or continues) training in `workdir` up to `config.train.steps`.
 
     Args:
@@ -896,7 +901,16 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
       stop_after: return after this step as if killed there (after its checkpoint
         when it is a validation step), without the final validation or params export.
       devices: the devices of the data mesh (default: all).
+      deadline: a `time.monotonic()` time: the first step that ends past it is the last
+        (validated, checkpointed and exported as the last step of train.steps is).
+      patience: stop after this many validations in a row without a better
+        train.best_metric than the best so far (early stopping).
+      validate_start: a fresh run first validates the parameters it starts from and
+        checkpoints them as step 0, so they compete for the best checkpoint (what a
+        fine-tune that does not help ends with).
     """
+    if patience is not None and patience < 1:
+        raise ValueError(f"train: patience must be >= 1, got {patience}")
     train_config = config.train
     if train_config.distributed and not jax.distributed.is_initialized():
         initialize_distributed()   # from the cluster's environment variables
@@ -949,6 +963,21 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
 
         total = train_config.steps
         last_row: dict = {}
+        stopped = ""
+        sign = 1.0 if train_config.best_mode == "max" else -1.0
+        best_rank, since_best = -math.inf, 0    # sign * rank value, validations since
+        if validate_start and start == 0 and manager.latest_step() is None:
+            last_row = {"step": 0, **{key: _json_number(value)
+                                      for key, value in run_validation().items()}}
+            best_rank = sign * _rank_value(last_row, train_config)
+            orbax_io.save_train_state(manager, 0, checkpoint_tree(state),
+                                      {"loader": train_loader.state(), "bad_samples": 0},
+                                      metrics={train_config.best_metric:
+                                               _rank_value(last_row, train_config)})
+            if is_main:
+                append_metrics(metrics_path, last_row)
+        elif start > 0 and patience is not None:
+            best_rank = _best_logged(metrics_path, train_config, start)
         bar = _progress(total, start, progress and is_main)
         batches = iter(train_loader)
         window_start, window_steps = time.perf_counter(), 0
@@ -962,7 +991,10 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
                 unchecked.append((step, all_finite(state)))
                 window_steps += 1
                 bar.update(1)
-                is_last = step == total
+                out_of_time = deadline is not None and time.monotonic() >= deadline
+                is_last = step == total or out_of_time
+                if out_of_time and step < total:
+                    stopped = "deadline"
                 evaluate = step % train_config.eval_every == 0 or is_last
                 if step % train_config.log_every == 0 or is_last or evaluate:
                     # Before anything is logged, validated or checkpointed.
@@ -997,12 +1029,19 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
                                                   metrics={train_config.best_metric:
                                                            _rank_value(row, train_config)})
                         window_start = time.perf_counter()   # steps/s counts training only
+                        rank = sign * _rank_value(row, train_config)
+                        best_rank, since_best = ((rank, 0) if rank > best_rank
+                                                 else (best_rank, since_best + 1))
+                        if patience is not None and since_best >= patience and not is_last:
+                            stopped, is_last = "patience", True
                     if is_main:
                         append_metrics(metrics_path, row)
                     last_row = row
                 if stop_after is not None and step >= stop_after:
                     manager.wait_until_finished()
                     return TrainResult(step, None, None, None, last_row)
+                if is_last:
+                    break
         finally:
             bar.close()
             if hasattr(batches, "close"):
@@ -1022,9 +1061,20 @@ def train(config: ExperimentConfig, workdir: str | pathlib.Path, *, progress: bo
                     config.model,
                     extra={"step": best_step, train_config.best_metric: best_value,
                            "config": to_dict(config)}, overwrite=True)
-        return TrainResult(final_step, best_step, best_value, params_dir, last_row)
+        return TrainResult(final_step, best_step, best_value, params_dir, last_row, stopped)
     finally:
         manager.close()
+
+
+def _best_logged(metrics_path: pathlib.Path, train_config, before: int) -> float:
+    """sign * the best train.best_metric logged up to step `before` (a resumed run's
+    patience compares with it); -inf when none was."""
+    from a2gnn_jax.plot import read_metrics
+    sign = 1.0 if train_config.best_mode == "max" else -1.0
+    values = [sign * _rank_value(row, train_config) for row in
+              (read_metrics(metrics_path) if metrics_path.exists() else [])
+              if row["step"] <= before and train_config.best_metric in row]
+    return max(values, default=-math.inf)
 
 
 def _stop_on_nonfinite(unchecked: Sequence[tuple[int, jax.Array]], manager) -> None:

@@ -4,6 +4,6 @@
 - `mapfile`: the descriptor-free map file (`map.npz`) and its reader;
 - `database`: the database images a query is matched against, from a map file, a COLMAP
   model or a prepared dataset (`localize`'s map);
-- `topview`: the picture of a map seen from above;
-- `python -m a2gnn_jax.map build | export | view`: the commands (`__main__`).
+- `finetune`: the matcher fine-tuned on the map's own photos (`map finetune`);
+- `python -m a2gnn_jax.map build | export | finetune | view`: the commands (`__main__`).
 """

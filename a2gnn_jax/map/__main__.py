@@ -2,12 +2,15 @@
 
     python -m a2gnn_jax.map build --images DIR --out MAP [options]
     python -m a2gnn_jax.map export --model MODEL --images DIR --out MAP
+    python -m a2gnn_jax.map finetune MAP --images DIR --checkpoint CKPT [--minutes 10]
     python -m a2gnn_jax.map view --map MAP [--poses poses.txt] --out top_view.png
 
 `build` reconstructs a folder of photos with pycolmap and writes MAP/sparse/0 (the COLMAP
 model), MAP/map.npz (the descriptor-free map file, `mapfile`) and MAP/top_view.png; the
 SIFT database stays in a work folder, deleted at the end unless --keep-work. `export`
-writes map.npz (and the top view) of an existing COLMAP model. `view` draws a map from
+writes map.npz (and the top view) of an existing COLMAP model. `finetune` trains the
+matcher on the map's own photos for a budget of minutes and stores the weights in
+MAP/finetuned, which `localize --map MAP` then uses (`finetune`). `view` draws a map from
 above with the poses `localize` wrote.
 """
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import pathlib
 import sys
+import time
 from typing import Optional, Sequence
 
 import numpy as np
@@ -23,7 +27,7 @@ import tqdm
 from a2gnn_jax import cli, outputs, viz
 from a2gnn_jax.cli import positive_int
 from a2gnn_jax.data import colmap
-from a2gnn_jax.map import build, mapfile
+from a2gnn_jax.map import build, finetune, mapfile
 
 TOP_VIEW = "top_view.png"
 HELD_OUT = "held_out.txt"
@@ -92,6 +96,35 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--overwrite", action="store_true", help="replace an existing map file")
     ex.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    ft = commands.add_parser("finetune", help="the matcher fine-tuned on the map's own photos",
+                             description=finetune.__doc__.split("\n\n")[2],
+                             formatter_class=argparse.RawDescriptionHelpFormatter)
+    ft.add_argument("map", type=pathlib.Path, help="map folder (map.npz, and sparse/0 from "
+                                                   "`map build`)")
+    ft.add_argument("--images", required=True, type=pathlib.Path,
+                    help="folder the map's photo names are relative to (--images of `map "
+                         "build` / `export`)")
+    ft.add_argument("--checkpoint", required=True, type=pathlib.Path,
+                    help="weights to start from (e.g. weights/a2gnn, or a reference .ckpt)")
+    ft.add_argument("--model", type=pathlib.Path, default=None,
+                    help="the map's COLMAP model (default MAP/sparse/0; a map from `export` "
+                         "needs it)")
+    defaults = finetune.FinetuneOptions()
+    ft.add_argument("--minutes", type=cli.positive_float, default=defaults.minutes,
+                    help="wall-clock budget (default: %(default)s)")
+    ft.add_argument("--val-every", type=positive_int, default=defaults.val_every,
+                    help="every N-th photo by name is held back as a validation query "
+                         "(default: %(default)s)")
+    ft.add_argument("--patience", type=positive_int, default=defaults.patience,
+                    help="stop after this many validations without a better AUC "
+                         "(default: %(default)s)")
+    ft.add_argument("--preset", choices=sorted(finetune.PRESETS), default=defaults.preset,
+                    help="training recipe (default: %(default)s)")
+    ft.add_argument("--seed", type=int, default=defaults.seed, help="seed (default: 0)")
+    ft.add_argument("--restart", action="store_true",
+                    help="discard an earlier fine-tune of this map instead of continuing it")
+    ft.add_argument("--no-progress", action="store_true", help="no progress bar")
+
     vw = commands.add_parser("view", help="the map from above, with localised poses")
     vw.add_argument("--map", required=True, type=pathlib.Path, help="map folder or map.npz")
     vw.add_argument("--poses", type=pathlib.Path, default=None,
@@ -130,7 +163,8 @@ def size_lines(map_dir: pathlib.Path, database: Optional[pathlib.Path]) -> list[
 
 MAP_LAYOUT = outputs.Layout(
     entries={"sparse": {"0": {"*.bin": outputs.FILE, "*.txt": outputs.FILE}},
-             mapfile.FILE_NAME: outputs.FILE, TOP_VIEW: outputs.FILE, HELD_OUT: outputs.FILE},
+             mapfile.FILE_NAME: outputs.FILE, TOP_VIEW: outputs.FILE, HELD_OUT: outputs.FILE,
+             finetune.WORK_DIR: outputs.ANY, finetune.WEIGHTS_DIR: outputs.ANY},
     required=("sparse", mapfile.FILE_NAME))
 WORK_LAYOUT = outputs.Layout(
     entries={build.DATABASE_NAME: outputs.FILE, f"{build.DATABASE_NAME}-*": outputs.FILE,
@@ -335,10 +369,40 @@ def run_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_finetune(args: argparse.Namespace) -> int:
+    try:
+        options = finetune.FinetuneOptions(
+            minutes=args.minutes, val_every=args.val_every, patience=args.patience,
+            preset=args.preset, seed=args.seed, restart=args.restart)
+        result = finetune.main(args.map, args.images, args.checkpoint, options,
+                               model_dir=args.model, progress=not args.no_progress)
+    except (OSError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if outputs.owned_entries(args.map, BUILD_TOOL):
+        # `map build --overwrite` replaces these with the rest of the map.
+        outputs.record_files(args.map, BUILD_TOOL, [f"{finetune.WORK_DIR}/",
+                                                    f"{finetune.WEIGHTS_DIR}/"])
+    def auc(value):
+        return "n/a" if value is None else f"{value:.1f}"
+    why = {"deadline": "budget spent", "patience": f"no better validation in "
+           f"{args.patience} checks", "": "step cap"}[result.stopped]
+    print(f"fine-tuned {result.steps} steps in {result.seconds / 60:.1f} min ({why}); "
+          f"validation AUC@5px {auc(result.start_auc)} at the start, "
+          f"{auc(result.best_auc)} at the best step {result.best_step}")
+    if result.weights is not None:
+        print(f"written to {result.weights}; `localize --map {args.map}` uses them")
+    else:
+        print("the start weights stayed best on validation: nothing written (localize "
+              "uses --checkpoint as before)")
+    return 0
+
+
 @cli.tool
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
-    return {"build": run_build, "export": run_export, "view": run_view}[args.command](args)
+    return {"build": run_build, "export": run_export, "finetune": run_finetune,
+            "view": run_view}[args.command](args)
 
 
 if __name__ == "__main__":

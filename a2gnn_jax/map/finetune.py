@@ -1,0 +1,268 @@
+"""Fine-tuning the matcher on a map's own photos: `python -m a2gnn_jax.map finetune`.
+
+    python -m a2gnn_jax.map finetune MAP --images DIR --checkpoint weights/a2gnn [--minutes 10]
+
+A map made by `map build` (or `map export`) already holds what relocalisers that learn a
+scene train on: posed photos of exactly the scene queries will come from. Every photo of
+the map becomes a training query against its co-visible map photos (its keypoints, the
+3D points of the others projected into them; the map's own SfM poses and tracks are the
+ground truth), starting from the given weights; every `val_every`-th photo by name is
+held back as a validation query (against the others; it stays a database image for the
+training queries, as it is in the map), and the checkpoint with the best validation
+AUC@5px (top-1, COLMAP LO-RANSAC) is kept. Training stops when the time budget is spent
+or after `patience` validations without improvement; the weights it started from are
+validated first and compete, so a fine-tune that does not help keeps them.
+
+Written into the map folder:
+  MAP/finetune/    the work folder: `data/` (the map's photos prepared as `prepare colmap`
+                   does, leave-one-out) and `run/` (the training run: config.yaml,
+                   metrics.jsonl, checkpoints). Running the command again continues the
+                   run with a new budget (`--restart` starts over).
+  MAP/finetuned/   the result when it beats the start on validation: parameters and
+                   model.yaml as `save_params` writes them, `extra.json` naming the map
+                   file's sha256 (the key: weights of another map are never used), the
+                   start weights, the steps and the validation AUC before and after.
+`localize --map MAP` uses MAP/finetuned when it is present and keyed to MAP/map.npz, and
+the `--checkpoint` given otherwise (an explicit `--checkpoint` wins).
+
+The training recipe is the named preset `PRESETS["default"]` (the shipped weights'
+real-scene recipe at a lower, constant learning rate); `--preset` picks another.
+"""
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import shutil
+import time
+from typing import Optional
+
+from a2gnn_jax import config as config_lib
+from a2gnn_jax import outputs, prepare, training
+from a2gnn_jax.checkpoints import orbax_io
+from a2gnn_jax.config import ModelConfig
+from a2gnn_jax.convert import load_any_checkpoint
+from a2gnn_jax.experiment import DataConfig, ExperimentConfig, TrainConfig
+from a2gnn_jax.map import mapfile
+from a2gnn_jax.map.map_weights import WEIGHTS_DIR, map_digest
+
+TOOL = "map finetune"
+WORK_DIR = "finetune"
+SCENE = "map"
+# Photos a map needs to be fine-tuned on: at least 2 held back for validation and 4 to
+# train on (each query needs co-visible photos of its own).
+MIN_IMAGES = 6
+KEY_FILE = "map_sha256.txt"     # the map file the work folder's run belongs to
+WORK_LAYOUT = outputs.Layout(entries={"data": outputs.ANY, "run": outputs.ANY,
+                                      KEY_FILE: outputs.FILE}, required=())
+
+# Training presets, by name (the run's config is saved in MAP/finetune/run/config.yaml).
+# "default": the real-scene recipe of the shipped weights (configs/real_a2gnn.yaml):
+# 4 samples a step, 16-256 points a side, each side's outlier rate 0.5-0.9, colour
+# jitter, two thirds of the samples the query's best co-visible photo and a third one
+# drawn from its ten best; a constant learning rate of 1e-4 after 20 warm-up steps
+# (a tenth of the recipe's peak: the start is already trained), validation every 40 steps.
+PRESETS = {
+    "default": dict(
+        data=dict(topk=1, npts=[100, 256], outlier_rate=[0.5, 0.9], val_npts=[10, 1024],
+                  val_outlier_rate=[0.0, 1.0], inls2d_thres=0.001,
+                  color_jitter=dict(probability=0.75, brightness=0.35, contrast=0.2,
+                                    gamma=0.2, channel_gain=0.05, noise=0.03),
+                  buckets=[256], val_buckets=[256, 512, 1024]),
+        sources=[dict(weight=2.0), dict(weight=1.0, topk=1, random_topk=True)],
+        train=dict(batch_size=4, lr=1.0e-4, lr_schedule="constant", warmup_steps=20,
+                   clip_grad_norm=5.0, rpthres=0.01, log_every=10, eval_every=40,
+                   best_metric="val_auc_5px", best_mode="max",
+                   validation_ransac=dict(method="colmap", iterations=10000,
+                                          confidence=0.9999)),
+    ),
+}
+STEP_CAP = 1_000_000   # train.steps of a budgeted run: the budget ends it first
+
+
+class FinetuneError(ValueError):
+    """A map that cannot be fine-tuned (the message says why and what to do)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FinetuneOptions:
+    """How `main` fine-tunes.
+
+    Attributes:
+      minutes: wall-clock budget of the training (data preparation and the export
+        come on top: seconds for maps of tens of photos).
+      val_every: every n-th photo by name is a validation query.
+      patience: stop after this many validations in a row without a better AUC.
+      preset: a key of PRESETS.
+      seed: the run's seed (sampling, augmentation).
+      restart: discard an earlier run in MAP/finetune instead of continuing it.
+    """
+
+    minutes: float = 10.0
+    val_every: int = 5
+    patience: int = 6
+    preset: str = "default"
+    seed: int = 0
+    restart: bool = False
+
+    def __post_init__(self):
+        if not (self.minutes > 0 and self.minutes < 1e6):
+            raise FinetuneError(f"--minutes {self.minutes}: expected a positive budget")
+        if self.val_every < 2:
+            raise FinetuneError(f"--val-every {self.val_every}: expected 2 or more (every "
+                                "n-th photo is held back for validation)")
+        if self.patience < 1:
+            raise FinetuneError(f"--patience {self.patience}: expected 1 or more")
+        if self.preset not in PRESETS:
+            raise FinetuneError(f"--preset {self.preset!r}: expected one of "
+                                f"{', '.join(sorted(PRESETS))}")
+
+
+@dataclasses.dataclass
+class FinetuneResult:
+    """What `main` did: the validation AUC@5px of the start and of the best step, the
+    steps run, why it stopped, and the weights folder written (None when the start
+    stayed best)."""
+
+    start_auc: Optional[float]
+    best_auc: Optional[float]
+    best_step: Optional[int]
+    steps: int
+    stopped: str
+    weights: Optional[pathlib.Path]
+    seconds: float
+
+
+# ---------------------------------------------------------------------------- the parts
+def experiment_config(model_config: ModelConfig, data_root: pathlib.Path, checkpoint: str,
+                      options: FinetuneOptions) -> ExperimentConfig:
+    """The run's config: PRESETS[options.preset] over the map's prepared photos."""
+    preset = PRESETS[options.preset]
+    base = dict(kind="released", root=".", dataset=SCENE, split="train", npts=[16, 256])
+    train_sources = [dict(base, exclude_query_every=options.val_every, **source)
+                     for source in preset["sources"]]
+    # Validation: each held-back photo against its 1st, 2nd and 3rd co-visible photo.
+    val_sources = [dict(base, only_query_every=options.val_every, retrieval_rank=rank,
+                        name=SCENE) for rank in (1, 2, 3)]
+    for source in val_sources:
+        source.pop("npts")
+    data = dict(preset["data"], root=str(data_root), train=train_sources, val=val_sources)
+    train = dict(preset["train"], steps=STEP_CAP, seed=options.seed,
+                 init_from=str(checkpoint))
+    return ExperimentConfig(
+        model=model_config,
+        data=config_lib.from_dict(DataConfig, data, where=f"preset {options.preset}:data"),
+        train=config_lib.from_dict(TrainConfig, train, where=f"preset {options.preset}:train"))
+
+
+def check_map(map_dir: pathlib.Path, model_dir: pathlib.Path, val_every: int
+              ) -> mapfile.MapFile:
+    """The map file, after checking the map can be fine-tuned (FinetuneError else)."""
+    if not (map_dir / mapfile.FILE_NAME).is_file():
+        raise FinetuneError(f"MAP {map_dir}: no {mapfile.FILE_NAME} (a map folder written by "
+                            "`python -m a2gnn_jax.map build` or `export`)")
+    map_file = mapfile.read(map_dir / mapfile.FILE_NAME)
+    if not model_dir.is_dir():
+        raise FinetuneError(f"--model {model_dir}: no such COLMAP model folder (a map from "
+                            "`map export` keeps its model where it was: pass --model)")
+    count = map_file.num_images
+    held_back = len(range(0, count, val_every))
+    if count < MIN_IMAGES or count - held_back < MIN_IMAGES - 2:
+        raise FinetuneError(
+            f"MAP {map_dir}: {count} photos; fine-tuning needs at least {MIN_IMAGES} (with "
+            f"--val-every {val_every}: {held_back} held back for validation, at least "
+            f"{MIN_IMAGES - 2} to train on); add photos to the map, or use the weights as "
+            "they are")
+    return map_file
+
+
+def prepare_photos(map_file: mapfile.MapFile, model_dir: pathlib.Path,
+                   images: pathlib.Path, data_dir: pathlib.Path) -> None:
+    """The map's photos as a leave-one-out dataset (`prepare colmap --query-every 1`),
+    detected as the map's keypoints were; kept when an earlier run prepared it."""
+    if (data_dir / "datasets.yml").is_file():
+        return
+    detection = map_file.detection
+    argv = ["colmap", "--model", str(model_dir), "--images", str(images),
+            "--out", str(data_dir), "--scene", SCENE, "--split", "train",
+            "--query-every", "1", "--features", str(detection["features"]),
+            "--max-keypoints", str(detection["max_keypoints"]),
+            "--pixel-convention", str(detection["pixel_convention"])]
+    if not detection["undistort"]:
+        argv.append("--ignore-distortion")
+    code = prepare.main(argv)
+    if code != 0:
+        shutil.rmtree(data_dir, ignore_errors=True)
+        raise FinetuneError(f"--images {images}: preparing the map's photos failed (exit "
+                            f"{code}; the message above says why)")
+
+
+def _logged_auc(metrics_path: pathlib.Path, step: Optional[int], name: str
+                ) -> Optional[float]:
+    from a2gnn_jax.plot import read_metrics
+    if step is None or not metrics_path.is_file():
+        return None
+    values = [row[name] for row in read_metrics(metrics_path)
+              if row["step"] == step and isinstance(row.get(name), (int, float))]
+    return float(values[-1]) if values else None
+
+
+def main(map_dir: str | pathlib.Path, images: str | pathlib.Path,
+         checkpoint: str | pathlib.Path, options: FinetuneOptions = FinetuneOptions(),
+         model_dir: Optional[str | pathlib.Path] = None, progress: bool = True
+         ) -> FinetuneResult:
+    """Fine-tunes `checkpoint` on the map in `map_dir` (module docstring).
+
+    Args:
+      map_dir: the map folder (MAP/map.npz; MAP/sparse/0 unless `model_dir`).
+      images: the folder the map's photo names are relative to.
+      checkpoint: the weights to start from (our orbax folder or a reference .ckpt).
+      model_dir: the map's COLMAP model (default MAP/sparse/0, what `map build` writes).
+    Raises:
+      FinetuneError: the map cannot be fine-tuned (too few photos, no model, ...).
+      outputs.OutputRefused: MAP/finetune is not this tool's work folder.
+    """
+    started = time.monotonic()
+    map_dir, images = pathlib.Path(map_dir), pathlib.Path(images)
+    model_dir = pathlib.Path(model_dir) if model_dir is not None else map_dir / "sparse" / "0"
+    if not images.is_dir():
+        raise FinetuneError(f"--images {images}: no such folder (the map's photos)")
+    map_file = check_map(map_dir, model_dir, options.val_every)
+    key = map_digest(map_dir / mapfile.FILE_NAME)
+    _, model_config = load_any_checkpoint(checkpoint)
+
+    work = outputs.WorkFolder(map_dir / WORK_DIR, TOOL, flag="MAP", layout=WORK_LAYOUT,
+                              inputs=[("--images", images), ("--model", model_dir)],
+                              overwrite=True)
+    work.check()
+    record = work.path / KEY_FILE
+    earlier = record.read_text().strip() if record.is_file() else None
+    if options.restart or (earlier is not None and earlier != key) or not work.path.is_dir():
+        work.create()          # a fresh work folder (an earlier one of this tool cleared)
+    record.write_text(key + "\n")
+    data_dir, run_dir = work.path / "data", work.path / "run"
+    prepare_photos(map_file, model_dir, images, data_dir)
+
+    config = experiment_config(model_config, data_dir, str(pathlib.Path(checkpoint).absolute()),
+                               options)
+    deadline = started + options.minutes * 60.0
+    result = training.train(config, run_dir, progress=progress, deadline=deadline,
+                            patience=options.patience, validate_start=True)
+    metrics_path = run_dir / training.METRICS_FILE
+    name = config.train.best_metric
+    start_auc = _logged_auc(metrics_path, 0, name)
+    weights = None
+    # Written only when a step beats the start on validation (ties keep the start).
+    improved = (result.best_metric is not None and start_auc is not None
+                and result.best_metric > start_auc)
+    if improved and result.params_dir is not None:
+        params, _, _ = orbax_io.restore_params(result.params_dir)
+        weights = orbax_io.save_params(
+            map_dir / WEIGHTS_DIR, params, model_config, overwrite=True,
+            extra={"map_sha256": key, "start_checkpoint": str(checkpoint),
+                   "step": result.best_step, "val_auc_5px_start": start_auc,
+                   "val_auc_5px": result.best_metric, "preset": options.preset,
+                   "val_every": options.val_every, "seed": options.seed})
+    return FinetuneResult(start_auc=start_auc, best_auc=result.best_metric,
+                          best_step=result.best_step, steps=result.step,
+                          stopped=result.stopped, weights=weights,
+                          seconds=time.monotonic() - started)
