@@ -26,28 +26,13 @@ import time
 import pycolmap
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT))
+
+from a2gnn_jax.map import finetune  # noqa: E402
 
 
 def fold_queries(names: list[str], folds: int, fold: int) -> list[str]:
     return [name for index, name in enumerate(sorted(names)) if index % folds == fold]
-
-
-def sub_model(model_dir: pathlib.Path, queries: set[str], out: pathlib.Path) -> int:
-    """Writes the model without the query photos (their observations, and the points left
-    with fewer than two, removed); returns its number of images."""
-    model = pycolmap.Reconstruction(str(model_dir))
-    for image_id, image in list(model.images.items()):
-        if image.name in queries:
-            for point2D_idx, point in enumerate(image.points2D):
-                if point.has_point3D():
-                    model.delete_observation(image_id, point2D_idx)
-            model.deregister_frame(image.frame_id)
-    for point_id in list(model.point3D_ids()):
-        if model.points3D[point_id].track.length() < 2:
-            model.delete_point3D(point_id)
-    out.mkdir(parents=True, exist_ok=True)
-    model.write(str(out))
-    return model.num_reg_images()
 
 
 def write_pairs(model_dir: pathlib.Path, queries: list[str], path: pathlib.Path) -> None:
@@ -98,7 +83,7 @@ def main() -> None:
         (base / "queries.txt").write_text("".join(f"{name}\n" for name in queries))
         timing = {}
         if not (base / "map" / "map.npz").is_file():
-            count = sub_model(model_dir, set(queries), base / "model")
+            count = finetune.model_without_images(model_dir, set(queries), base / "model")
             run([python, "-m", "a2gnn_jax.map", "export", "--model", str(base / "model"),
                  "--images", str(images), "--out", str(base / "map"), "--no-progress"], log)
             print(f"{args.scene} fold {fold}: map of {count} photos, {len(queries)} queries")

@@ -14,6 +14,7 @@ import time
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 
 from a2gnn_jax import localize, outputs, training
@@ -107,17 +108,21 @@ def finetuned(built, photos, checkpoint) -> dict:
     return dict(code=code, argv=argv)
 
 
-def test_finetune_prepares_the_photos_trains_and_validates_the_start(built, finetuned):
+def test_finetune_prepares_the_photos_trains_and_validates_the_start(built, finetuned,
+                                                                     photos):
     assert finetuned["code"] == 0
     work = built / finetune.WORK_DIR
-    assert (work / "data" / "datasets.yml").is_file()
+    names = sorted(path.name for path in photos.iterdir())
+    held_back = names[::5]                        # every 5th of the six photos by name
+    train_model = pycolmap.Reconstruction(str(work / "data" / "train_model"))
+    assert sorted(image.name for image in train_model.images.values()) == [
+        name for name in names if name not in held_back]
+    assert (work / "data" / "val_queries.txt").read_text().split() == held_back
     rows = read_rows(work / "run" / training.METRICS_FILE)
     validated = [row for row in rows if "val_auc_5px" in row]
     assert [row["step"] for row in validated] == [0, 1]
-    # Validation: every 5th of the six photos by name (two), each against three others.
+    # Validation: the two held-back photos, each against its three best map photos.
     assert validated[0]["val_n_queries"] == 2 * 3
-    config = (work / "run" / training.CONFIG_FILE).read_text()
-    assert "exclude_query_every: 5" in config and "only_query_every: 5" in config
 
 
 def test_finetuned_weights_are_keyed_to_the_map_file(built, finetuned, tmp_path):

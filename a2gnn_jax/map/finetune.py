@@ -7,15 +7,16 @@ scene train on: posed photos of exactly the scene queries will come from. Every 
 the map becomes a training query against its co-visible map photos (its keypoints, the
 3D points of the others projected into them; the map's own SfM poses and tracks are the
 ground truth), starting from the given weights; every `val_every`-th photo by name is
-held back as a validation query (against the others; it stays a database image for the
-training queries, as it is in the map), and the checkpoint with the best validation
+held back as a validation query against the others (training never sees it: the
+training photos come from the model without it), and the checkpoint with the best validation
 AUC@5px (top-1, COLMAP LO-RANSAC) is kept. Training stops when the time budget is spent
 or after `patience` validations without improvement; the weights it started from are
 validated first and compete, so a fine-tune that does not help keeps them.
 
 Written into the map folder:
   MAP/finetune/    the work folder: `data/` (the map's photos prepared as `prepare colmap`
-                   does, leave-one-out) and `run/` (the training run: config.yaml,
+                   does: `train/` leave-one-out without the held-back photos, `val/` the
+                   held-back ones as queries) and `run/` (the training run: config.yaml,
                    metrics.jsonl, checkpoints). Running the command again continues the
                    run with a new budget (`--restart` starts over).
   MAP/finetuned/   the result when it beats the start on validation: parameters and
@@ -35,6 +36,8 @@ import pathlib
 import shutil
 import time
 from typing import Optional
+
+import pycolmap
 
 from a2gnn_jax import config as config_lib
 from a2gnn_jax import outputs, prepare, training
@@ -137,14 +140,11 @@ def experiment_config(model_config: ModelConfig, data_root: pathlib.Path, checkp
                       options: FinetuneOptions) -> ExperimentConfig:
     """The run's config: PRESETS[options.preset] over the map's prepared photos."""
     preset = PRESETS[options.preset]
-    base = dict(kind="released", root=".", dataset=SCENE, split="train", npts=[16, 256])
-    train_sources = [dict(base, exclude_query_every=options.val_every, **source)
-                     for source in preset["sources"]]
+    train_sources = [dict(kind="released", root="train", dataset=SCENE, split="train",
+                          npts=[16, 256], **source) for source in preset["sources"]]
     # Validation: each held-back photo against its 1st, 2nd and 3rd co-visible photo.
-    val_sources = [dict(base, only_query_every=options.val_every, retrieval_rank=rank,
-                        name=SCENE) for rank in (1, 2, 3)]
-    for source in val_sources:
-        source.pop("npts")
+    val_sources = [dict(kind="released", root="val", dataset=SCENE, split="test",
+                        retrieval_rank=rank, name=SCENE) for rank in (1, 2, 3)]
     data = dict(preset["data"], root=str(data_root), train=train_sources, val=val_sources)
     train = dict(preset["train"], steps=STEP_CAP, seed=options.seed,
                  init_from=str(checkpoint))
@@ -175,25 +175,64 @@ def check_map(map_dir: pathlib.Path, model_dir: pathlib.Path, val_every: int
     return map_file
 
 
-def prepare_photos(map_file: mapfile.MapFile, model_dir: pathlib.Path,
-                   images: pathlib.Path, data_dir: pathlib.Path) -> None:
-    """The map's photos as a leave-one-out dataset (`prepare colmap --query-every 1`),
-    detected as the map's keypoints were; kept when an earlier run prepared it."""
-    if (data_dir / "datasets.yml").is_file():
-        return
+def held_back_names(names, val_every: int) -> list[str]:
+    """The validation photos: every `val_every`-th of `names` sorted (positions 0, n, 2n...)."""
+    return sorted(names)[::val_every]
+
+
+def model_without_images(model_dir: pathlib.Path, names: set[str], out: pathlib.Path) -> int:
+    """Writes the COLMAP model without the images `names` (their observations removed,
+    and the points left seen by fewer than two images); returns its image count."""
+    model = pycolmap.Reconstruction(str(model_dir))
+    for image_id, image in list(model.images.items()):
+        if image.name not in names:
+            continue
+        for index, point in enumerate(image.points2D):
+            if point.has_point3D():
+                model.delete_observation(image_id, index)
+        model.deregister_frame(image.frame_id)
+    for point_id in list(model.point3D_ids()):
+        if model.points3D[point_id].track.length() < 2:
+            model.delete_point3D(point_id)
+    out.mkdir(parents=True, exist_ok=True)
+    model.write(str(out))
+    return model.num_reg_images()
+
+
+def _prepare(map_file: mapfile.MapFile, model_dir: pathlib.Path, images: pathlib.Path,
+             out: pathlib.Path, split: str, queries: Optional[pathlib.Path]) -> None:
+    """`prepare colmap` of the model into `out`, detected as the map's keypoints were."""
     detection = map_file.detection
     argv = ["colmap", "--model", str(model_dir), "--images", str(images),
-            "--out", str(data_dir), "--scene", SCENE, "--split", "train",
-            "--query-every", "1", "--features", str(detection["features"]),
+            "--out", str(out), "--scene", SCENE, "--split", split,
+            "--features", str(detection["features"]),
             "--max-keypoints", str(detection["max_keypoints"]),
             "--pixel-convention", str(detection["pixel_convention"])]
+    argv += ["--queries", str(queries)] if queries is not None else ["--query-every", "1"]
     if not detection["undistort"]:
         argv.append("--ignore-distortion")
     code = prepare.main(argv)
     if code != 0:
-        shutil.rmtree(data_dir, ignore_errors=True)
+        shutil.rmtree(out, ignore_errors=True)
         raise FinetuneError(f"--images {images}: preparing the map's photos failed (exit "
                             f"{code}; the message above says why)")
+
+
+def prepare_photos(map_file: mapfile.MapFile, model_dir: pathlib.Path, images: pathlib.Path,
+                   data_dir: pathlib.Path, val_every: int) -> None:
+    """The map's photos as two datasets (`prepare colmap`), kept when an earlier run
+    prepared them: `data_dir/train`, every photo but the held-back ones a query against
+    the others, from the model without the held-back photos (so training never sees
+    them, not even as database images); `data_dir/val`, the held-back photos as queries
+    against the map's other photos."""
+    held_back = held_back_names(map_file.image_names, val_every)
+    if not (data_dir / "train" / "datasets.yml").is_file():
+        model_without_images(model_dir, set(held_back), data_dir / "train_model")
+        _prepare(map_file, data_dir / "train_model", images, data_dir / "train", "train", None)
+    if not (data_dir / "val" / "datasets.yml").is_file():
+        names = data_dir / "val_queries.txt"
+        names.write_text("".join(f"{name}\n" for name in held_back))
+        _prepare(map_file, model_dir, images, data_dir / "val", "test", names)
 
 
 def _logged_auc(metrics_path: pathlib.Path, step: Optional[int], name: str
@@ -240,7 +279,7 @@ def main(map_dir: str | pathlib.Path, images: str | pathlib.Path,
         work.create()          # a fresh work folder (an earlier one of this tool cleared)
     record.write_text(key + "\n")
     data_dir, run_dir = work.path / "data", work.path / "run"
-    prepare_photos(map_file, model_dir, images, data_dir)
+    prepare_photos(map_file, model_dir, images, data_dir, options.val_every)
 
     config = experiment_config(model_config, data_dir, str(pathlib.Path(checkpoint).absolute()),
                                options)
