@@ -44,11 +44,6 @@ HEAVY = (
     "tests/test_bench.py::test_cli_both_precisions_with_database_cache_and_query_rolls",
     "tests/test_bench.py::test_cli_training_smoke_run",
     "tests/test_ab_compare.py::*",
-    # One fine-tune of a built map (its fixture) serves these four.
-    "tests/test_finetune.py::test_finetune_prepares_the_photos_trains_and_validates_the_start",
-    "tests/test_finetune.py::test_finetuned_weights_are_keyed_to_the_map_file",
-    "tests/test_finetune.py::test_map_build_overwrite_replaces_a_finetuned_map",
-    "tests/test_finetune.py::test_a_second_run_continues_the_first",
 )
 
 

@@ -227,3 +227,23 @@ def test_localize_without_checkpoint_names_what_to_do(tmp_path, photos, capsys):
                           "--out", str(tmp_path / "poses.txt")])
     assert code == 2
     assert "--checkpoint is required" in capsys.readouterr().err
+
+
+def test_localize_takes_the_maps_finetuned_weights_without_checkpoint(built, photos, checkpoint,
+                                                                     tmp_path, capsys):
+    # Weights keyed to this map file, as `map finetune` writes them (here the small model's).
+    copy = tmp_path / "map"
+    copy.mkdir()
+    (copy / mapfile.FILE_NAME).write_bytes((built / mapfile.FILE_NAME).read_bytes())
+    params, config, _ = orbax_io.restore_params(checkpoint)
+    orbax_io.save_params(copy / map_weights.WEIGHTS_DIR, params, config,
+                         extra={"map_sha256": hashlib.sha256(
+                             (copy / mapfile.FILE_NAME).read_bytes()).hexdigest()})
+    query = sorted(photos.iterdir())[0]
+    out = tmp_path / "poses.txt"
+    code = localize.main(["--map", str(copy), "--map-images", str(photos), "--queries",
+                          str(query), "--out", str(out), "--no-database-cache"])
+    assert code in (0, 1)          # random weights need not localise it
+    assert f"weights: the map's fine-tuned ones, {copy / map_weights.WEIGHTS_DIR}" in \
+        capsys.readouterr().out
+    assert localize.status_path(out).is_file()

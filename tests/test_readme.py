@@ -526,8 +526,14 @@ COVERED_ELSEWHERE = {
     # Build, localise (with --viz) and view on downscaled fox photos.
     "python -m a2gnn_jax.map build --images *":
         "tests/test_map.py::test_build_registers_the_photos_and_writes_the_map",
-    "python -m a2gnn_jax.localize --map mymap *":
+    "python -m a2gnn_jax.localize --map mymap --queries new/*.jpg --checkpoint *":
         "tests/test_map.py::test_localize_cli_against_the_map_with_pictures",
+    # Without --checkpoint: the map's fine-tuned weights.
+    "python -m a2gnn_jax.localize --map mymap --queries new/*.jpg --out *":
+        "tests/test_finetune.py::test_localize_takes_the_maps_finetuned_weights_without_checkpoint",
+    # Prepare the map's photos, train with a budget, validate the start, continue a run.
+    "python -m a2gnn_jax.map finetune *":
+        "tests/test_finetune.py::test_finetune_prepares_the_photos_trains_and_validates_the_start",
     "python -m a2gnn_jax.map view *":
         "tests/test_map.py::test_localize_cli_against_the_map_with_pictures",
 }
@@ -573,10 +579,10 @@ def test_commands_are_read_from_bash_blocks_only():
 
 
 def test_readme_has_the_commands_of_every_section():
-    # The README: the two set-up commands and photos -> map -> poses in three.
+    # The README: the two set-up commands and photos -> map -> fine-tune -> poses in four.
     assert len(README_COMMANDS) >= 7, README_COMMANDS
     assert TEST_COMMAND in README_COMMANDS
-    assert sum(command.startswith("python -m a2gnn_jax.map ") for command in README_COMMANDS) == 2
+    assert sum(command.startswith("python -m a2gnn_jax.map ") for command in README_COMMANDS) == 3
     assert any(command.startswith("python -m a2gnn_jax.localize ") for command in README_COMMANDS)
     assert len(COMMANDS) >= 10, COMMANDS
     for expected in (CONVERT, COPY_DATASETS, QUICK_TRAINING):
