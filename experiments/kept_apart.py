@@ -3,7 +3,7 @@ scenes and pooled over queries, with a bootstrap interval for the pooled AUC.
 
     python experiments/kept_apart.py OUT_DIR [OUT_DIR ...] [--kind SCENE=KIND ...]
         [--label NAME=CHECKPOINT ...] [--threshold 5] [--resamples 10000] [--seed 0]
-        [--scene-px PX]
+        [--scene-px PX] [--pool-folds]
 
 Reads each OUT_DIR/results.json that `evaluate.py` wrote and prints three markdown
 tables, one row per (recipe, matcher, top-k; a top-k run merged other than "after"
@@ -58,8 +58,12 @@ def row_name(run: dict, labels: dict) -> str:
     return f"{recipe}: {matcher}"
 
 
-def collect(out_dirs, labels: dict) -> dict:
-    """(row name, topk) -> scene -> (N,) per-query reprojection errors (inf = failure)."""
+def collect(out_dirs, labels: dict, pool_folds: bool = False) -> dict:
+    """(row name, topk) -> scene -> (N,) per-query reprojection errors (inf = failure).
+
+    `pool_folds`: a (row, scene) met in several folders (folds of one scene whose query
+    sets are disjoint: experiments/finetune_split.py) gathers their queries instead of
+    being refused."""
     table: dict = {}
     seen: dict = {}
     for out_dir in out_dirs:
@@ -79,6 +83,10 @@ def collect(out_dirs, labels: dict) -> dict:
                 errors.setdefault(record["scene"], []).append(
                     np.inf if error is None else float(error))
             for scene, values in errors.items():
+                if pool_folds and (key, scene) in seen:
+                    before = table[key][scene]
+                    table[key][scene] = np.concatenate([before, np.asarray(values, np.float64)])
+                    continue
                 if (key, scene) in seen:
                     raise SystemExit(f"error: {path}: row '{key[0]}' top-{key[1]} on scene "
                                      f"{scene} is also in {seen[key, scene]}")
@@ -128,6 +136,9 @@ def main(argv=None) -> int:
     parser.add_argument("--confidence", type=float, default=0.95,
                         help="coverage of the interval (default 0.95)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
+    parser.add_argument("--pool-folds", action="store_true",
+                        help="gather a scene's queries met in several folders (folds with "
+                             "disjoint queries) instead of refusing them")
     parser.add_argument("--scene-px", type=float, default=None, metavar="PX",
                         help="per-scene and per-kind cells give the AUC at PX px only "
                              "(default: at 1/5/10 px)")
@@ -144,7 +155,7 @@ def main(argv=None) -> int:
     kinds = dict(KINDS)
     kinds.update(dict(args.kind))
 
-    table = collect(args.out_dirs, labels)
+    table = collect(args.out_dirs, labels, args.pool_folds)
     rows = sorted(table, key=lambda key: (key[0].split(":")[0], key[1], key[0]))
     scenes = sorted({scene for per_scene in table.values() for scene in per_scene})
     order = list(dict.fromkeys(list(kinds.values()) + ["other"]))

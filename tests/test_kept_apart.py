@@ -118,3 +118,17 @@ def test_same_scene_twice_and_bad_flags_are_refused(tmp_path):
         kept_apart.main([first, "--kind", "A"])
     with pytest.raises(SystemExit):
         kept_apart.main([first, "--resamples", "0"])
+
+
+def test_pool_folds_gathers_a_scenes_queries_from_several_folders(tmp_path, capsys):
+    # Two folds of scene A under differently named checkpoints shown as one row give the
+    # figures of one folder holding all three queries (that path: the closed-form test).
+    first = _write(tmp_path / "one", "A", [1.0, None], checkpoint="fold0/finetuned")
+    second = _write(tmp_path / "two", "A", [2.0], checkpoint="fold1/finetuned")
+    whole = _write(tmp_path / "whole", "A", [1.0, None, 2.0], checkpoint="tuned")
+    kept_apart.main([first, second, "--pool-folds", "--label", "tuned=fold0/finetuned",
+                     "--label", "tuned=fold1/finetuned", "--resamples", "10"])
+    pooled = _tables(capsys.readouterr().out)
+    kept_apart.main([whole, "--resamples", "10"])
+    assert pooled == _tables(capsys.readouterr().out)
+    assert pooled[0][("reference: tuned", 1)] != ["-"]
