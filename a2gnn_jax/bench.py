@@ -36,6 +36,10 @@ evaluation consumes); `--prune-query K` times each pass followed by its pruned o
 query keypoints (`pruning`); with either the stage split and the GFLOP/s figures
 (counted for one pass) are skipped.
 
+`--map-sizes 10 100 1000` times instead queries against synthetic maps of that many
+database images, as `localize --map` finds their database images without a pairs file
+(`bench_maps`: the map, the truth and the fields it reports are described there).
+
 `--train` times the training step instead: `training.make_train_step` (gradient of
 `losses.total_loss` over the model, Adam update), batch `--batch` (default 16) in
 `--microbatches` sequential chunks (default 1, `train.microbatches`), with
@@ -567,6 +571,26 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=pathlib.Path, default=None, help="write the results here")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    maps = parser.add_argument_group("map size (a2gnn_jax/bench_maps.py)")
+    maps.add_argument("--map-sizes", type=positive_int, nargs="+", default=None, metavar="D",
+                      help="time queries against synthetic maps of D database images each, "
+                           "as `localize --map` without --pairs / --prior-poses")
+    maps.add_argument("--retrieval", default=None,
+                      help="how the shortlist is found: 'exhaustive' (every database image "
+                           "matched; the only one built, the default)")
+    maps.add_argument("--map-queries", type=positive_int, default=3,
+                      help="queries timed per map size (default: %(default)s)")
+    maps.add_argument("--shortlist", type=positive_int, default=10,
+                      help="database images kept per query (default: %(default)s)")
+    maps.add_argument("--max-matched", type=positive_int, default=2000,
+                      help="above this many database images a query is matched against "
+                           "a strided sample of this many, its time extrapolated "
+                           "(default: %(default)s)")
+    maps.add_argument("--batch-size", type=positive_int, default=8,
+                      help="query-database pairs per network call (default: %(default)s)")
+    maps.add_argument("--sharded", action="store_true",
+                      help="rank with the database side spread over every JAX device "
+                           "(a2gnn_jax/sharded_retrieval.py)")
     return parser
 
 
@@ -617,6 +641,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.warmup < 0:
         raise ConfigError(f"bench: --warmup must be >= 0, got {args.warmup}")
     config = None if args.checkpoint is not None else _model_config_dict(args)
+    if args.map_sizes is not None:
+        from a2gnn_jax import bench_maps     # imports localize: not in the timing workers
+        args.retrieval = bench_maps.check_retrieval(args.retrieval or "exhaustive")
+        return bench_maps.run_map_sizes(args, {"config": config, "seed": args.seed,
+                                               "checkpoint": None if args.checkpoint is None
+                                               else str(args.checkpoint)})
+    if args.retrieval is not None:
+        raise ConfigError("bench: --retrieval applies to --map-sizes only")
     common = {"runs": args.runs, "warmup": args.warmup, "seed": args.seed, "config": config,
               "checkpoint": None if args.checkpoint is None else str(args.checkpoint),
               "stages": not args.no_stages, "rpthres": args.rpthres, "lr": args.lr,

@@ -1,0 +1,265 @@
+"""`bench --map-sizes`: the synthetic city, the co-visibility truth against a brute-force
+count and the generator's own ranking, the shortlist against a per-image ranking of the
+same matcher and `localize.retrieve`, the extrapolation, and the refusal of retrieval
+ways that are not built."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from a2gnn_jax import bench, bench_maps, localize
+from a2gnn_jax.config import to_dict
+from a2gnn_jax.inference.recipe import get_recipe
+from a2gnn_jax.network import geometry
+from small_model import SMALL_MODEL
+
+MODEL_SPEC = {"config": to_dict(SMALL_MODEL), "seed": 0, "checkpoint": None}
+
+
+def brute_force_covisible(query_observed, observed_by_name, overlap_range, limit):
+    """Python sets: shared points, the overlap rule, ranked by shared count then name."""
+    query = set(int(i) for i in query_observed)
+    rows = []
+    for name, points in observed_by_name.items():
+        shared = len(query & set(int(i) for i in points))
+        if shared and overlap_range[0] <= shared / len(query) <= overlap_range[1]:
+            rows.append((-shared, name))
+    return [name for _, name in sorted(rows)[:limit]]
+
+
+def test_covisible_images_is_the_brute_force_count():
+    rng = np.random.default_rng(0)
+    query = rng.choice(200, 60, replace=False)
+    observed = {f"{i:03d}.jpg": rng.choice(200, rng.integers(0, 120), replace=False)
+                for i in range(25)}
+    observed["dup.jpg"] = np.concatenate([query[:30], query[:30]])   # repeats count once
+    for overlap_range, limit in (((0.35, 1.0), 10), ((0.0, 1.0), 5), ((0.2, 0.5), 25)):
+        got = bench_maps.covisible_images(query, list(observed), list(observed.values()),
+                                          overlap_range, limit)
+        assert got == brute_force_covisible(query, observed, overlap_range, limit)
+    assert bench_maps.covisible_images(np.zeros(0, np.int64), ["a"], [query], (0, 1), 3) == []
+
+
+def test_covisible_images_is_the_generators_topk():
+    # The generator ranks a query's topk by the same rule over every other image.
+    generated = bench_maps.tile_scene(0, seed=0, tile_images=30)
+    scene = generated.scene
+    overlap_range = bench_maps.synthetic.SyntheticConfig().overlap_range
+    for query_id in scene.query_ids[:4]:
+        others = [i for i in sorted(scene.images) if i != query_id]
+        got = bench_maps.covisible_images(
+            scene.images[query_id].observed_point_ids, [scene.images[i].name for i in others],
+            [scene.images[i].observed_point_ids for i in others], overlap_range, 10)
+        assert got == [scene.images[i].name for i in scene.images[query_id].topk]
+
+
+def test_shortlist_recall_counts_the_covisible_kept():
+    assert bench_maps.shortlist_recall(["a", "b", "c"], ["b", "d"]) == 0.5
+    assert bench_maps.shortlist_recall(["a"], ["a"]) == 1.0
+    assert bench_maps.shortlist_recall(["a"], []) is None
+
+
+@pytest.fixture(scope="module")
+def city():
+    # 128 points per side at most: one padding bucket, few programs to compile.
+    return bench_maps.build_city(40, num_queries=2, tile_images=30, seed=0, max_points=128)
+
+
+def test_city_has_the_size_and_keeps_tiles_and_queries_apart(city):
+    database = city.localization_map.database
+    assert len(database) == 40
+    names = [image.name for image in database]
+    assert names == sorted(names) and len(set(names)) == 40
+    tiles = {name.split("/")[0] for name in names}
+    assert tiles == {"tile00000", "tile00001"}
+    query_names = {query.query.name for query in city.queries}
+    assert len(query_names) == 2 and not query_names & set(names)
+    by_tile = {tile: set() for tile in tiles}
+    for image in database:
+        ids = set(image.point_ids.tolist())
+        assert ids <= set(city.observed[image.name].tolist())  # tied points are observed
+        by_tile[image.name.split("/")[0]] |= ids
+    assert not by_tile["tile00000"] & by_tile["tile00001"]
+    # Tile 1 is moved 1 km: its points lie around (1000, 0, 0), tile 0's around the origin.
+    centre = {tile: np.mean([image.xyz.mean(0) for image in database
+                             if image.name.startswith(tile)], axis=0) for tile in tiles}
+    assert np.linalg.norm(centre["tile00001"] - centre["tile00000"] - [1000, 0, 0]) < 200
+
+
+def test_a_moved_tile_keeps_what_its_cameras_see():
+    # Tile 1 moved by its offset: the query's moved pose sees the moved points as the
+    # generator's pose saw the original ones.
+    scene = bench_maps.tile_scene(1, seed=0, tile_images=30).scene
+    query_id = scene.query_ids[0]
+    other = next(i for i in sorted(scene.images) if i != query_id)
+    original = bench_maps.database_image(scene, other, 1024, np.random.default_rng(0))
+    moved = bench_maps._moved_database_image(original, 1)
+    query = bench_maps._bench_query(scene, query_id, 1, (0.35, 1.0), 1024,
+                                    np.random.default_rng(0))
+    record = scene.images[query_id]
+    seen, depth = geometry.bearing_vectors_of_world_points(
+        moved.xyz.astype(np.float64), query.R, query.t)
+    truth, truth_depth = geometry.bearing_vectors_of_world_points(
+        original.xyz.astype(np.float64), record.R, record.t)
+    # (float32 world coordinates 1 km out: ~1e-4 m of round-off)
+    np.testing.assert_allclose(depth, truth_depth, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(seen, truth, rtol=1e-3, atol=1e-3)
+    assert moved.name == f"tile00001/{original.name}"
+    np.testing.assert_array_equal(moved.point_ids - original.point_ids,
+                                  bench_maps.POINT_ID_STRIDE)
+    np.testing.assert_array_equal(query.observed - record.observed_point_ids,
+                                  bench_maps.POINT_ID_STRIDE)
+    np.testing.assert_array_equal(moved.pts3d, original.pts3d)
+
+
+@pytest.fixture(scope="module")
+def small_network(city):
+    params, config = bench._load_model({**MODEL_SPEC, "precision": "float32"})
+    recipe = get_recipe(localize.DEFAULT_RECIPE, topk=3, match_threshold=0.0, max_points=128)
+    return params, config, recipe
+
+
+def test_shortlist_is_the_per_image_ranking_and_localize_retrieve(city, small_network, tmp_path):
+    params, config, recipe = small_network
+    small = bench_maps.SyntheticCity(
+        localization_map=localize.LocalizationMap(
+            name="ten", database=city.localization_map.database[:10], cameras={},
+            detection=city.localization_map.detection),
+        observed=city.observed, queries=city.queries[:1])
+    args = argparse.Namespace(no_database_cache=False, map=tmp_path / "map",
+                              database_cache=tmp_path / "cache", batch_size=4)
+    cache = localize.open_database_cache(args, params, config, small.localization_map)
+    assert len(cache.entries) == 10
+    matcher = localize.Matcher(params, config, recipe, 4, database_cache=cache)
+    settings = bench_maps.MapBenchSettings(map_size=10, queries=1, shortlist=3, batch_size=4)
+    search = bench_maps.exhaustive_search(small, matcher, settings)
+    assert (search.images_matched, search.extrapolated, search.devices) == (10, False, 1)
+    result = bench_maps.time_query(small.queries[0], small, search, recipe, 3)
+
+    query = small.queries[0].query
+    database = small.localization_map.database
+    counts = [int((matcher(query, [image])[0] > 0).sum()) for image in database]
+    ranked = sorted(range(10), key=lambda i: (-counts[i], database[i].name))[:3]
+    assert result["shortlist"] == [database[i].name for i in ranked]
+    kept, _ = localize.retrieve(query, small.localization_map, None, 3, matcher)
+    assert result["shortlist"] == [image.name for image in kept]
+    assert result["images_matched"] == 10 and result["retrieval_ms"] > 0
+    names = [image.name for image in database]
+    covisible = brute_force_covisible(small.queries[0].observed,
+                                      {name: city.observed[name] for name in names},
+                                      small.queries[0].overlap_range, 3)
+    assert result["covisible"] == covisible
+    assert result["recall"] == pytest.approx(
+        len(set(covisible) & set(result["shortlist"])) / len(covisible))
+
+    # Above max_matched: a strided sample is matched, the time scaled, no recall.
+    search = bench_maps.exhaustive_search(small, matcher, dataclasses.replace(settings,
+                                                                              max_matched=4))
+    sampled = bench_maps.time_query(small.queries[0], small, search, recipe, 3)
+    assert sampled["images_matched"] == 4 and sampled["recall"] is None
+    assert [image.name for image in bench_maps.strided_sample(database, 4)] == \
+        [names[0], names[3], names[6], names[9]]
+
+
+def test_measure_map_size_reports_every_field():
+    result = bench_maps.measure_map_size(
+        bench_maps.MapBenchSettings(map_size=10, queries=1, batch_size=8, max_points=128),
+        MODEL_SPEC)
+    assert result["map_size"] == 10 and result["queries_timed"] == 1
+    assert result["extrapolated"] is False and result["topk_matching_ms"] == 0.0
+    assert result["ms_per_query"] == pytest.approx(result["retrieval_ms"] + result["pose_ms"])
+    assert 0.0 <= result["shortlist_recall"] <= 1.0
+    assert result["peak_rss_mb"] > 0 and result["cache_mb"] > 0
+    assert len(result["per_query"][0]["shortlist"]) == 10
+
+
+def test_retrieval_other_than_exhaustive_is_refused(capsys):
+    assert bench_maps.check_retrieval("exhaustive") == "exhaustive"
+    with pytest.raises(ValueError, match="coarse first stage .* not built yet"):
+        bench_maps.check_retrieval("coarse")
+    with pytest.raises(ValueError, match="expected one of exhaustive"):
+        bench_maps.MapBenchSettings(map_size=10, retrieval="global")
+    assert bench.main(["--map-sizes", "10", "--retrieval", "coarse"]) == 2
+    assert "not built yet" in capsys.readouterr().err
+    assert bench.main(["--retrieval", "exhaustive"]) == 2
+    assert "--map-sizes only" in capsys.readouterr().err
+
+
+SHARDED_SCRIPT = """
+import json, sys
+import jax, numpy as np
+sys.path[:0] = [sys.argv[1], sys.argv[1] + "/tests"]
+from a2gnn_jax import bench, bench_maps, localize, sharded_retrieval
+from a2gnn_jax.config import to_dict
+from a2gnn_jax.inference import database_cache
+from a2gnn_jax.inference.recipe import get_recipe
+from small_model import SMALL_MODEL
+
+params, config = bench._load_model({"config": to_dict(SMALL_MODEL), "seed": 0,
+                                    "precision": "float32"})
+# Every mutual pair a match and 4 inliers a pose: random weights still give poses.
+recipe = get_recipe("default", topk=3, match_threshold=0.0, max_points=128, min_inliers=4)
+city = bench_maps.build_city(12, num_queries=2, seed=0, max_points=128)
+cache = database_cache.DatabaseCache(params, config, 4)
+matcher = localize.Matcher(params, config, recipe, 4, database_cache=cache)
+out = {"devices": len(jax.devices()), "runs": {}, "retrieve": []}
+for count in (1, 2):
+    sharded = sharded_retrieval.ShardedDatabase(
+        matcher, city.localization_map.database,
+        sharded_retrieval.device_mesh(jax.devices()[:count]), images_per_step=2)
+    runs = []
+    for query in city.queries:
+        kept, scores = sharded_retrieval.retrieve(query.query, sharded, 3, matcher)
+        solution, _ = localize.solve_query(query.query, kept, scores, recipe)
+        runs.append({"counts": sharded.counts(query.query).tolist(),
+                     "kept": [image.name for image in kept], "success": solution.success,
+                     "R": None if solution.R is None else np.asarray(solution.R).tolist(),
+                     "t": None if solution.t is None else np.asarray(solution.t).tolist(),
+                     "shards": len(next(iter(sharded._groups)).keys3d["pts3d"].sharding
+                                   .device_set),
+                     "held": sorted(sharded.bytes_per_device().values())})
+    out["runs"][count] = runs
+for query in city.queries:
+    kept, scores = localize.retrieve(query.query, city.localization_map, None, 3, matcher)
+    counts = [int((matcher(query.query, [image])[0] > 0).sum())
+              for image in city.localization_map.database]
+    out["retrieve"].append({"kept": [image.name for image in kept], "counts": counts})
+print("RESULT " + json.dumps(out))
+"""
+
+
+def test_sharded_database_on_two_devices_gives_the_one_device_shortlist_and_poses(tmp_path):
+    from conftest import REPO_ROOT, subprocess_xla_flags
+
+    script = tmp_path / "sharded.py"
+    script.write_text(SHARDED_SCRIPT)
+    env = {**os.environ,
+           "XLA_FLAGS": subprocess_xla_flags("--xla_force_host_platform_device_count=2")}
+    completed = subprocess.run([sys.executable, str(script), str(REPO_ROOT)],
+                               cwd=REPO_ROOT, env=env, capture_output=True, text=True,
+                               timeout=600)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    line = next(l for l in completed.stdout.splitlines() if l.startswith("RESULT "))
+    out = json.loads(line[len("RESULT "):])
+    assert out["devices"] == 2
+    one, two = out["runs"]["1"], out["runs"]["2"]
+    assert [run["shards"] for run in one + two] == [1, 1, 2, 2]
+    # Each of two devices holds half of what one device holds (12 images, 2 per step:
+    # the same padded count on one device and on two).
+    assert len(two[0]["held"]) == 2 and two[0]["held"][0] == two[0]["held"][1]
+    assert 2 * two[0]["held"][0] == one[0]["held"][0]
+    assert any(run["success"] for run in one)
+    for single, double, reference in zip(one, two, out["retrieve"]):
+        assert double["counts"] == single["counts"]
+        assert double["kept"] == single["kept"] == reference["kept"]
+        assert double["success"] == single["success"]
+        assert double["R"] == single["R"] and double["t"] == single["t"]
+        # One image per call of the one-device matcher: the same counts up to round-off.
+        assert np.abs(np.subtract(single["counts"], reference["counts"])).max() <= 1
