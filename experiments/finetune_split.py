@@ -68,6 +68,7 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--checkpoint", default="weights/a2gnn")
     parser.add_argument("--recipes", nargs="*", default=["default"])
+    parser.add_argument("--preset", default="default", help="map finetune --preset")
     parser.add_argument("--shared", type=pathlib.Path,
                         default=pathlib.Path(os.environ.get("A2GNN_SHARED", "../shared")))
     args = parser.parse_args()
@@ -90,7 +91,7 @@ def main() -> None:
         timing["finetune_s"] = run(
             [python, "-m", "a2gnn_jax.map", "finetune", str(base / "map"), "--model",
              str(base / "model"), "--images", str(images), "--checkpoint", args.checkpoint,
-             "--minutes", str(args.minutes), "--no-progress"], log)
+             "--minutes", str(args.minutes), "--preset", args.preset, "--no-progress"], log)
         if not (base / "eval" / "datasets.yml").is_file():
             write_pairs(model_dir, queries, base / "pairs.txt")
             run([python, "-m", "a2gnn_jax.prepare", "colmap", "--model", str(model_dir),

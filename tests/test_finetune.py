@@ -247,3 +247,15 @@ def test_localize_takes_the_maps_finetuned_weights_without_checkpoint(built, pho
     assert f"weights: the map's fine-tuned ones, {copy / map_weights.WEIGHTS_DIR}" in \
         capsys.readouterr().out
     assert localize.status_path(out).is_file()
+
+
+@pytest.mark.parametrize("preset", sorted(finetune.PRESETS))
+def test_every_preset_is_a_valid_run_config(preset, tmp_path):
+    from small_model import SMALL_MODEL
+    config = finetune.experiment_config(SMALL_MODEL, tmp_path, "start",
+                                        finetune.FinetuneOptions(preset=preset))
+    assert config.train.init_from == "start" and config.train.best_metric == "val_auc_5px"
+    assert [source.root for source in config.data.val] == ["val"] * 3
+    assert [source.retrieval_rank for source in config.data.val] == [1, 2, 3]
+    assert {source.root for source in config.data.train} == {"train"}
+    assert config.train.anchor_weight == (100.0 if preset == "anchored" else 0.0)

@@ -79,6 +79,11 @@ PRESETS = {
                                           confidence=0.9999)),
     ),
 }
+# "anchored": "default" with each step also pulling the weights back toward the start
+# (L2-SP, train.anchor_weight: w -= lr * 100 * (w - w_start)), which bounds how far a
+# few photos can move them from the generalist.
+PRESETS["anchored"] = dict(PRESETS["default"],
+                           train=dict(PRESETS["default"]["train"], anchor_weight=100.0))
 STEP_CAP = 1_000_000   # train.steps of a budgeted run: the budget ends it first
 
 
