@@ -8,7 +8,9 @@ by `python -m a2gnn_jax.map build | export`), a COLMAP model directory, prepared
 as `prepare colmap` would (images from --map-images, or an `images` folder found beside
 the model), or a prepared dataset (a folder holding datasets.yml + data_processed:
 written by `prepare colmap`, or the released GoMatch files). Each database image keeps
-the map's 3D points tied to its own keypoints, as the evaluation's samples do.
+the map's 3D points tied to its own keypoints, as the evaluation's samples do. The
+weights are `--checkpoint`'s, or, without it, the map folder's fine-tuned ones
+(MAP/finetuned, written by `map finetune` and keyed to the map file: `map.map_weights`).
 
 Per query:
 1. keypoints detected as the map's were (detector, pixel convention, undistortion; a
