@@ -181,6 +181,12 @@ def test_a_second_run_continues_the_first(built, finetuned, photos, checkpoint):
     assert steps[:2] == [0, 1] and len(steps) == 3 and steps[2] > 1
 
 
+def test_a_run_with_other_settings_is_not_continued_silently(built, finetuned, capsys):
+    assert finetuned["code"] == 0
+    assert map_cli.main(finetuned["argv"] + ["--seed", "7"]) == 2
+    assert "pass --restart to start over" in capsys.readouterr().err
+
+
 def test_a_map_too_small_to_finetune_says_how_many_photos_it_needs(built, photos, checkpoint,
                                                                    tmp_path, capsys):
     small = tmp_path / "small"

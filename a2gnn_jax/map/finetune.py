@@ -278,19 +278,26 @@ def main(map_dir: str | pathlib.Path, images: str | pathlib.Path,
                               inputs=[("--images", images), ("--model", model_dir)],
                               overwrite=True)
     work.check()
-    record = work.path / KEY_FILE
+    # The run belongs to this map file and this split of its photos; another one (the map
+    # rebuilt, another --val-every) starts over.
+    record, belongs_to = work.path / KEY_FILE, f"{key} val_every={options.val_every}"
     earlier = record.read_text().strip() if record.is_file() else None
-    if options.restart or (earlier is not None and earlier != key) or not work.path.is_dir():
+    if options.restart or earlier != belongs_to or not work.path.is_dir():
         work.create()          # a fresh work folder (an earlier one of this tool cleared)
-    record.write_text(key + "\n")
+    record.write_text(belongs_to + "\n")
     data_dir, run_dir = work.path / "data", work.path / "run"
     prepare_photos(map_file, model_dir, images, data_dir, options.val_every)
 
     config = experiment_config(model_config, data_dir, str(pathlib.Path(checkpoint).absolute()),
                                options)
     deadline = started + options.minutes * 60.0
-    result = training.train(config, run_dir, progress=progress, deadline=deadline,
-                            patience=options.patience, validate_start=True)
+    try:
+        result = training.train(config, run_dir, progress=progress, deadline=deadline,
+                                patience=options.patience, validate_start=True)
+    except training.ConfigMismatchError as error:
+        raise FinetuneError(f"{work.path} holds a fine-tune of this map with other settings "
+                            f"(--preset / --seed): pass --restart to start over, or the "
+                            f"earlier settings to continue it ({error})") from None
     metrics_path = run_dir / training.METRICS_FILE
     name = config.train.best_metric
     start_auc = _logged_auc(metrics_path, 0, name)
