@@ -659,13 +659,6 @@ def read_poses(path: str | pathlib.Path) -> dict[str, tuple[np.ndarray, np.ndarr
 # ------------------------------------------------------------------------------- the CLI
 
 
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m a2gnn_jax.localize",
@@ -708,7 +701,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="entry of the prepared dataset's datasets.yml (default: its only one)")
     parser.add_argument("--split", default=None, help="split of that entry (default: its only one)")
     parser.add_argument("--scene", default=None, help="scene of that split (default: its only one)")
-    parser.add_argument("--focal", type=_positive_float, default=None,
+    parser.add_argument("--focal", type=cli.positive_float, default=None,
                         help="focal length in pixels of queries that are not map images "
                              "(default: the photo's EXIF focal, else the map's camera of "
                              "its image size, else estimated from its matches); principal "
