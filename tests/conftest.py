@@ -44,6 +44,8 @@ HEAVY = (
     "tests/test_bench.py::test_cli_both_precisions_with_database_cache_and_query_rolls",
     "tests/test_bench.py::test_cli_training_smoke_run",
     "tests/test_ab_compare.py::*",
+    # Two CPU devices in a subprocess (~30 s).
+    "tests/test_bench_maps.py::test_sharded_database_on_two_devices_gives_the_one_device_shortlist_and_poses",
 )
 
 
