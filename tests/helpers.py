@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import collections
 import io
+import pathlib
 import pickle
 import sys
 import time
 import types
 import zipfile
 
+import cv2
 import jax
 import ml_dtypes
 import numpy as np
@@ -300,3 +302,24 @@ def tiny_experiment(steps: int, eval_every: int, model: ModelConfig = TINY) -> E
 
 def leaves(tree):
     return [np.asarray(leaf) for leaf in jax.tree.leaves(jax.device_get(tree))]
+
+
+# ------------------------------------------------------------------ small photo folders
+def downscale(source: pathlib.Path, target: pathlib.Path, size: int) -> None:
+    """Writes `source` resized so its longer side is `size` pixels (SfM on it: seconds)."""
+    image = cv2.imread(str(source), cv2.IMREAD_COLOR)
+    scale = size / max(image.shape[:2])
+    width, height = round(image.shape[1] * scale), round(image.shape[0] * scale)
+    cv2.imwrite(str(target), cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA))
+
+
+def downscaled_photos(source_dir: pathlib.Path, folder: pathlib.Path, first: int, count: int,
+                      size: int) -> pathlib.Path:
+    """`count` photos of `source_dir` from the `first` by name, downscaled into
+    `folder`/images; returns that folder."""
+    names = sorted(path.name for path in source_dir.iterdir())[first:first + count]
+    images = folder / "images"
+    images.mkdir()
+    for name in names:
+        downscale(source_dir / name, images / name, size)
+    return images

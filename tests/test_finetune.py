@@ -12,7 +12,6 @@ import json
 import pathlib
 import time
 
-import cv2
 import numpy as np
 import pycolmap
 import pytest
@@ -22,7 +21,7 @@ from a2gnn_jax.checkpoints import orbax_io
 from a2gnn_jax.map import __main__ as map_cli
 from a2gnn_jax.map import finetune, map_weights, mapfile
 from conftest import require_shared
-from helpers import tiny_experiment
+from helpers import downscaled_photos, tiny_experiment
 from small_model import save_random_checkpoint
 
 PHOTO_SIZE = 320
@@ -68,22 +67,10 @@ def test_patience_must_be_positive(tmp_path):
 
 
 # --------------------------------------------------------------------------- the map
-def downscale(source: pathlib.Path, target: pathlib.Path, size: int = PHOTO_SIZE) -> None:
-    image = cv2.imread(str(source), cv2.IMREAD_COLOR)
-    scale = size / max(image.shape[:2])
-    width, height = round(image.shape[1] * scale), round(image.shape[0] * scale)
-    cv2.imwrite(str(target), cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA))
-
-
 @pytest.fixture(scope="module")
 def photos(tmp_path_factory) -> pathlib.Path:
-    fox = require_shared("data/fox/images")
-    names = sorted(path.name for path in fox.iterdir())[FIRST_PHOTO:FIRST_PHOTO + NUM_PHOTOS]
-    folder = tmp_path_factory.mktemp("photos") / "images"
-    folder.mkdir()
-    for name in names:
-        downscale(fox / name, folder / name)
-    return folder
+    return downscaled_photos(require_shared("data/fox/images"), tmp_path_factory.mktemp("photos"),
+                             FIRST_PHOTO, NUM_PHOTOS, PHOTO_SIZE)
 
 
 @pytest.fixture(scope="module")
