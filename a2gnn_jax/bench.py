@@ -575,11 +575,19 @@ def build_parser() -> argparse.ArgumentParser:
     maps.add_argument("--map-sizes", type=positive_int, nargs="+", default=None, metavar="D",
                       help="time queries against synthetic maps of D database images each, "
                            "as `localize --map` without --pairs / --prior-poses")
+    maps.add_argument("--real-scenes", type=pathlib.Path, default=None, metavar="DIR",
+                      help="instead of synthetic maps: one map of every real scene in DIR "
+                           "(<scene>/sparse[/0], <scene>/images; e.g. $A2GNN_SHARED/data), "
+                           "--map-queries of each scene's images as leave-one-out queries")
     maps.add_argument("--retrieval", default=None,
                       help="how the shortlist is found: 'exhaustive' (every database image "
-                           "matched; the only one built, the default)")
+                           "matched, the default) or 'coarse' (the colour first stage keeps "
+                           "--coarse-shortlist for the network: a2gnn_jax/inference/coarse.py)")
+    maps.add_argument("--coarse-shortlist", type=positive_int, default=30,
+                      help="images the coarse first stage keeps (default: %(default)s)")
     maps.add_argument("--map-queries", type=positive_int, default=3,
-                      help="queries timed per map size (default: %(default)s)")
+                      help="queries timed per map size, or per scene with --real-scenes "
+                           "(default: %(default)s)")
     maps.add_argument("--shortlist", type=positive_int, default=10,
                       help="database images kept per query (default: %(default)s)")
     maps.add_argument("--max-matched", type=positive_int, default=2000,
@@ -641,7 +649,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.warmup < 0:
         raise ConfigError(f"bench: --warmup must be >= 0, got {args.warmup}")
     config = None if args.checkpoint is not None else _model_config_dict(args)
-    if args.map_sizes is not None:
+    if args.map_sizes is not None and args.real_scenes is not None:
+        raise ConfigError("bench: --map-sizes (synthetic maps) or --real-scenes, not both")
+    if args.map_sizes is not None or args.real_scenes is not None:
         from a2gnn_jax import bench_maps     # imports localize: not in the timing workers
         args.retrieval = bench_maps.check_retrieval(args.retrieval or "exhaustive")
         return bench_maps.run_map_sizes(args, {"config": config, "seed": args.seed,

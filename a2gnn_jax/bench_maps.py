@@ -72,6 +72,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from a2gnn_jax import cli, localize, metrics, sharded_retrieval
+from a2gnn_jax.inference import coarse
 from a2gnn_jax.data import colmap
 from a2gnn_jax.data.batching import bucket_size
 from a2gnn_jax.data import synthetic
@@ -79,8 +80,7 @@ from a2gnn_jax.map.database import (DatabaseImage, LocalizationMap, colors_to_un
                                     database_image)
 from a2gnn_jax.network import geometry
 
-RETRIEVALS = ("exhaustive",)
-NOT_BUILT_RETRIEVALS = ("coarse",)
+RETRIEVALS = ("exhaustive", "coarse")
 RESULT_PREFIX = "BENCH_MAPS_RESULT "
 TILE_SPACING_M = 1000.0        # tiles lie this far apart (farther than any camera sees)
 TILE_GRID_WIDTH = 20
@@ -94,9 +94,6 @@ def check_retrieval(name: str) -> str:
     """`name` if it is a retrieval this benchmark can run; ValueError otherwise."""
     if name in RETRIEVALS:
         return name
-    if name in NOT_BUILT_RETRIEVALS:
-        raise ValueError(f"--retrieval {name}: the coarse first stage (issue 32, part 2) is "
-                         f"not built yet; only {', '.join(RETRIEVALS)} exists")
     raise ValueError(f"--retrieval {name!r}: expected one of {', '.join(RETRIEVALS)}")
 
 
@@ -108,7 +105,8 @@ class MapBenchSettings:
       map_size: D, database images in the map.
       queries: queries timed (fewer when the first tiles hold fewer).
       shortlist: database images kept per query (the recipe's topk).
-      retrieval: "exhaustive" (`RETRIEVALS`).
+      retrieval: "exhaustive" or "coarse" (`RETRIEVALS`; `recipe.retrieval`).
+      coarse_shortlist: images the coarse first stage keeps for the network.
       max_matched: above this many database images a query is matched against a strided
         sample of this many and the time extrapolated.
       tile_images: images per synthetic tile (queries and database images).
@@ -117,23 +115,29 @@ class MapBenchSettings:
       max_points: points per side at most (the recipe's `max_points`).
       sharded: rank with the database side spread over every JAX device
         (`sharded_retrieval`) instead of `localize.retrieve`.
+      real_scenes: a folder of real scenes (`<scene>/sparse[/0]`, `<scene>/images`): the
+        map is all of them together and `map_size` is ignored (`build_real_map`).
     """
 
     map_size: int
     queries: int = DEFAULT_QUERIES
     shortlist: int = 10
     retrieval: str = "exhaustive"
+    coarse_shortlist: int = 30
     max_matched: int = DEFAULT_MAX_MATCHED
     tile_images: int = DEFAULT_TILE_IMAGES
     seed: int = 0
     batch_size: int = localize.DEFAULT_BATCH_SIZE
     max_points: int = 1024
     sharded: bool = False
+    real_scenes: Optional[str] = None
 
     def __post_init__(self):
         check_retrieval(self.retrieval)
+        if self.sharded and self.retrieval != "exhaustive":
+            raise ValueError("map bench: --sharded ranks exhaustively (--retrieval exhaustive)")
         for name in ("map_size", "queries", "shortlist", "max_matched", "tile_images",
-                     "batch_size", "max_points"):
+                     "batch_size", "max_points", "coarse_shortlist"):
             if getattr(self, name) < 1:
                 raise ValueError(f"map bench: {name}={getattr(self, name)} must be >= 1")
 
@@ -141,14 +145,18 @@ class MapBenchSettings:
 # ----------------------------------------------------------------------------- the map
 @dataclasses.dataclass
 class BenchQuery:
-    """A held-out synthetic image as a query, with its truth.
+    """A query held out of the map (or a map image left out of its own search), with its
+    truth.
 
     Attributes:
       query: the `localize.QueryImage` (true intrinsics, keypoints as detected).
       R: (3, 3), t: (3,) its true world-to-camera pose in the city's frame.
       observed: (o,) int64 ids of the 3D points it observes (the generator's SfM
         observations, offset as the tile's).
-      overlap_range: the generator's co-visibility range of its tile.
+      overlap_range: the share of its observed points an image must see to count as
+        co-visible (the generator's range for a synthetic tile).
+      tolerance: the translation error below which (with 5 degrees) a pose is right: 5 %
+        of its scene's camera spread (None for synthetic tiles: metres are reported).
     """
 
     query: localize.QueryImage
@@ -156,6 +164,7 @@ class BenchQuery:
     t: np.ndarray
     observed: np.ndarray
     overlap_range: tuple[float, float]
+    tolerance: Optional[float] = None
 
 
 @dataclasses.dataclass
@@ -261,6 +270,74 @@ def build_city(map_size: int, num_queries: int, tile_images: int = DEFAULT_TILE_
     return SyntheticCity(localization_map, observed, queries)
 
 
+REAL_OVERLAP_RANGE = (0.05, 1.0)   # a real image co-visible with 5 % of a query's points
+
+
+def _scene_model(scene_dir: pathlib.Path) -> Optional[pathlib.Path]:
+    for model in (scene_dir / "sparse" / "0", scene_dir / "sparse"):
+        if (model / "images.bin").is_file() or (model / "images.txt").is_file():
+            return model
+    return None
+
+
+def build_real_map(root: str | pathlib.Path, queries_per_scene: int, max_points: int = 1024,
+                   seed: int = 0) -> SyntheticCity:
+    """One map of every real scene under `root` (`<scene>/sparse[/0]` + `<scene>/images`,
+    prepared in memory as `localize` prepares a COLMAP map), and queries that are map
+    images left out of their own search (`QueryImage.map_name`: leave-one-out), the
+    first `queries_per_scene` of each scene's images evenly spread over its names.
+
+    Names are `<scene>/<image>`, point ids offset per scene (no two scenes share a
+    point); each scene keeps its own world frame (a pose is judged in its scene's)."""
+    root = pathlib.Path(root)
+    scene_dirs = [d for d in sorted(root.iterdir()) if d.is_dir() and _scene_model(d)]
+    if not scene_dirs:
+        raise ValueError(f"map bench: --real-scenes {root}: no scene folder with a COLMAP "
+                         f"model (sparse/0 or sparse) in it")
+    colmap.quiet_pycolmap()
+    rng = np.random.default_rng(seed)
+    database, observed, queries = [], {}, []
+    for index, scene_dir in enumerate(scene_dirs):
+        scene, _ = colmap.build_scene(_scene_model(scene_dir), scene_dir / "images",
+                                      scene_dir.name, colmap.PrepareOptions())
+        colmap.tie_database_points(scene)
+        offset = index * POINT_ID_STRIDE
+        records = sorted(scene.images.values(), key=lambda record: record.name)
+        centres = np.stack([-record.R.T @ record.t for record in records])
+        spread = float(np.linalg.norm(centres - centres.mean(axis=0), axis=1).max()) * 2
+        picks = set(np.unique(np.linspace(0, len(records) - 1, queries_per_scene)
+                              .round().astype(int)).tolist()) if queries_per_scene else set()
+        for position, record in enumerate(records):
+            name = f"{scene_dir.name}/{record.name}"
+            image = database_image(scene, record.image_id, max_points, rng)
+            if not isinstance(image, str):
+                database.append(dataclasses.replace(
+                    image, image_id=f"{index}:{image.image_id}", name=name,
+                    point_ids=image.point_ids + offset))
+                observed[name] = np.asarray(record.observed_point_ids, np.int64) + offset
+            if position not in picks:
+                continue
+            keypoints, colors = np.asarray(record.keypoints), np.asarray(record.colors)
+            if len(keypoints) > max_points:
+                keep = np.sort(rng.choice(len(keypoints), max_points, replace=False))
+                keypoints, colors = keypoints[keep], colors[keep]
+            K = np.asarray(record.K, np.float64)
+            query = localize.QueryImage(
+                name=name, map_name=name, K=K, intrinsics="map",
+                pts2d=geometry.bearing_vectors_from_pixels(keypoints, K).astype(np.float32),
+                color2d=colors_to_unit_range(colors),
+                image_size=(int(record.width), int(record.height)))
+            queries.append(BenchQuery(query, np.asarray(record.R, np.float64),
+                                      np.asarray(record.t, np.float64),
+                                      np.asarray(record.observed_point_ids, np.int64) + offset,
+                                      REAL_OVERLAP_RANGE, 0.05 * spread))
+    database.sort(key=lambda image: image.name)
+    localization_map = LocalizationMap(name=f"{len(scene_dirs)} real scenes of {root}",
+                                       database=database, cameras={},
+                                       detection=colmap.PrepareOptions())
+    return SyntheticCity(localization_map, observed, queries)
+
+
 # ----------------------------------------------------------------------------- the truth
 def covisible_images(query_observed: np.ndarray, names: Sequence[str],
                      observed: Sequence[np.ndarray], overlap_range: tuple[float, float],
@@ -353,6 +430,8 @@ class Search:
       devices: devices the database side is spread over (1: `localize.retrieve` itself).
       shard_mb_per_device: the most MB of the sharded database side one device holds
         (None when not sharded).
+      first_stage: query -> the names the coarse first stage keeps (None: exhaustive).
+      index_mb: the first stage's index in memory.
     """
 
     retrieve: Callable[[localize.QueryImage], tuple[list, list]]
@@ -360,6 +439,8 @@ class Search:
     extrapolated: bool
     devices: int = 1
     shard_mb_per_device: Optional[float] = None
+    first_stage: Optional[Callable[[localize.QueryImage], list[str]]] = None
+    index_mb: float = 0.0
 
 
 def exhaustive_search(city: SyntheticCity, matcher: localize.Matcher,
@@ -386,12 +467,40 @@ def exhaustive_search(city: SyntheticCity, matcher: localize.Matcher,
                   max(sharded.bytes_per_device().values()) / 1e6)
 
 
+def coarse_search(city: SyntheticCity, matcher: localize.Matcher,
+                  settings: MapBenchSettings) -> Search:
+    """`localize.retrieve` with the coarse first stage (`inference.coarse`): the
+    `coarse_shortlist` best-scored images matched by the network, the `shortlist` with
+    the most accepted matches kept. Its `first_stage` returns the coarse shortlist's
+    names (timed apart: the colour embedding and the scores of every image)."""
+    localization_map = city.localization_map
+    index = localize.coarse_index_of(localization_map)
+
+    def first_stage(query: localize.QueryImage) -> list[str]:
+        kept = index.shortlist(coarse.colour_embedding(query.color2d), settings.coarse_shortlist,
+                               exclude={query.map_name} if query.map_name else None)
+        return [index.names[i] for i in kept]
+
+    search = Search(lambda query: localize.retrieve(query, localization_map, None,
+                                                    settings.shortlist, matcher, None, index,
+                                                    settings.coarse_shortlist),
+                    min(settings.coarse_shortlist, len(localization_map.database)), False)
+    search.first_stage = first_stage
+    search.index_mb = index.nbytes / 1e6
+    return search
+
+
 def time_query(bench_query: BenchQuery, city: SyntheticCity, search: Search, recipe,
                shortlist_size: int) -> dict:
     """One query against the city: `search.retrieve` then `localize.solve_query`, each
     timed; the shortlist's recall and the pose's errors."""
     localization_map = city.localization_map
     query = bench_query.query
+    first_stage_ms, coarse_names = 0.0, None
+    if search.first_stage is not None:
+        start = time.perf_counter()
+        coarse_names = search.first_stage(query)
+        first_stage_ms = 1000.0 * (time.perf_counter() - start)
     start = time.perf_counter()
     databases, scores = search.retrieve(query)
     retrieved = time.perf_counter()
@@ -402,24 +511,38 @@ def time_query(bench_query: BenchQuery, city: SyntheticCity, search: Search, rec
         retrieval_ms *= len(localization_map.database) / search.images_matched
     shortlist = [image.name for image in databases]
     result = {"query": query.name, "retrieval_ms": retrieval_ms,
+              "first_stage_ms": first_stage_ms,
+              "topk_matching_ms": retrieval_ms - first_stage_ms if coarse_names is not None
+              else 0.0,
               "pose_ms": 1000.0 * (solved - retrieved),
               "images_matched": search.images_matched, "shortlist": shortlist,
               "localized": bool(solution.success), "inliers": int(solution.num_inliers or 0),
               "rotation_error_deg": None, "translation_error": None}
     if search.extrapolated:
-        result.update(covisible=None, recall=None)
+        result.update(covisible=None, recall=None, first_stage_recall=None)
         return result
-    names = [image.name for image in localization_map.database]
+    names = [image.name for image in localization_map.database
+             if image.name != query.map_name]
     covisible = covisible_images(bench_query.observed, names,
                                  [city.observed[name] for name in names],
                                  bench_query.overlap_range, shortlist_size)
     result["covisible"] = covisible
     result["recall"] = shortlist_recall(shortlist, covisible)
+    result["first_stage_recall"] = (None if coarse_names is None
+                                    else shortlist_recall(coarse_names, covisible))
+    result["right"] = None
     if solution.success:
         result["rotation_error_deg"] = float(metrics.rotation_error_deg(bench_query.R,
                                                                         solution.R))
         result["translation_error"] = float(metrics.translation_error(bench_query.t,
                                                                       solution.t))
+        if bench_query.tolerance is not None:
+            centre_error = np.linalg.norm(bench_query.R.T @ bench_query.t
+                                          - solution.R.T @ solution.t)
+            result["right"] = bool(result["rotation_error_deg"] <= 5.0
+                                   and centre_error <= bench_query.tolerance)
+    elif bench_query.tolerance is not None:
+        result["right"] = False
     return result
 
 
@@ -447,8 +570,12 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
     recipe = get_recipe(localize.DEFAULT_RECIPE, topk=settings.shortlist,
                         max_points=settings.max_points)
     start = time.perf_counter()
-    city = build_city(settings.map_size, settings.queries, settings.tile_images,
-                      settings.seed, recipe.max_points)
+    if settings.real_scenes is not None:
+        city = build_real_map(settings.real_scenes, settings.queries, recipe.max_points,
+                              settings.seed)
+    else:
+        city = build_city(settings.map_size, settings.queries, settings.tile_images,
+                          settings.seed, recipe.max_points)
     map_build_s = time.perf_counter() - start
     if not city.queries:
         raise RuntimeError("map bench: no query in the map's first tiles")
@@ -462,7 +589,8 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
     matcher = localize.Matcher(params, config, recipe, settings.batch_size,
                                database_cache=cache)
     start = time.perf_counter()
-    search = exhaustive_search(city, matcher, settings)
+    search = (coarse_search(city, matcher, settings) if settings.retrieval == "coarse"
+              else exhaustive_search(city, matcher, settings))
     shard_build_s = time.perf_counter() - start
     warm_up(matcher, city.queries[0].query, city.localization_map.database)
     if settings.sharded:
@@ -474,17 +602,25 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
                  for query in city.queries]
     retrieval = [entry["retrieval_ms"] for entry in per_query]
     pose = [entry["pose_ms"] for entry in per_query]
+    rights = [entry["right"] for entry in per_query if entry.get("right") is not None]
     return {
         "map_size": len(city.localization_map.database),
+        "source": settings.real_scenes or "synthetic",
         "retrieval": settings.retrieval,
         "shortlist_size": settings.shortlist,
+        "coarse_shortlist": settings.coarse_shortlist if settings.retrieval == "coarse"
+        else None,
         "ms_per_query": _median([r + p for r, p in zip(retrieval, pose)]),
         "retrieval_ms": _median(retrieval),
-        "topk_matching_ms": 0.0,
+        "first_stage_ms": _median(entry["first_stage_ms"] for entry in per_query),
+        "topk_matching_ms": _median(entry["topk_matching_ms"] for entry in per_query),
         "pose_ms": _median(pose),
-        "ms_per_matched_image": _median([entry["retrieval_ms"] / settings.map_size
+        "ms_per_matched_image": _median([entry["retrieval_ms"] / search.images_matched
                                          for entry in per_query]),
         "shortlist_recall": _mean(entry["recall"] for entry in per_query),
+        "first_stage_recall": _mean(entry.get("first_stage_recall") for entry in per_query),
+        "right": sum(rights) if rights else None,
+        "index_mb": search.index_mb,
         "covisible_per_query": _mean(None if entry["covisible"] is None
                                      else len(entry["covisible"]) for entry in per_query),
         "localized": sum(entry["localized"] for entry in per_query),
@@ -528,17 +664,22 @@ def run_worker(settings: MapBenchSettings, model_spec: dict) -> dict:
 
 
 def format_result(result: dict) -> str:
-    recall = result["shortlist_recall"]
-    query_peak = result["query_peak_rss_mb"]
+    def figure(value, spec: str = ".3f") -> str:
+        return "n/a" if value is None else format(value, spec)
+
     variant = (" (extrapolated)" if result["extrapolated"] else "") + (
         f" sharded over {result['devices']} device(s)" if result["sharded"] else "")
+    if result["retrieval"] == "coarse":
+        variant += (f" (first stage {figure(result['first_stage_ms'], '.1f')} ms, recall "
+                    f"{figure(result['first_stage_recall'])} in its {result['coarse_shortlist']})")
+    right = "" if result.get("right") is None else f" ({result['right']} right)"
     return (f"map D={result['map_size']:>6} {result['retrieval']}{variant}: "
             f"{result['ms_per_query']:10.1f} ms/query (retrieval {result['retrieval_ms']:.1f}, "
             f"pose {result['pose_ms']:.1f}; {result['ms_per_matched_image']:.1f} ms per "
-            f"image) recall {'n/a' if recall is None else f'{recall:.3f}'}  "
-            f"localized {result['localized']}/{result['queries_timed']}  "
+            f"matched image) recall {figure(result['shortlist_recall'])}  "
+            f"localized {result['localized']}/{result['queries_timed']}{right}  "
             f"rss {result['peak_rss_mb']:.0f} MB (querying "
-            f"{'n/a' if query_peak is None else f'{query_peak:.0f}'})  "
+            f"{figure(result['query_peak_rss_mb'], '.0f')})  "
             f"cache {result['cache_mb']:.0f} MB  load {result['load_avg_1min']:.1f}")
 
 
@@ -546,11 +687,15 @@ def run_map_sizes(args: argparse.Namespace, model_spec: dict) -> int:
     """`bench --map-sizes`: one worker per map size, smallest first; `--json` gets
     {"map_results": [...]}; the last line is `bench: map_size=<largest> ms_per_query=<x>`."""
     results = []
-    for map_size in sorted(set(args.map_sizes)):
-        settings = MapBenchSettings(map_size=map_size, queries=args.map_queries,
+    sizes = [0] if args.real_scenes is not None else sorted(set(args.map_sizes))
+    for map_size in sizes:
+        settings = MapBenchSettings(map_size=max(map_size, 1), queries=args.map_queries,
                                     shortlist=args.shortlist, retrieval=args.retrieval,
+                                    coarse_shortlist=args.coarse_shortlist,
                                     max_matched=args.max_matched, seed=args.seed,
-                                    batch_size=args.batch_size, sharded=args.sharded)
+                                    batch_size=args.batch_size, sharded=args.sharded,
+                                    real_scenes=None if args.real_scenes is None
+                                    else str(args.real_scenes))
         results.append(run_worker(settings, model_spec))
         print(format_result(results[-1]), flush=True)
         if args.json is not None:      # after every size: a later failure keeps these

@@ -126,6 +126,16 @@ def add_recipe_arguments(parser: argparse.ArgumentParser, default_recipe: str,
     parser.add_argument("--max-points", type=positive_int, default=None,
                         help="points per side at most; more are subsampled at random "
                              "(default: 1024, the largest padding bucket)")
+    parser.add_argument("--retrieval", choices=recipe_lib.RETRIEVALS, default=None,
+                        help="localize without --pairs / --prior-poses: exhaustive (the "
+                             "network matches every database image), coarse (a colour "
+                             "first stage shortlists --coarse-shortlist images for the "
+                             "network) or auto (coarse above "
+                             f"{recipe_lib.COARSE_ABOVE} database images) (default: the "
+                             "recipe's, auto; evaluation uses its dataset's retrieval)")
+    parser.add_argument("--coarse-shortlist", type=positive_int, default=None,
+                        help="database images the coarse first stage keeps for the network "
+                             f"(default: {recipe_lib.DEFAULT_COARSE_SHORTLIST})")
 
 
 # Every recipe field has a flag `--<field with dashes>` whose argparse destination is the

@@ -35,9 +35,12 @@ Per query:
    distortion;
 3. database images from an hloc pairs file (`query db` per line, best first), by
    co-visibility with a pose prior (`--prior-poses`: the database images with the most
-   tied points seen from the prior pose, `map.retrieval`), or, without either, every
-   database image matched and the `--topk` with the most accepted matches kept (the
-   matcher's own score ranks them: no descriptor, no global feature);
+   tied points seen from the prior pose, `map.retrieval`), or, without either, the
+   candidates matched and the `--topk` with the most accepted matches kept (the
+   matcher's own score ranks them: no descriptor). The candidates are every database
+   image (`--retrieval exhaustive`, maps of up to 200 images by default) or the
+   `--coarse-shortlist` (30) a colour first stage scores best (`--retrieval coarse`,
+   larger maps: `inference.coarse`, a histogram of point colours per image);
 4. each database image matched on its own, then the one solve path of evaluate.py
    (`inference.solve`) under the test-time recipe (`--recipe`, default `default`:
    `inference.recipe`): the accepted matches (classifier probability above the model's
@@ -94,7 +97,7 @@ import pycolmap
 import tqdm
 
 from a2gnn_jax import convert, evaluation, viz
-from a2gnn_jax.inference import database_cache
+from a2gnn_jax.inference import coarse, database_cache
 from a2gnn_jax.network import geometry
 from a2gnn_jax.inference import merging
 from a2gnn_jax.config import ModelConfig
@@ -406,18 +409,28 @@ def _pairs_of(query: QueryImage, pairs: dict[str, list[str]]) -> Optional[list[s
     return None
 
 
+def coarse_index_of(localization_map: LocalizationMap) -> coarse.CoarseIndex:
+    """The coarse first stage's index of the map's database images (their tied points'
+    colours), in the map's order."""
+    return coarse.CoarseIndex.of_images([image.name for image in localization_map.database],
+                                        [image.color3d for image in localization_map.database])
+
+
 def retrieve(query: QueryImage, localization_map: LocalizationMap,
              pairs: Optional[dict[str, list[str]]], topk: int, matcher: Matcher,
-             prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None
-             ) -> tuple[list[DatabaseImage], list[np.ndarray]]:
+             prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None,
+             coarse_index: Optional[coarse.CoarseIndex] = None,
+             coarse_shortlist: int = 30) -> tuple[list[DatabaseImage], list[np.ndarray]]:
     """The query's database images (at most `topk`) and their accepted matches' scores
     (`Matcher`: (n_i, M), > 0 where accepted).
 
     With `pairs`: its listed images in order; with `prior_poses` (name -> (R, t)): the
     images with the most tied points seen from the query's prior pose
-    (`map.retrieval.rank_by_prior_pose`); without either: every database image matched,
-    the `topk` with the most accepted matches kept (ties by name). The query's own map
-    image is never among them.
+    (`map.retrieval.rank_by_prior_pose`); without either: the candidates matched, the
+    `topk` with the most accepted matches kept (ties by name). The candidates are every
+    database image, or with `coarse_index` (`coarse_index_of(localization_map)`) the
+    `coarse_shortlist` its colour first stage scores best. The query's own map image is
+    never among them.
     """
     def is_query(image: DatabaseImage) -> bool:
         return query.map_name is not None and image.name == query.map_name
@@ -455,6 +468,12 @@ def retrieve(query: QueryImage, localization_map: LocalizationMap,
     candidates = [image for image in localization_map.database if not is_query(image)]
     if not candidates:
         raise QueryFailure("the map has no usable database image")
+    if coarse_index is not None:
+        if coarse_index.names != tuple(image.name for image in localization_map.database):
+            raise ValueError("coarse retrieval: the index is not of this map's database images")
+        kept = coarse_index.shortlist(coarse.colour_embedding(query.color2d), coarse_shortlist,
+                                      exclude={query.map_name} if query.map_name else None)
+        candidates = [localization_map.database[i] for i in kept]
     scores = matcher(query, candidates)
     counts = [int((image_scores > 0).sum()) for image_scores in scores]
     order = sorted(range(len(candidates)), key=lambda i: (-counts[i], candidates[i].name))
@@ -478,13 +497,15 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                    focal: Optional[float] = None, seed: int = 0,
                    prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None,
                    estimate_focal: bool = True, map_camera_by_size: bool = True,
-                   focal_estimation: focal_lib.FocalEstimation = focal_lib.FocalEstimation()
-                   ) -> Localization:
+                   focal_estimation: focal_lib.FocalEstimation = focal_lib.FocalEstimation(),
+                   coarse_index: Optional[coarse.CoarseIndex] = None) -> Localization:
     """Localises one image file against the map (steps in the module docstring).
 
     `matcher(query, databases)` gives the accepted matches' scores per database image
     (`Matcher`, built from the same recipe); `pairs` or `prior_poses` choose the
-    database images (`retrieve`; at most `recipe.topk`); `solve_query` merges, solves,
+    database images (`retrieve`; at most `recipe.topk`), else `coarse_index` shortlists
+    `recipe.coarse_shortlist` of them for the network to rank (None: all of them are
+    matched); `solve_query` merges, solves,
     accepts and refines under `recipe`. A RANSAC pose the recipe does not accept is
     reported as a failure, with its inliers.
 
@@ -508,7 +529,7 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                             success=False, reason=str(failure))
     def match_and_solve(query: QueryImage):
         databases, scores = retrieve(query, localization_map, pairs, recipe.topk, matcher,
-                                     prior_poses)
+                                     prior_poses, coarse_index, recipe.coarse_shortlist)
         return (databases, scores) + solve_query(query, databases, scores, recipe)
 
     seed_of_ransac = recipe.ransac().seed
@@ -686,9 +707,10 @@ def build_parser() -> argparse.ArgumentParser:
     retrieval = parser.add_mutually_exclusive_group()
     retrieval.add_argument("--pairs", type=pathlib.Path, default=None,
                            help="hloc pairs file, 'query_name db_name' per line, best first. "
-                                "Without it (or --prior-poses) every database image is "
-                                "matched (in batches) and the --topk with the most accepted "
-                                "matches are kept: fine for maps of a few hundred images")
+                                "Without it (or --prior-poses) the database images are "
+                                "matched (in batches; all of them, or those a colour first "
+                                "stage shortlists: --retrieval) and the --topk with the most "
+                                "accepted matches are kept")
     retrieval.add_argument("--prior-poses", type=pathlib.Path, default=None,
                            help="hloc pose file of prior poses (`name qw qx qy qz tx ty tz`, "
                                 "world-to-camera; e.g. an earlier run's --out): the --topk "
@@ -891,13 +913,24 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     matcher = Matcher(params, config, recipe, args.batch_size, database_cache=cache)
+    coarse_index = None
+    if pairs is None and prior_poses is None:
+        size = len(localization_map.database)
+        if recipe.retrieval_for(size) == "coarse":
+            coarse_index = coarse_index_of(localization_map)
+            print(f"retrieval: coarse (colour first stage; the network ranks its "
+                  f"{min(recipe.coarse_shortlist, size)} best of {size} database images)")
+        else:
+            print(f"retrieval: exhaustive (the network matches all {size} database images; "
+                  f"--retrieval coarse shortlists them first)")
     written = write_recipe(out, recipe)
     print(f"recipe {recipe.name}: {written}")
     results = []
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
         results.append(localize_query(path, localization_map, matcher, recipe, pairs,
                                       args.focal, args.seed, prior_poses,
-                                      args.estimate_focal, args.map_camera_by_size))
+                                      args.estimate_focal, args.map_camera_by_size,
+                                      coarse_index=coarse_index))
         status = write_results(out, results)     # as they come: a later crash keeps them
     if args.viz is not None:
         pictures = write_pictures(args.viz, args.queries, results, localization_map)

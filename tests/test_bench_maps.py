@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from a2gnn_jax import bench, bench_maps, localize
+from a2gnn_jax.inference import coarse
 from a2gnn_jax.config import to_dict
 from a2gnn_jax.inference.recipe import get_recipe
 from a2gnn_jax.network import geometry
@@ -180,16 +181,72 @@ def test_measure_map_size_reports_every_field():
     assert len(result["per_query"][0]["shortlist"]) == 10
 
 
-def test_retrieval_other_than_exhaustive_is_refused(capsys):
-    assert bench_maps.check_retrieval("exhaustive") == "exhaustive"
-    with pytest.raises(ValueError, match="coarse first stage .* not built yet"):
-        bench_maps.check_retrieval("coarse")
-    with pytest.raises(ValueError, match="expected one of exhaustive"):
+def test_unknown_retrieval_is_refused(capsys):
+    assert [bench_maps.check_retrieval(name) for name in ("exhaustive", "coarse")] == \
+        ["exhaustive", "coarse"]
+    with pytest.raises(ValueError, match="expected one of exhaustive, coarse"):
         bench_maps.MapBenchSettings(map_size=10, retrieval="global")
-    assert bench.main(["--map-sizes", "10", "--retrieval", "coarse"]) == 2
-    assert "not built yet" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--sharded ranks exhaustively"):
+        bench_maps.MapBenchSettings(map_size=10, retrieval="coarse", sharded=True)
+    assert bench.main(["--map-sizes", "10", "--retrieval", "global"]) == 2
+    assert "expected one of" in capsys.readouterr().err
     assert bench.main(["--retrieval", "exhaustive"]) == 2
     assert "--map-sizes only" in capsys.readouterr().err
+
+
+def test_coarse_search_matches_the_colour_shortlist_then_ranks_by_matches(
+        city, small_network, tmp_path):
+    params, config, recipe = small_network
+    args = argparse.Namespace(no_database_cache=False, map=tmp_path / "map",
+                              database_cache=tmp_path / "cache", batch_size=4)
+    cache = localize.open_database_cache(args, params, config, city.localization_map)
+    matcher = localize.Matcher(params, config, recipe, 4, database_cache=cache)
+    settings = bench_maps.MapBenchSettings(map_size=40, queries=1, shortlist=3,
+                                           retrieval="coarse", coarse_shortlist=6,
+                                           batch_size=4)
+    search = bench_maps.coarse_search(city, matcher, settings)
+    assert (search.images_matched, search.extrapolated) == (6, False)
+    bench_query = city.queries[0]
+    result = bench_maps.time_query(bench_query, city, search, recipe, 3)
+
+    # the first stage: the 6 best Bhattacharyya coefficients of colour histograms
+    database = city.localization_map.database
+    query_hist = coarse.colour_embedding(bench_query.query.color2d).astype(np.float64)
+    scores = [float(coarse.colour_embedding(image.color3d) @ query_hist) for image in database]
+    first = sorted(range(len(database)), key=lambda i: (-scores[i], i))[:6]
+    assert search.first_stage(bench_query.query) == [database[i].name for i in first]
+    # then the matcher's counts over those 6 alone
+    counts = {i: int((matcher(bench_query.query, [database[i]])[0] > 0).sum()) for i in first}
+    ranked = sorted(first, key=lambda i: (-counts[i], database[i].name))[:3]
+    assert result["shortlist"] == [database[i].name for i in ranked]
+    assert result["first_stage_recall"] == bench_maps.shortlist_recall(
+        [database[i].name for i in first], result["covisible"])
+    assert result["topk_matching_ms"] == pytest.approx(result["retrieval_ms"]
+                                                       - result["first_stage_ms"])
+
+
+def test_real_map_joins_scenes_with_disjoint_points_and_leave_one_out_queries(
+        shared_dir, tmp_path):
+    for scene in ("statue", "british_museum"):
+        (tmp_path / scene).symlink_to(shared_dir / "data" / scene)
+    real = bench_maps.build_real_map(tmp_path, queries_per_scene=2, max_points=256)
+    names = [image.name for image in real.localization_map.database]
+    assert names == sorted(names) and {name.split("/")[0] for name in names} == \
+        {"statue", "british_museum"}
+    ids = {scene: set(np.concatenate([image.point_ids for image in real.localization_map.database
+                                      if image.name.startswith(scene + "/")]).tolist())
+           for scene in ("statue", "british_museum")}
+    assert not ids["statue"] & ids["british_museum"]
+    assert len(real.queries) == 4
+    for bench_query in real.queries:
+        query = bench_query.query
+        assert query.map_name == query.name and query.name in real.observed
+        assert bench_query.tolerance > 0 and len(query.pts2d) <= 256
+        scene = query.name.split("/")[0]
+        assert set(bench_query.observed.tolist()) <= ids[scene] | set(
+            real.observed[query.name].tolist())
+    with pytest.raises(ValueError, match="no scene folder"):
+        bench_maps.build_real_map(tmp_path / "statue" / "images", 1)
 
 
 SHARDED_SCRIPT = """

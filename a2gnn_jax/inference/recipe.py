@@ -38,6 +38,9 @@ MIN_INLIERS_MERGED = 10   # ... for merge "after" / "best" over several images
 DEFAULT_MAX_POINTS = 1024  # points per side at most: the largest padding bucket
 MIN_PRUNE_KEEP = 10        # model.MIN_POINTS_PER_SIDE: a pruned pass needs that many keypoints
 MAX_QUERY_ROLLS = 12       # network passes per query at most (each costs a query-side pass)
+RETRIEVALS = ("auto", "exhaustive", "coarse")
+COARSE_ABOVE = 200         # "auto": the coarse first stage for maps of more database images
+DEFAULT_COARSE_SHORTLIST = 30
 
 
 def check_query_rolls(rolls_deg) -> tuple[float, ...]:
@@ -98,6 +101,12 @@ class InferenceRecipe:
       min_inlier_ratio: inliers / matches a pose needs to count as localised.
       precision: dtype of the network's matmul inputs ("float32": the parity path).
       max_points: points per side at most (more are subsampled).
+      retrieval: how `localize` finds a query's database images without pairs or prior
+        poses: "exhaustive" (the network matches every database image, the `topk` with
+        the most accepted matches kept), "coarse" (the colour first stage,
+        `inference.coarse`, shortlists `coarse_shortlist` images, the network ranks
+        those) or "auto" (coarse for maps of more than COARSE_ABOVE database images).
+      coarse_shortlist: database images the coarse first stage keeps for the network.
     """
 
     name: str = ""
@@ -115,6 +124,8 @@ class InferenceRecipe:
     min_inlier_ratio: float = 0.0
     precision: str = "float32"
     max_points: int = DEFAULT_MAX_POINTS
+    retrieval: str = "auto"
+    coarse_shortlist: int = DEFAULT_COARSE_SHORTLIST
 
     def __post_init__(self):
         where = f"recipe {self.name or '(unnamed)'}"
@@ -150,6 +161,9 @@ class InferenceRecipe:
         need(self.precision in PRECISIONS, "precision", f"one of {PRECISIONS}")
         need(is_int(self.max_points) and 1 <= self.max_points <= DEFAULT_MAX_POINTS,
              "max_points", f"an integer in [1, {DEFAULT_MAX_POINTS}]")
+        need(self.retrieval in RETRIEVALS, "retrieval", f"one of {RETRIEVALS}")
+        need(is_int(self.coarse_shortlist) and self.coarse_shortlist >= 1, "coarse_shortlist",
+             "an integer >= 1")
         if self.pose_solver == "poselib" and importlib.util.find_spec("poselib") is None:
             raise ValueError(f"{where}: pose_solver='poselib' needs the optional package "
                              "poselib, which is not installed (pip install poselib; or "
@@ -176,6 +190,13 @@ class InferenceRecipe:
     def refines(self) -> bool:
         """Whether poses are refined by guided matching (`refine_pose`, or its default)."""
         return self.refine_pose if self.refine_pose is not None else self.pose_solver != "ap3p"
+
+    def retrieval_for(self, num_images: int) -> str:
+        """"exhaustive" or "coarse": how a map of `num_images` database images is searched
+        (`retrieval`; "auto" is coarse above COARSE_ABOVE images)."""
+        if self.retrieval == "auto":
+            return "coarse" if num_images > COARSE_ABOVE else "exhaustive"
+        return self.retrieval
 
     def needed_inliers(self, num_images: int) -> int:
         """The RANSAC inliers a pose solved on `num_images` database images needs."""
