@@ -588,6 +588,9 @@ def build_parser() -> argparse.ArgumentParser:
     maps.add_argument("--map-queries", type=positive_int, default=3,
                       help="queries timed per map size, or per scene with --real-scenes "
                            "(default: %(default)s)")
+    maps.add_argument("--queries-per-tile", type=positive_int, default=None,
+                      help="synthetic maps: queries from one tile at most (default: all the "
+                           "generator chose there, the first tiles first)")
     maps.add_argument("--shortlist", type=positive_int, default=10,
                       help="database images kept per query (default: %(default)s)")
     maps.add_argument("--max-matched", type=positive_int, default=2000,

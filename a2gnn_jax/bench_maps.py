@@ -1,13 +1,17 @@
 """The cost of a query against a map of D database images (`bench --map-sizes`).
 
     python -m a2gnn_jax.bench --map-sizes 10 100 1000 [10000] --json OUT
-                              [--retrieval exhaustive] [--map-queries 3] [--shortlist 10]
-                              [--max-matched 2000] [--checkpoint CKPT] [--batch-size 8]
-                              [--sharded]
+                              [--retrieval exhaustive|coarse] [--coarse-shortlist 30]
+                              [--map-queries 3] [--shortlist 10] [--max-matched 2000]
+                              [--checkpoint CKPT] [--batch-size 8] [--sharded]
+    python -m a2gnn_jax.bench --real-scenes DATA --map-queries 2 --retrieval coarse ...
 
-Without `--pairs` or `--prior-poses`, `localize --map` matches a query against every
-database image of the map and keeps the `--topk` with the most accepted matches. This
-benchmark measures what that costs as the map grows, on maps it builds itself:
+Without `--pairs` or `--prior-poses`, `localize --map` finds a query's database images
+itself: exhaustively (the network matches every database image, the `--topk` with the
+most accepted matches kept) or coarse-to-fine (a colour first stage,
+`inference.coarse`, shortlists `--coarse-shortlist` images and the network ranks only
+those). This benchmark measures what either costs as the map grows, on maps it builds
+itself:
 
 1. The map: a "city" of synthetic plazas (`data.synthetic.generate_scene`, the training
    scenes' generator), tile after tile, each tile its own scene moved 1 km from the
@@ -16,26 +20,35 @@ benchmark measures what that costs as the map grows, on maps it builds itself:
    (`map.database.database_image`: its tied points, subsampled to the recipe's
    `max_points`). The queries are images of the first tiles the generator chose as
    queries (held out of the database), with their true intrinsics; the same queries at
-   every D.
+   every D. With `--real-scenes DIR` the map is instead every real scene in DIR at
+   once (`build_real_map`: each scene's COLMAP model and photos, prepared as `localize`
+   prepares a model), and the queries are `--map-queries` map images of each scene,
+   each left out of its own search (leave-one-out), judged in its scene's model.
 2. The database side: the per-map database cache, opened, completed and saved in a
    temporary folder as `localize` does for a prepared map (`localize.open_database_cache`),
    so the timed queries run against a warm cache.
-3. Per query, timed: `localize.retrieve` (every database image matched by
-   `localize.Matcher`, the `--shortlist` with the most accepted matches kept) and
-   `localize.solve_query` (merge, LO-RANSAC, refinement: the `default` recipe).
-   Exhaustive retrieval matches the shortlist as part of ranking it, so
-   `topk_matching_ms` is 0 and `ms_per_query` = `retrieval_ms` + `pose_ms`. The network
-   is compiled before the timed queries (one database image of each padding bucket).
-   With `--sharded` the ranking runs with the database side spread over every JAX
-   device (`sharded_retrieval.retrieve`: the same shortlist), the kept images matched
-   again by `localize.Matcher` for their scores.
+3. Per query, timed: `localize.retrieve` and `localize.solve_query` (merge, LO-RANSAC,
+   refinement: the `default` recipe). Exhaustive: every database image matched by
+   `localize.Matcher`, the `--shortlist` with the most accepted matches kept; it
+   matches the shortlist as part of ranking it, so `topk_matching_ms` is 0 and
+   `ms_per_query` = `retrieval_ms` + `pose_ms`. Coarse: the first stage (timed apart
+   as `first_stage_ms`, its shortlist's recall `first_stage_recall`), then its
+   shortlist matched (`topk_matching_ms`). The network is compiled before the timed
+   queries (one database image of each padding bucket). With `--sharded` the database
+   side is spread over every JAX device: exhaustive ranking by
+   `sharded_retrieval.retrieve` (the same shortlist; the kept images matched again by
+   `localize.Matcher` for their scores), the coarse first stage by
+   `sharded_retrieval.ShardedCoarseIndex`.
 
 The truth: a database image is truly co-visible with a query by the generator's own
 rule for a query's `topk` (`synthetic._choose_queries`): it shares a fraction of the
 query's observed 3D points (the generator's SfM observations) within the scene's
 `overlap_range`, ranked by the number shared (ties by name), the first `--shortlist`
-kept (`covisible_images`). `shortlist_recall` is the fraction of them in the shortlist,
-averaged over the queries (a query with none in the map is left out).
+kept (`covisible_images`). For real scenes the rule is the same with a share of 5-100 %
+of the query's observed points (`REAL_OVERLAP_RANGE`), the query's own image left out.
+`shortlist_recall` is the fraction of them in the shortlist, averaged over the queries
+(a query with none in the map is left out); a real query's pose is `right` within 5
+degrees and 5 % of its scene's camera spread (camera centres).
 
 Above `--max-matched` database images a query is not matched exhaustively (minutes per
 query): it is matched against an evenly strided sample of `--max-matched` of them, and
@@ -44,8 +57,14 @@ each batch is independent); `extrapolated` is then true and `shortlist_recall` a
 pose errors are None (the shortlist of a sample is not the map's). The map and its
 cache are still built whole, so the memory figures are measured.
 
-Per map size (JSON `map_results`): `map_size`, `ms_per_query`, `retrieval_ms`,
-`topk_matching_ms`, `pose_ms`, `shortlist_recall`, `covisible_per_query`,
+Coarse retrieval matches only its shortlist, so it is never extrapolated.
+
+Per map size (JSON `map_results`): `map_size`, `source`, `retrieval`,
+`coarse_shortlist`, `ms_per_query`, `retrieval_ms`, `first_stage_ms`,
+`topk_matching_ms`, `pose_ms`, `shortlist_recall`, `first_stage_recall`, `right`,
+`auc_5px` (real scenes: evaluate.py's AUC of the reprojection error of each query's own
+SfM matches under its pose, failures infinite),
+`index_mb` (the first stage's embeddings), `covisible_per_query`,
 `peak_rss_mb` (the worker process's peak, building included), `query_peak_rss_mb`
 (the peak while querying the warm map, where the kernel can reset the mark, else None),
 `cache_mb` (the cache's entries in memory), `cache_build_s`, `map_build_s`,
@@ -75,6 +94,7 @@ from a2gnn_jax import cli, localize, metrics, sharded_retrieval
 from a2gnn_jax.inference import coarse
 from a2gnn_jax.data import colmap
 from a2gnn_jax.data.batching import bucket_size
+from a2gnn_jax.data.samples import ground_truth_matches
 from a2gnn_jax.data import synthetic
 from a2gnn_jax.map.database import (DatabaseImage, LocalizationMap, colors_to_unit_range,
                                     database_image)
@@ -115,6 +135,9 @@ class MapBenchSettings:
       max_points: points per side at most (the recipe's `max_points`).
       sharded: rank with the database side spread over every JAX device
         (`sharded_retrieval`) instead of `localize.retrieve`.
+      queries_per_tile: queries drawn from one synthetic tile at most (None: all the
+        generator chose there, tile after tile; a tile's queries leave it few database
+        images to be co-visible with).
       real_scenes: a folder of real scenes (`<scene>/sparse[/0]`, `<scene>/images`): the
         map is all of them together and `map_size` is ignored (`build_real_map`).
     """
@@ -131,14 +154,13 @@ class MapBenchSettings:
     max_points: int = 1024
     sharded: bool = False
     real_scenes: Optional[str] = None
+    queries_per_tile: Optional[int] = None
 
     def __post_init__(self):
         check_retrieval(self.retrieval)
-        if self.sharded and self.retrieval != "exhaustive":
-            raise ValueError("map bench: --sharded ranks exhaustively (--retrieval exhaustive)")
         for name in ("map_size", "queries", "shortlist", "max_matched", "tile_images",
-                     "batch_size", "max_points", "coarse_shortlist"):
-            if getattr(self, name) < 1:
+                     "batch_size", "max_points", "coarse_shortlist", "queries_per_tile"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"map bench: {name}={getattr(self, name)} must be >= 1")
 
 
@@ -157,6 +179,11 @@ class BenchQuery:
         co-visible (the generator's range for a synthetic tile).
       tolerance: the translation error below which (with 5 degrees) a pose is right: 5 %
         of its scene's camera spread (None for synthetic tiles: metres are reported).
+      truth_pixels: (m, 2) keypoints in pixels of K, truth_xyz: (m, 3) their 3D points:
+        the query's ground-truth matches as evaluate.py finds them
+        (`samples.ground_truth_matches` on its observed points under its true pose),
+        whose mean reprojection error under the estimated pose gives the AUC@5px
+        (None for synthetic tiles).
     """
 
     query: localize.QueryImage
@@ -165,11 +192,14 @@ class BenchQuery:
     observed: np.ndarray
     overlap_range: tuple[float, float]
     tolerance: Optional[float] = None
+    truth_pixels: Optional[np.ndarray] = None
+    truth_xyz: Optional[np.ndarray] = None
 
 
 @dataclasses.dataclass
-class SyntheticCity:
-    """A map of synthetic tiles and queries held out of it.
+class BenchMap:
+    """A map (synthetic tiles, `build_city`, or real scenes, `build_real_map`) and its
+    queries.
 
     Attributes:
       localization_map: the map as `localize` reads one (database images sorted by name).
@@ -232,11 +262,13 @@ def _bench_query(scene, image_id, tile: int, overlap_range, max_points: int,
 
 
 def build_city(map_size: int, num_queries: int, tile_images: int = DEFAULT_TILE_IMAGES,
-               seed: int = 0, max_points: int = 1024) -> SyntheticCity:
+               seed: int = 0, max_points: int = 1024,
+               queries_per_tile: Optional[int] = None) -> BenchMap:
     """A map of `map_size` database images from synthetic tiles, and up to
     `num_queries` queries held out of it (the generator's queries of the first tiles,
-    in order; the database images are every other image of the tiles, in tile order,
-    the last tile cut at `map_size`)."""
+    in order, at most `queries_per_tile` of each (None: as many as it has); the
+    database images are every other image of the tiles, in tile order, the last tile cut
+    at `map_size`)."""
     rng = np.random.default_rng(seed)
     database: list[DatabaseImage] = []
     observed: dict[str, np.ndarray] = {}
@@ -247,7 +279,10 @@ def build_city(map_size: int, num_queries: int, tile_images: int = DEFAULT_TILE_
         scene = generated.scene
         query_ids = set()
         if len(queries) < num_queries:
-            for image_id in scene.query_ids[:num_queries - len(queries)]:
+            take = num_queries - len(queries)
+            if queries_per_tile is not None:
+                take = min(take, queries_per_tile)
+            for image_id in scene.query_ids[:take]:
                 queries.append(_bench_query(scene, image_id, tile,
                                             synthetic.SyntheticConfig().overlap_range,
                                             max_points, rng))
@@ -267,7 +302,7 @@ def build_city(map_size: int, num_queries: int, tile_images: int = DEFAULT_TILE_
     localization_map = LocalizationMap(name=f"synthetic city of {map_size} images",
                                        database=database, cameras={},
                                        detection=colmap.PrepareOptions())
-    return SyntheticCity(localization_map, observed, queries)
+    return BenchMap(localization_map, observed, queries)
 
 
 REAL_OVERLAP_RANGE = (0.05, 1.0)   # a real image co-visible with 5 % of a query's points
@@ -281,7 +316,7 @@ def _scene_model(scene_dir: pathlib.Path) -> Optional[pathlib.Path]:
 
 
 def build_real_map(root: str | pathlib.Path, queries_per_scene: int, max_points: int = 1024,
-                   seed: int = 0) -> SyntheticCity:
+                   seed: int = 0) -> BenchMap:
     """One map of every real scene under `root` (`<scene>/sparse[/0]` + `<scene>/images`,
     prepared in memory as `localize` prepares a COLMAP map), and queries that are map
     images left out of their own search (`QueryImage.map_name`: leave-one-out), the
@@ -327,15 +362,21 @@ def build_real_map(root: str | pathlib.Path, queries_per_scene: int, max_points:
                 pts2d=geometry.bearing_vectors_from_pixels(keypoints, K).astype(np.float32),
                 color2d=colors_to_unit_range(colors),
                 image_size=(int(record.width), int(record.height)))
-            queries.append(BenchQuery(query, np.asarray(record.R, np.float64),
-                                      np.asarray(record.t, np.float64),
-                                      np.asarray(record.observed_point_ids, np.int64) + offset,
-                                      REAL_OVERLAP_RANGE, 0.05 * spread))
+            observed_xyz = scene.point_xyz[scene.point_rows(
+                np.asarray(record.observed_point_ids, np.int64))]
+            index_2d, index_3d = ground_truth_matches(
+                np.asarray(record.keypoints, np.float64), observed_xyz, K, record.R, record.t)
+            queries.append(BenchQuery(
+                query, np.asarray(record.R, np.float64), np.asarray(record.t, np.float64),
+                np.asarray(record.observed_point_ids, np.int64) + offset, REAL_OVERLAP_RANGE,
+                0.05 * spread,
+                truth_pixels=np.asarray(record.keypoints, np.float64)[index_2d],
+                truth_xyz=observed_xyz[index_3d]))
     database.sort(key=lambda image: image.name)
     localization_map = LocalizationMap(name=f"{len(scene_dirs)} real scenes of {root}",
                                        database=database, cameras={},
                                        detection=colmap.PrepareOptions())
-    return SyntheticCity(localization_map, observed, queries)
+    return BenchMap(localization_map, observed, queries)
 
 
 # ----------------------------------------------------------------------------- the truth
@@ -443,7 +484,7 @@ class Search:
     index_mb: float = 0.0
 
 
-def exhaustive_search(city: SyntheticCity, matcher: localize.Matcher,
+def exhaustive_search(city: BenchMap, matcher: localize.Matcher,
                       settings: MapBenchSettings) -> Search:
     """`localize.retrieve` without pairs or prior poses over the city (or over a strided
     sample of `max_matched` of its images); with `settings.sharded`, ranked with the
@@ -467,14 +508,20 @@ def exhaustive_search(city: SyntheticCity, matcher: localize.Matcher,
                   max(sharded.bytes_per_device().values()) / 1e6)
 
 
-def coarse_search(city: SyntheticCity, matcher: localize.Matcher,
+def coarse_search(city: BenchMap, matcher: localize.Matcher,
                   settings: MapBenchSettings) -> Search:
     """`localize.retrieve` with the coarse first stage (`inference.coarse`): the
     `coarse_shortlist` best-scored images matched by the network, the `shortlist` with
     the most accepted matches kept. Its `first_stage` returns the coarse shortlist's
-    names (timed apart: the colour embedding and the scores of every image)."""
+    names (timed apart: the colour embedding and the scores of every image). With
+    `settings.sharded` the first stage's embeddings are spread over every device
+    (`sharded_retrieval.ShardedCoarseIndex`)."""
     localization_map = city.localization_map
     index = localize.coarse_index_of(localization_map)
+    devices, shard_mb = 1, None
+    if settings.sharded:
+        index = sharded_retrieval.ShardedCoarseIndex(index, sharded_retrieval.device_mesh())
+        devices, shard_mb = index.num_devices, max(index.bytes_per_device().values()) / 1e6
 
     def first_stage(query: localize.QueryImage) -> list[str]:
         kept = index.shortlist(coarse.colour_embedding(query.color2d), settings.coarse_shortlist,
@@ -484,13 +531,14 @@ def coarse_search(city: SyntheticCity, matcher: localize.Matcher,
     search = Search(lambda query: localize.retrieve(query, localization_map, None,
                                                     settings.shortlist, matcher, None, index,
                                                     settings.coarse_shortlist),
-                    min(settings.coarse_shortlist, len(localization_map.database)), False)
+                    min(settings.coarse_shortlist, len(localization_map.database)), False,
+                    devices, shard_mb)
     search.first_stage = first_stage
     search.index_mb = index.nbytes / 1e6
     return search
 
 
-def time_query(bench_query: BenchQuery, city: SyntheticCity, search: Search, recipe,
+def time_query(bench_query: BenchQuery, city: BenchMap, search: Search, recipe,
                shortlist_size: int) -> dict:
     """One query against the city: `search.retrieve` then `localize.solve_query`, each
     timed; the shortlist's recall and the pose's errors."""
@@ -531,6 +579,11 @@ def time_query(bench_query: BenchQuery, city: SyntheticCity, search: Search, rec
     result["first_stage_recall"] = (None if coarse_names is None
                                     else shortlist_recall(coarse_names, covisible))
     result["right"] = None
+    result["reprojection_px"] = None
+    if bench_query.truth_pixels is not None:
+        result["reprojection_px"] = (metrics.mean_reprojection_error_px(
+            bench_query.truth_pixels, bench_query.truth_xyz, query.K, solution.R, solution.t)
+            if solution.success else float("inf"))
     if solution.success:
         result["rotation_error_deg"] = float(metrics.rotation_error_deg(bench_query.R,
                                                                         solution.R))
@@ -575,7 +628,7 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
                               settings.seed)
     else:
         city = build_city(settings.map_size, settings.queries, settings.tile_images,
-                          settings.seed, recipe.max_points)
+                          settings.seed, recipe.max_points, settings.queries_per_tile)
     map_build_s = time.perf_counter() - start
     if not city.queries:
         raise RuntimeError("map bench: no query in the map's first tiles")
@@ -603,6 +656,8 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
     retrieval = [entry["retrieval_ms"] for entry in per_query]
     pose = [entry["pose_ms"] for entry in per_query]
     rights = [entry["right"] for entry in per_query if entry.get("right") is not None]
+    reprojection = [entry["reprojection_px"] for entry in per_query
+                    if entry.get("reprojection_px") is not None]
     return {
         "map_size": len(city.localization_map.database),
         "source": settings.real_scenes or "synthetic",
@@ -620,6 +675,8 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
         "shortlist_recall": _mean(entry["recall"] for entry in per_query),
         "first_stage_recall": _mean(entry.get("first_stage_recall") for entry in per_query),
         "right": sum(rights) if rights else None,
+        "auc_5px": (float(metrics.reprojection_auc(reprojection, (5.0,))[0]) if reprojection
+                    else None),
         "index_mb": search.index_mb,
         "covisible_per_query": _mean(None if entry["covisible"] is None
                                      else len(entry["covisible"]) for entry in per_query),
@@ -672,7 +729,8 @@ def format_result(result: dict) -> str:
     if result["retrieval"] == "coarse":
         variant += (f" (first stage {figure(result['first_stage_ms'], '.1f')} ms, recall "
                     f"{figure(result['first_stage_recall'])} in its {result['coarse_shortlist']})")
-    right = "" if result.get("right") is None else f" ({result['right']} right)"
+    right = "" if result.get("right") is None else (
+        f" ({result['right']} right, AUC@5px {result['auc_5px']:.1f})")
     return (f"map D={result['map_size']:>6} {result['retrieval']}{variant}: "
             f"{result['ms_per_query']:10.1f} ms/query (retrieval {result['retrieval_ms']:.1f}, "
             f"pose {result['pose_ms']:.1f}; {result['ms_per_matched_image']:.1f} ms per "
@@ -695,7 +753,8 @@ def run_map_sizes(args: argparse.Namespace, model_spec: dict) -> int:
                                     max_matched=args.max_matched, seed=args.seed,
                                     batch_size=args.batch_size, sharded=args.sharded,
                                     real_scenes=None if args.real_scenes is None
-                                    else str(args.real_scenes))
+                                    else str(args.real_scenes),
+                                    queries_per_tile=args.queries_per_tile)
         results.append(run_worker(settings, model_spec))
         print(format_result(results[-1]), flush=True)
         if args.json is not None:      # after every size: a later failure keeps these

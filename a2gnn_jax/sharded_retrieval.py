@@ -22,6 +22,9 @@ images: a small share of a large map's work). On one device the counts are those
 bucket here, to its batch's largest there); on n devices they are the one-device
 counts exactly, the same per-device program on fewer images
 (`tests/test_bench_maps.py`).
+
+`ShardedCoarseIndex` spreads the coarse first stage the same way (`inference.coarse`:
+one colour embedding per image, sharded on the images axis; the (D,) scores come back).
 """
 from __future__ import annotations
 
@@ -36,6 +39,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from a2gnn_jax import localize
 from a2gnn_jax.data.batching import bucket_size
 from a2gnn_jax.evaluation.matchers import match_with_rolls
+from a2gnn_jax.inference import coarse
 from a2gnn_jax.inference import database_cache as database_cache_lib
 from a2gnn_jax.map.database import DatabaseImage
 from a2gnn_jax.network import model as model_lib
@@ -210,3 +214,47 @@ def retrieve(query: localize.QueryImage, sharded: ShardedDatabase, topk: int,
     order = sorted(candidates, key=lambda i: (-counts[i], sharded.database[i].name))
     kept = [sharded.database[i] for i in order[:topk]]
     return kept, matcher(query, kept)
+
+
+class ShardedCoarseIndex:
+    """The coarse first stage's index (`inference.coarse.CoarseIndex`) spread over a
+    1-D mesh: the (D, E) embeddings padded to a multiple of the devices and sharded on
+    the images axis, each device scoring its own images in one compiled matrix product;
+    only the (D,) scores come back. `shortlist` ranks them as `CoarseIndex.shortlist`
+    does (the same images: the scores are the same products). It stands in for the
+    `CoarseIndex` of `localize.retrieve` (`names`, `shortlist`)."""
+
+    def __init__(self, index: coarse.CoarseIndex, mesh: Mesh):
+        self.index = index
+        self.mesh = mesh
+        self.num_devices = mesh.devices.size
+        count = len(index.names)
+        padded = -(-max(count, 1) // self.num_devices) * self.num_devices
+        embeddings = np.zeros((padded, coarse.EMBEDDING_SIZE), np.float32)
+        embeddings[:count] = index.embeddings
+        self.embeddings = jax.device_put(embeddings,
+                                         NamedSharding(mesh, PartitionSpec(DEVICE_AXIS)))
+        self._replicated = NamedSharding(mesh, PartitionSpec())
+        self._scores = jax.jit(lambda table, query: table @ query,
+                               out_shardings=NamedSharding(mesh, PartitionSpec(DEVICE_AXIS)))
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.index.names
+
+    @property
+    def nbytes(self) -> int:
+        return self.index.nbytes
+
+    def bytes_per_device(self) -> dict[str, int]:
+        return {str(shard.device): int(shard.data.nbytes)
+                for shard in self.embeddings.addressable_shards}
+
+    def scores(self, query_embedding: np.ndarray) -> np.ndarray:
+        """(D,) float32 scores of every database image."""
+        query = jax.device_put(np.asarray(query_embedding, np.float32), self._replicated)
+        return np.asarray(self._scores(self.embeddings, query))[:len(self.index.names)]
+
+    def shortlist(self, query_embedding: np.ndarray, k: int,
+                  exclude: Optional[Sequence[str]] = None) -> list[int]:
+        return coarse.rank_scores(self.scores(query_embedding), self.index.names, k, exclude)

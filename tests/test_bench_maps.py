@@ -129,7 +129,7 @@ def small_network(city):
 
 def test_shortlist_is_the_per_image_ranking_and_localize_retrieve(city, small_network, tmp_path):
     params, config, recipe = small_network
-    small = bench_maps.SyntheticCity(
+    small = bench_maps.BenchMap(
         localization_map=localize.LocalizationMap(
             name="ten", database=city.localization_map.database[:10], cameras={},
             detection=city.localization_map.detection),
@@ -186,8 +186,6 @@ def test_unknown_retrieval_is_refused(capsys):
         ["exhaustive", "coarse"]
     with pytest.raises(ValueError, match="expected one of exhaustive, coarse"):
         bench_maps.MapBenchSettings(map_size=10, retrieval="global")
-    with pytest.raises(ValueError, match="--sharded ranks exhaustively"):
-        bench_maps.MapBenchSettings(map_size=10, retrieval="coarse", sharded=True)
     assert bench.main(["--map-sizes", "10", "--retrieval", "global"]) == 2
     assert "expected one of" in capsys.readouterr().err
     assert bench.main(["--retrieval", "exhaustive"]) == 2
@@ -242,6 +240,11 @@ def test_real_map_joins_scenes_with_disjoint_points_and_leave_one_out_queries(
         query = bench_query.query
         assert query.map_name == query.name and query.name in real.observed
         assert bench_query.tolerance > 0 and len(query.pts2d) <= 256
+        # its own SfM matches project onto their keypoints under its true pose
+        projected = geometry.project_to_pixels(bench_query.truth_xyz, query.K, bench_query.R,
+                                               bench_query.t)
+        assert len(projected) >= 10
+        assert np.median(np.linalg.norm(projected - bench_query.truth_pixels, axis=1)) < 2.0
         scene = query.name.split("/")[0]
         assert set(bench_query.observed.tolist()) <= ids[scene] | set(
             real.observed[query.name].tolist())

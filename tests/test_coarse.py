@@ -2,7 +2,11 @@
 the colour embedding against a brute-force histogram, the shortlist against a sorted
 brute-force ranking, the recipe's retrieval fields, and `localize.retrieve` matching only
 the shortlist."""
+import json
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -132,3 +136,35 @@ def test_localize_retrieve_matches_only_the_coarse_shortlist():
     other = coarse.CoarseIndex.of_images(["x"], [np.zeros((3, 3))])
     with pytest.raises(ValueError, match="not of this map"):
         localize.retrieve(query, localization_map, None, 2, matcher, coarse_index=other)
+
+
+SHARDED_COARSE_SCRIPT = """
+import json, sys
+import jax, numpy as np
+from a2gnn_jax import sharded_retrieval
+from a2gnn_jax.inference import coarse
+rng = np.random.default_rng(6)
+names = [f"img{i}" for i in range(11)]                  # not a multiple of 2 devices
+index = coarse.CoarseIndex.of_images(names, [rng.uniform(-1, 1, (40, 3)) for _ in names])
+sharded = sharded_retrieval.ShardedCoarseIndex(index, sharded_retrieval.device_mesh())
+query = coarse.colour_embedding(rng.uniform(-1, 1, (60, 3)))
+print(json.dumps({"devices": sharded.num_devices,
+                  "per_device": sorted(sharded.bytes_per_device().values()),
+                  "scores": sharded.scores(query).tolist(),
+                  "one": index.scores(query).tolist(),
+                  "sharded": sharded.shortlist(query, 5, exclude={"img3"}),
+                  "single": index.shortlist(query, 5, exclude={"img3"})}))
+"""
+
+
+def test_sharded_coarse_index_on_two_devices_gives_the_one_device_shortlist():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    completed = subprocess.run([sys.executable, "-c", SHARDED_COARSE_SCRIPT], env=env,
+                               capture_output=True, text=True, timeout=300)
+    assert completed.returncode == 0, completed.stderr
+    result = json.loads(completed.stdout.strip().splitlines()[-1])
+    assert result["devices"] == 2
+    assert result["per_device"] == [6 * coarse.EMBEDDING_SIZE * 4] * 2   # 12 rows, 6 each
+    np.testing.assert_allclose(result["scores"], result["one"], rtol=1e-6)
+    assert result["sharded"] == result["single"] and 3 not in result["sharded"]

@@ -104,13 +104,19 @@ class CoarseIndex:
 
     def shortlist(self, query_embedding: np.ndarray, k: int,
                   exclude: Optional[Collection[str]] = None) -> list[int]:
-        """Indices into `names` of the `k` best-scored images, best first (ties by map
-        order); images named in `exclude` are never among them."""
-        if k < 1:
-            raise ValueError(f"coarse shortlist: k={k} must be >= 1")
-        scores = self.scores(query_embedding).astype(np.float64)
-        if exclude:
-            excluded = set(exclude)
-            scores[[i for i, name in enumerate(self.names) if name in excluded]] = -np.inf
-        order = np.argsort(-scores, kind="stable")
-        return [int(i) for i in order[:k] if np.isfinite(scores[i])]
+        """Indices into `names` of the `k` best-scored images (`rank_scores`)."""
+        return rank_scores(self.scores(query_embedding), self.names, k, exclude)
+
+
+def rank_scores(scores: np.ndarray, names: Sequence[str], k: int,
+                exclude: Optional[Collection[str]] = None) -> list[int]:
+    """Indices of the `k` highest of the (D,) `scores`, best first (ties by index);
+    images named in `exclude` are never among them."""
+    if k < 1:
+        raise ValueError(f"coarse shortlist: k={k} must be >= 1")
+    scores = np.asarray(scores, np.float64).copy()
+    if exclude:
+        excluded = set(exclude)
+        scores[[i for i, name in enumerate(names) if name in excluded]] = -np.inf
+    order = np.argsort(-scores, kind="stable")
+    return [int(i) for i in order[:k] if np.isfinite(scores[i])]
