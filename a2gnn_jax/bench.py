@@ -72,6 +72,7 @@ from a2gnn_jax.config import (COMPUTE_DTYPES, ConfigError, ModelConfig, apply_ov
                               from_dict, load_yaml, to_dict)
 from a2gnn_jax import cli
 from a2gnn_jax.cli import positive_int
+from a2gnn_jax.inference import recipe as recipe_lib
 
 # Worker subprocesses print their result as one line with this prefix on stdout.
 RESULT_PREFIX = "BENCH_RESULT "
@@ -583,8 +584,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="how the shortlist is found: 'exhaustive' (every database image "
                            "matched, the default) or 'coarse' (the colour first stage keeps "
                            "--coarse-shortlist for the network: a2gnn_jax/inference/coarse.py)")
-    maps.add_argument("--coarse-shortlist", type=positive_int, default=30,
-                      help="images the coarse first stage keeps (default: %(default)s)")
+    maps.add_argument("--coarse-shortlist", type=positive_int,
+                      default=recipe_lib.DEFAULT_COARSE_SHORTLIST,
+                      help="images the coarse first stage keeps (default: %(default)s, the "
+                           "recipe's)")
     maps.add_argument("--map-queries", type=positive_int, default=3,
                       help="queries timed per map size, or per scene with --real-scenes "
                            "(default: %(default)s)")

@@ -1,7 +1,7 @@
 """The cost of a query against a map of D database images (`bench --map-sizes`).
 
     python -m a2gnn_jax.bench --map-sizes 10 100 1000 [10000] --json OUT
-                              [--retrieval exhaustive|coarse] [--coarse-shortlist 30]
+                              [--retrieval exhaustive|coarse] [--coarse-shortlist 10]
                               [--map-queries 3] [--shortlist 10] [--max-matched 2000]
                               [--checkpoint CKPT] [--batch-size 8] [--sharded]
     python -m a2gnn_jax.bench --real-scenes DATA --map-queries 2 --retrieval coarse ...
@@ -92,6 +92,7 @@ import numpy as np
 
 from a2gnn_jax import cli, localize, metrics, sharded_retrieval
 from a2gnn_jax.inference import coarse
+from a2gnn_jax.inference.recipe import DEFAULT_COARSE_SHORTLIST
 from a2gnn_jax.data import colmap
 from a2gnn_jax.data.batching import bucket_size
 from a2gnn_jax.data.samples import ground_truth_matches
@@ -146,7 +147,7 @@ class MapBenchSettings:
     queries: int = DEFAULT_QUERIES
     shortlist: int = 10
     retrieval: str = "exhaustive"
-    coarse_shortlist: int = 30
+    coarse_shortlist: int = DEFAULT_COARSE_SHORTLIST
     max_matched: int = DEFAULT_MAX_MATCHED
     tile_images: int = DEFAULT_TILE_IMAGES
     seed: int = 0
@@ -240,21 +241,28 @@ def _moved_database_image(image: DatabaseImage, tile: int) -> DatabaseImage:
         xyz=(image.xyz + tile_offset(tile)).astype(np.float32))
 
 
-def _bench_query(scene, image_id, tile: int, overlap_range, max_points: int,
-                 rng: np.random.Generator) -> BenchQuery:
-    """A scene image as a query: its keypoints (subsampled to `max_points` as
-    `localize.prepare_query` does), true K, pose moved with its tile."""
-    record = scene.images[image_id]
+def _query_image(record, name: str, map_name: Optional[str], intrinsics: str,
+                 max_points: int, rng: np.random.Generator) -> localize.QueryImage:
+    """A scene image's keypoints as a query (subsampled to `max_points` as
+    `localize.prepare_query` does), under its true K."""
     keypoints, colors = np.asarray(record.keypoints), np.asarray(record.colors)
     if len(keypoints) > max_points:
         keep = np.sort(rng.choice(len(keypoints), max_points, replace=False))
         keypoints, colors = keypoints[keep], colors[keep]
     K = np.asarray(record.K, np.float64)
-    query = localize.QueryImage(
-        name=f"tile{tile:05d}/{record.name}", map_name=None, K=K, intrinsics="true K",
+    return localize.QueryImage(
+        name=name, map_name=map_name, K=K, intrinsics=intrinsics,
         pts2d=geometry.bearing_vectors_from_pixels(keypoints, K).astype(np.float32),
         color2d=colors_to_unit_range(colors),
         image_size=(int(record.width), int(record.height)))
+
+
+def _bench_query(scene, image_id, tile: int, overlap_range, max_points: int,
+                 rng: np.random.Generator) -> BenchQuery:
+    """A scene image as a query: its keypoints, true K, pose moved with its tile."""
+    record = scene.images[image_id]
+    query = _query_image(record, f"tile{tile:05d}/{record.name}", None, "true K", max_points,
+                         rng)
     R = np.asarray(record.R, np.float64)
     t = np.asarray(record.t, np.float64) - R @ tile_offset(tile)
     observed = np.asarray(record.observed_point_ids, np.int64) + tile * POINT_ID_STRIDE
@@ -352,16 +360,8 @@ def build_real_map(root: str | pathlib.Path, queries_per_scene: int, max_points:
                 observed[name] = np.asarray(record.observed_point_ids, np.int64) + offset
             if position not in picks:
                 continue
-            keypoints, colors = np.asarray(record.keypoints), np.asarray(record.colors)
-            if len(keypoints) > max_points:
-                keep = np.sort(rng.choice(len(keypoints), max_points, replace=False))
-                keypoints, colors = keypoints[keep], colors[keep]
-            K = np.asarray(record.K, np.float64)
-            query = localize.QueryImage(
-                name=name, map_name=name, K=K, intrinsics="map",
-                pts2d=geometry.bearing_vectors_from_pixels(keypoints, K).astype(np.float32),
-                color2d=colors_to_unit_range(colors),
-                image_size=(int(record.width), int(record.height)))
+            query = _query_image(record, name, name, "map", max_points, rng)
+            K = query.K
             observed_xyz = scene.point_xyz[scene.point_rows(
                 np.asarray(record.observed_point_ids, np.int64))]
             index_2d, index_3d = ground_truth_matches(

@@ -39,7 +39,7 @@ Per query:
    candidates matched and the `--topk` with the most accepted matches kept (the
    matcher's own score ranks them: no descriptor). The candidates are every database
    image (`--retrieval exhaustive`, maps of up to 200 images by default) or the
-   `--coarse-shortlist` (30) a colour first stage scores best (`--retrieval coarse`,
+   `--coarse-shortlist` (10) a colour first stage scores best (`--retrieval coarse`,
    larger maps: `inference.coarse`, a histogram of point colours per image);
 4. each database image matched on its own, then the one solve path of evaluate.py
    (`inference.solve`) under the test-time recipe (`--recipe`, default `default`:
@@ -115,7 +115,7 @@ from a2gnn_jax.map.database import (MIN_POINTS, DatabaseImage, LocalizationMap,
 from a2gnn_jax.map.retrieval import rank_by_prior_pose
 from a2gnn_jax.inference import focal as focal_lib
 from a2gnn_jax.inference import solve
-from a2gnn_jax.inference.recipe import InferenceRecipe
+from a2gnn_jax.inference.recipe import DEFAULT_COARSE_SHORTLIST, InferenceRecipe
 
 DEFAULT_RECIPE = "default"   # `inference.recipe.RECIPES`: top-10, merge mutual, LO-RANSAC, refined
 DEFAULT_BATCH_SIZE = 8
@@ -420,7 +420,8 @@ def retrieve(query: QueryImage, localization_map: LocalizationMap,
              pairs: Optional[dict[str, list[str]]], topk: int, matcher: Matcher,
              prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None,
              coarse_index: Optional[coarse.CoarseIndex] = None,
-             coarse_shortlist: int = 30) -> tuple[list[DatabaseImage], list[np.ndarray]]:
+             coarse_shortlist: int = DEFAULT_COARSE_SHORTLIST
+             ) -> tuple[list[DatabaseImage], list[np.ndarray]]:
     """The query's database images (at most `topk`) and their accepted matches' scores
     (`Matcher`: (n_i, M), > 0 where accepted).
 
@@ -918,8 +919,9 @@ def run(args: argparse.Namespace) -> int:
         size = len(localization_map.database)
         if recipe.retrieval_for(size) == "coarse":
             coarse_index = coarse_index_of(localization_map)
-            print(f"retrieval: coarse (colour first stage; the network ranks its "
-                  f"{min(recipe.coarse_shortlist, size)} best of {size} database images)")
+            print(f"retrieval: coarse (the network matches the "
+                  f"{min(recipe.coarse_shortlist, size)} of the {size} database images whose "
+                  f"colours are closest to each query's; --retrieval exhaustive matches all)")
         else:
             print(f"retrieval: exhaustive (the network matches all {size} database images; "
                   f"--retrieval coarse shortlists them first)")

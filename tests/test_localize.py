@@ -28,6 +28,7 @@ import pycolmap
 import pytest
 
 from a2gnn_jax import evaluation, localize, metrics
+from a2gnn_jax.inference import coarse
 from a2gnn_jax.inference import pose as pose_lib
 from a2gnn_jax.convert import load_any_checkpoint
 from a2gnn_jax.data import colmap, gomatch_format
@@ -230,6 +231,31 @@ def test_without_pairs_keeps_the_images_with_most_accepted_matches(subset, colma
     best = sorted(counts, key=lambda name: (-counts[name], name))[:2]
     assert list(result.database) == best
     assert query.name not in result.database
+
+
+def test_cli_retrieval_coarse_matches_only_the_colour_shortlist(subset, colmap_map, fox_dir,
+                                                                checkpoint, tmp_path, capsys):
+    name = subset["queries"][0]
+    out = tmp_path / "poses.txt"
+    code = localize.main([
+        "--map", str(fox_dir / "sparse/0"), "--map-images", str(subset["image_dir"]),
+        "--queries", str(subset["image_dir"] / name), "--checkpoint", str(checkpoint[0]),
+        "--out", str(out), "--topk", "2", "--retrieval", "coarse", "--coarse-shortlist", "2",
+        "--max-keypoints", str(MAX_KEYPOINTS), "--batch-size", str(BATCH_SIZE),
+        "--match-threshold", str(MATCH_THRESHOLD), "--min-inliers", "1",
+        "--no-database-cache"])
+    assert code in (0, 1)
+    assert "retrieval: coarse" in capsys.readouterr().out
+    recipe = json.loads(localize.recipe_path(out).read_text())
+    assert (recipe["retrieval"], recipe["coarse_shortlist"]) == ("coarse", 2)
+    # the pose rests on images of the colour first stage's 2 best (brute force) only
+    query = localize.prepare_query(subset["image_dir"] / name, colmap_map)
+    query_hist = coarse.colour_embedding(query.color2d).astype(np.float64)
+    others = [image for image in colmap_map.database if image.name != query.name]
+    closest = sorted(others, key=lambda image: -float(
+        coarse.colour_embedding(image.color3d) @ query_hist))[:2]
+    used = read_status(localize.status_path(out))[name]["database"]
+    assert set(filter(None, used.split(","))) <= {image.name for image in closest}
 
 
 class GroundTruthMatcher:

@@ -3,7 +3,8 @@
 Without `--pairs` or a prior pose, `localize` must find the database images a query sees.
 Matching it against every database image costs ~80 ms an image on 2 CPU cores
 (docs/benchmarks.md, "Map size"), so above a few hundred images a cheaper first stage
-ranks them and only its shortlist is matched by the network (`localize.retrieve`).
+ranks them and only its shortlist is matched by the network (`localize.retrieve`;
+`recipe.retrieval`, `recipe.coarse_shortlist`).
 
 The first stage compares colour distributions, the one appearance cue a descriptor-free
 map keeps: each image is summarised by the histogram of its points' colours in an
@@ -14,15 +15,16 @@ of the normalised histogram (216 floats, unit L2 norm) makes the dot product of 
 embeddings their Bhattacharyya coefficient; every database image is scored by one
 matrix product and the `shortlist` best are kept (ties by map order).
 
-What it is worth, measured (docs/benchmarks.md, "Coarse retrieval"): on a map of the 15
-shared real scenes it keeps about half of a query's 10 most co-visible images in its
-first 10 and two thirds in its first 20; on synthetic plazas drawn from one generator
-(one façade palette) it is barely better than chance. It finds the right *scene* far
-better than the right *images*, which is why its shortlist is longer than the network's
-top-k and the network ranks it.
+What it is worth, measured (docs/benchmarks.md, "Coarse retrieval"): on one map of the
+15 shared real scenes (375 images, 90 leave-one-out queries) its first 10 hold half of
+a query's 10 most co-visible images (its first 30, three quarters), and the network on
+those 10 localises as many queries as on all 375, in 0.8 s a query instead of ~30 s.
+On synthetic plazas drawn from one generator (one façade palette) it tells the plazas
+apart barely better than chance at 10,000 images. It finds the right *scene* more often
+than the right *images* of it.
 
     index = CoarseIndex.of_images(names, colours)       # once per map
-    order = index.shortlist(colour_embedding(query_colours), k=30, exclude={"img.jpg"})
+    order = index.shortlist(colour_embedding(query_colours), k=10, exclude={"img.jpg"})
 """
 from __future__ import annotations
 

@@ -40,7 +40,7 @@ MIN_PRUNE_KEEP = 10        # model.MIN_POINTS_PER_SIDE: a pruned pass needs that
 MAX_QUERY_ROLLS = 12       # network passes per query at most (each costs a query-side pass)
 RETRIEVALS = ("auto", "exhaustive", "coarse")
 COARSE_ABOVE = 200         # "auto": the coarse first stage for maps of more database images
-DEFAULT_COARSE_SHORTLIST = 30
+DEFAULT_COARSE_SHORTLIST = 10   # the default top-k: the colour order is kept as it is
 
 
 def check_query_rolls(rolls_deg) -> tuple[float, ...]:
