@@ -91,7 +91,6 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from a2gnn_jax import cli, localize, metrics, sharded_retrieval
-from a2gnn_jax.inference import coarse
 from a2gnn_jax.inference.recipe import DEFAULT_COARSE_SHORTLIST
 from a2gnn_jax.data import colmap
 from a2gnn_jax.data.batching import bucket_size
@@ -524,18 +523,14 @@ def coarse_search(city: BenchMap, matcher: localize.Matcher,
         devices, shard_mb = index.num_devices, max(index.bytes_per_device().values()) / 1e6
 
     def first_stage(query: localize.QueryImage) -> list[str]:
-        kept = index.shortlist(coarse.colour_embedding(query.color2d), settings.coarse_shortlist,
-                               exclude={query.map_name} if query.map_name else None)
-        return [index.names[i] for i in kept]
+        return [index.names[i]
+                for i in localize.coarse_candidates(query, index, settings.coarse_shortlist)]
 
-    search = Search(lambda query: localize.retrieve(query, localization_map, None,
-                                                    settings.shortlist, matcher, None, index,
-                                                    settings.coarse_shortlist),
-                    min(settings.coarse_shortlist, len(localization_map.database)), False,
-                    devices, shard_mb)
-    search.first_stage = first_stage
-    search.index_mb = index.nbytes / 1e6
-    return search
+    return Search(lambda query: localize.retrieve(query, localization_map, None,
+                                                  settings.shortlist, matcher, None, index,
+                                                  settings.coarse_shortlist),
+                  min(settings.coarse_shortlist, len(localization_map.database)), False,
+                  devices, shard_mb, first_stage=first_stage, index_mb=index.nbytes / 1e6)
 
 
 def time_query(bench_query: BenchQuery, city: BenchMap, search: Search, recipe,
@@ -745,9 +740,10 @@ def run_map_sizes(args: argparse.Namespace, model_spec: dict) -> int:
     """`bench --map-sizes`: one worker per map size, smallest first; `--json` gets
     {"map_results": [...]}; the last line is `bench: map_size=<largest> ms_per_query=<x>`."""
     results = []
-    sizes = [0] if args.real_scenes is not None else sorted(set(args.map_sizes))
+    # A real-scene map's size is its scenes' (map_size is not read for it).
+    sizes = [1] if args.real_scenes is not None else sorted(set(args.map_sizes))
     for map_size in sizes:
-        settings = MapBenchSettings(map_size=max(map_size, 1), queries=args.map_queries,
+        settings = MapBenchSettings(map_size=map_size, queries=args.map_queries,
                                     shortlist=args.shortlist, retrieval=args.retrieval,
                                     coarse_shortlist=args.coarse_shortlist,
                                     max_matched=args.max_matched, seed=args.seed,

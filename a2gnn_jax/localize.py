@@ -416,6 +416,13 @@ def coarse_index_of(localization_map: LocalizationMap) -> coarse.CoarseIndex:
                                         [image.color3d for image in localization_map.database])
 
 
+def coarse_candidates(query: QueryImage, coarse_index: coarse.CoarseIndex, k: int) -> list[int]:
+    """Indices into the index's images (the map's database, in order) of the `k` whose
+    colours are closest to the query's keypoints' (never the query's own map image)."""
+    return coarse_index.shortlist(coarse.colour_embedding(query.color2d), k,
+                                  exclude={query.map_name} if query.map_name else None)
+
+
 def retrieve(query: QueryImage, localization_map: LocalizationMap,
              pairs: Optional[dict[str, list[str]]], topk: int, matcher: Matcher,
              prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None,
@@ -472,9 +479,8 @@ def retrieve(query: QueryImage, localization_map: LocalizationMap,
     if coarse_index is not None:
         if coarse_index.names != tuple(image.name for image in localization_map.database):
             raise ValueError("coarse retrieval: the index is not of this map's database images")
-        kept = coarse_index.shortlist(coarse.colour_embedding(query.color2d), coarse_shortlist,
-                                      exclude={query.map_name} if query.map_name else None)
-        candidates = [localization_map.database[i] for i in kept]
+        candidates = [localization_map.database[i]
+                      for i in coarse_candidates(query, coarse_index, coarse_shortlist)]
     scores = matcher(query, candidates)
     counts = [int((image_scores > 0).sum()) for image_scores in scores]
     order = sorted(range(len(candidates)), key=lambda i: (-counts[i], candidates[i].name))
