@@ -423,6 +423,36 @@ def coarse_candidates(query: QueryImage, coarse_index: coarse.CoarseIndex, k: in
                                   exclude={query.map_name} if query.map_name else None)
 
 
+def first_stage(recipe: InferenceRecipe, localization_map: LocalizationMap
+                ) -> Optional[coarse.CoarseIndex]:
+    """The coarse index `retrieve` shortlists with for this map, or None to match every
+    database image (`recipe.retrieval_for` the map's size). A map whose images' colours do
+    not spread (`coarse.MIN_SPREAD`) is matched exhaustively under `auto` and keeps the
+    asked-for coarse stage otherwise, with a warning either way. Says which on stdout."""
+    size = len(localization_map.database)
+    index = None
+    if recipe.retrieval_for(size) == "coarse":
+        index = coarse_index_of(localization_map)
+        if index.spread < coarse.MIN_SPREAD:
+            fallback = recipe.retrieval == "auto"
+            print(f"warning: the map's images all have nearly the same colours (spread "
+                  f"{index.spread:.3f} < {coarse.MIN_SPREAD}), so the coarse first stage "
+                  f"cannot rank them; "
+                  + ("matching all of them instead" if fallback else
+                     "--retrieval coarse keeps its shortlist (mostly in map order)"),
+                  file=sys.stderr)
+            if fallback:
+                index = None
+    if index is not None:
+        print(f"retrieval: coarse (the network matches the {min(recipe.coarse_shortlist, size)}"
+              f" of the {size} database images whose colours are closest to each query's; "
+              f"--retrieval exhaustive matches all)")
+    else:
+        print(f"retrieval: exhaustive (the network matches all {size} database images; "
+              f"--retrieval coarse shortlists them first)")
+    return index
+
+
 def retrieve(query: QueryImage, localization_map: LocalizationMap,
              pairs: Optional[dict[str, list[str]]], topk: int, matcher: Matcher,
              prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None,
@@ -922,15 +952,7 @@ def run(args: argparse.Namespace) -> int:
     matcher = Matcher(params, config, recipe, args.batch_size, database_cache=cache)
     coarse_index = None
     if pairs is None and prior_poses is None:
-        size = len(localization_map.database)
-        if recipe.retrieval_for(size) == "coarse":
-            coarse_index = coarse_index_of(localization_map)
-            print(f"retrieval: coarse (the network matches the "
-                  f"{min(recipe.coarse_shortlist, size)} of the {size} database images whose "
-                  f"colours are closest to each query's; --retrieval exhaustive matches all)")
-        else:
-            print(f"retrieval: exhaustive (the network matches all {size} database images; "
-                  f"--retrieval coarse shortlists them first)")
+        coarse_index = first_stage(recipe, localization_map)
     written = write_recipe(out, recipe)
     print(f"recipe {recipe.name}: {written}")
     results = []

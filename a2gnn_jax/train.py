@@ -51,6 +51,10 @@ def main(argv=None) -> int:
     parser.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[],
                         metavar="KEY=VALUE", help="dotted overrides, e.g. train.steps=2000")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--validate-start", action="store_true",
+                        help="a fresh run first validates the parameters it starts from "
+                             "(train.init_from) as step 0, so its best checkpoint is never "
+                             "worse than its start")
     launch = parser.add_argument_group("multi-process training")
     launch.add_argument("--coordinator", metavar="HOST:PORT", type=coordinator_address,
                         help="address of process 0's coordination service")
@@ -68,7 +72,8 @@ def main(argv=None) -> int:
         initialize_distributed(args.coordinator, args.num_processes, args.process_id,
                                timeout_s=args.distributed_timeout)
     result = train_from_files(args.config, args.workdir, args.overrides,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress,
+                              validate_start=args.validate_start)
     print(f"trained to step {result.step}; best step {result.best_step} "
           f"({result.best_metric}); parameters in {result.params_dir}")
     return 0

@@ -138,6 +138,37 @@ def test_localize_retrieve_matches_only_the_coarse_shortlist():
         localize.retrieve(query, localization_map, None, 2, matcher, coarse_index=other)
 
 
+def test_spread_is_zero_for_alike_images_and_the_hellinger_distance_otherwise():
+    grey = np.full((30, 3), 0.2)
+    alike = coarse.CoarseIndex.of_images(["a", "b", "c"], [grey, grey, grey[:5]])
+    assert alike.spread == pytest.approx(0.0, abs=1e-6)
+    # two images of one colour each in different bins: their normalised mean is
+    # (e1 + e2) / sqrt(2), each one's Hellinger distance to it sqrt(1 - 1 / sqrt(2))
+    red, blue = np.tile([0.9, -0.9, -0.9], (10, 1)), np.tile([-0.9, -0.9, 0.9], (10, 1))
+    apart = coarse.CoarseIndex.of_images(["r", "b", "empty"], [red, blue, np.zeros((0, 3))])
+    assert apart.spread == pytest.approx(math.sqrt(1 - 1 / math.sqrt(2)), rel=1e-6)
+    assert coarse.CoarseIndex.of_images(["one"], [red]).spread == 0.0
+
+
+@pytest.mark.parametrize("retrieval,grey,expected", [
+    ("auto", False, "coarse"), ("auto", True, "exhaustive"),
+    ("coarse", True, "coarse"), ("exhaustive", False, "exhaustive")])
+def test_first_stage_falls_back_to_exhaustive_on_a_map_without_colour_spread(
+        retrieval, grey, expected, capsys):
+    rng = np.random.default_rng(8)
+    size = COARSE_ABOVE + 1
+    database = [_image(f"db{i}", np.full((20, 3), 0.3) if grey
+                       else np.clip(rng.uniform(-1, 1, 3) + 0.05 * rng.normal(size=(20, 3)),
+                                    -1, 1)) for i in range(size)]
+    localization_map = LocalizationMap(name="m", database=database, cameras={},
+                                       detection=None)
+    index = localize.first_stage(get_recipe("default", retrieval=retrieval), localization_map)
+    out, err = capsys.readouterr()
+    assert (index is not None) == (expected == "coarse")
+    assert f"retrieval: {expected}" in out
+    assert ("nearly the same colours" in err) == grey
+
+
 SHARDED_COARSE_SCRIPT = """
 import json, sys
 import jax, numpy as np

@@ -39,6 +39,9 @@ BINS = (6, 6, 6)
 RANGES = ((-1.5, 1.5), (-2.5, 2.5), (-3.0, 0.5))
 EMBEDDING_SIZE = int(np.prod(BINS))
 COLOUR_FLOOR = 1e-2     # added to colours in [0, 1] before the log (black stays finite)
+# Below this `CoarseIndex.spread` the images' colours are too alike to rank them (a map of
+# one grey value, or without colours); the 15 shared scenes, each alone, spread 0.065-0.25.
+MIN_SPREAD = 0.01
 
 
 def opponent_colours(colors: np.ndarray) -> np.ndarray:
@@ -99,6 +102,18 @@ class CoarseIndex:
     @property
     def nbytes(self) -> int:
         return int(self.embeddings.nbytes)
+
+    @property
+    def spread(self) -> float:
+        """How much the images' colours differ: the mean Hellinger distance of their
+        embeddings to the normalised mean embedding (0 when all alike; images without
+        points left out; 0 for fewer than two images)."""
+        kept = self.embeddings[np.linalg.norm(self.embeddings, axis=1) > 0].astype(np.float64)
+        if len(kept) < 2:
+            return 0.0
+        mean = kept.mean(axis=0)
+        mean /= np.linalg.norm(mean)
+        return float(np.sqrt(np.clip(1.0 - kept @ mean, 0.0, 1.0)).mean())
 
     def scores(self, query_embedding: np.ndarray) -> np.ndarray:
         """(D,) float32 similarity of every database image to the query (higher: closer)."""
