@@ -407,10 +407,10 @@ def test_poses_are_written_as_they_come(tmp_path, monkeypatch):
                                         detection=DETECTION, image_root=None)
     monkeypatch.setattr(a2gnn_jax.convert, "load_any_checkpoint",
                         lambda path: ({}, SMALL_MODEL))
-    monkeypatch.setattr(localize, "load_map", lambda args: fake_map)
-    monkeypatch.setattr(localize, "open_database_cache", lambda *args: None)
-    monkeypatch.setattr(localize, "Matcher", lambda *args, **kwargs: None)
-    monkeypatch.setattr(localize, "localize_query", localize_query)
+    monkeypatch.setattr(localize.command, "load_map", lambda args: fake_map)
+    monkeypatch.setattr(localize.command, "open_database_cache", lambda *args: None)
+    monkeypatch.setattr(localize.command, "Matcher", lambda *args, **kwargs: None)
+    monkeypatch.setattr(localize.command, "localize_query", localize_query)
     out = tmp_path / "poses.txt"
     args = localize.parse_args([
         "--map", str(tmp_path), "--queries", "a.jpg", "b.jpg", "c.jpg", "--checkpoint",
