@@ -15,6 +15,8 @@
 # (ruins), freiburg_office and llff_fern (indoors, forward-facing), palm_desert_drone
 # (aerial: a kind wholly out of training). See configs/real_a2gnn.yaml for why each of the
 # other settings is what it is.
+# Measured (docs/training.md, "What the measurements say about the gap"): on those four
+# scenes as good as the shipped weights and no better, so it is not what weights/a2gnn holds.
 model: a2gnn
 data:
   root: data

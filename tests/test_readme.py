@@ -556,6 +556,12 @@ NOT_RUN = {
     "python -m a2gnn_jax.plot runs/quick15_float32 runs/quick15_bfloat16 --out docs/precision_curves.png": "needs the two runs above; writes a repository figure",
     "python train.py --config configs/real_a2gnn.yaml --workdir runs/real_a2gnn --set train.init_from=A2GNN_2550": "needs the prepared real scenes and the weights of commit 8b3a631",
     "python train.py --config configs/real_a2gnn.yaml --workdir runs/real_gomatch --set model=gomatch --set train.init_from=GOMATCH_2800 --set train.steps=2000 --set train.decay_steps=2000": "needs the prepared real scenes and the weights of commit b4e3af5",
+    # docs/training.md, the generalist's run on nine scenes and its held-out evaluation.
+    "python train.py --config configs/generalist_a2gnn.yaml --workdir runs/generalist_a2gnn --validate-start": "needs the prepared real scenes; 1500 steps (~25 minutes)",
+    "for S in cyprus_arch freiburg_office llff_fern palm_desert_drone; do": "the loop over the prepared kept-apart scenes (docs/results.md prepares them)",
+    "python evaluate.py --checkpoint weights/a2gnn --checkpoint runs/generalist_a2gnn/params --data data/kept/$S --recipe default --topk 1 10 --no-progress --out outputs/generalist/$S": "needs the run above and the prepared kept-apart scenes",
+    "done": "the end of a loop over prepared scenes",
+    "python experiments/kept_apart.py outputs/generalist/* --label shipped=weights/a2gnn --label generalist=runs/generalist_a2gnn/params --scene-px 5": "needs the evaluations above",
 }
 
 TEST_COMMAND = "python -m pytest -q"
