@@ -474,7 +474,7 @@ def test_merged_matches_are_the_union_by_point_id(num_images, num_2d):
     point_ids, keypoints = matches("after")
     np.testing.assert_array_equal(point_ids, expected_ids)
     np.testing.assert_array_equal(keypoints, expected_2d)
-    # "mutual" (localize's default): the dense table's cells that are the best of their
+    # "mutual" (the one-to-one part of localize's default "best"): the dense table's cells that are the best of their
     # point's row and of their keypoint's column (ties: the first).
     expected_mutual = [(point_id, j) for point_id, j in zip(expected_ids, expected_2d)
                        if dense[point_id].argmax() == j and dense[:, j].argmax() == point_id]
@@ -553,8 +553,8 @@ def test_solve_best_keeps_the_image_whose_matches_hold_the_pose(right_first):
 def test_merge_flag_takes_the_merges_localize_can_solve(tmp_path):
     base = ["--map", str(tmp_path), "--queries", "a.jpg", "--checkpoint", str(tmp_path),
             "--out", str(tmp_path / "poses.txt")]
-    assert localize.parse_args(base).inference.merge == "mutual"      # the default recipe's
-    assert localize.parse_args(base + ["--merge", "best"]).inference.merge == "best"
+    assert localize.parse_args(base).inference.merge == "best"      # the default recipe's
+    assert localize.parse_args(base + ["--merge", "mutual"]).inference.merge == "mutual"
     with pytest.raises(SystemExit):   # "before" merges the points before matching: evaluate's
         localize.parse_args(base + ["--merge", "before"])
 

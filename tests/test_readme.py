@@ -234,7 +234,7 @@ PROTOCOL_RECIPE = {"name": "reference", "merge": "after", "pose_solver": "ap3p",
 ACCURATE_RECIPE = {"name": "accurate", "topk": 1, "merge": "after", "pose_solver": "colmap",
                    "ransac_iterations": 100000, "refine_pose": True,
                    "query_rolls": [-12.0, 0.0, 12.0], "prune_query": 256}
-LOCALIZE_RECIPE = {"name": "default", "topk": 10, "merge": "mutual", "pose_solver": "colmap",
+LOCALIZE_RECIPE = {"name": "default", "topk": 10, "merge": "best", "pose_solver": "colmap",
                    "ransac_iterations": 10000, "refine_pose": True, "query_rolls": [],
                    "prune_query": 0}
 

@@ -19,7 +19,7 @@ from a2gnn_jax.inference.recipe import InferenceRecipe, get_recipe
     # the papers' evaluation: top-1, merge after, OpenCV AP3P 1000 trials, no refinement
     ("reference", 1, "after", pose_lib.PROTOCOL_RANSAC, False, (), 0),
     # what localize does: hloc's LO-RANSAC (10000 trials), refined
-    ("default", 10, "mutual", pose_lib.LO_RANSAC, True, (), 0),
+    ("default", 10, "best", pose_lib.LO_RANSAC, True, (), 0),
     # rolls and pruning unite several passes: 100000 trials
     ("accurate", 1, "after", dataclasses.replace(pose_lib.LO_RANSAC, iterations=100000), True,
      (-12.0, 0.0, 12.0), 256),

@@ -8,10 +8,13 @@ The presets, as hloc names its configurations (`RECIPES`):
 - `reference`: the papers' evaluation exactly (the reference benchmark): the matches of
   each database image merged by max score (merge "after"), OpenCV AP3P PnP-RANSAC with
   1000 iterations, no refinement, one plain network pass. evaluate.py's default.
-- `default`: what `localize` does: top-10 database images, their matches merged
-  one-to-one (merge "mutual"), COLMAP's LO-RANSAC with 10000 trials (as hloc), the pose
-  refined by guided matching, accepted with at least 8 RANSAC inliers (10 with merge
-  "after" / "best" over several images).
+- `default`: what `localize` does: top-10 database images, solved from several match
+  sets of their merged matches, the pose with the most inliers kept (merge "best": the
+  merged accepted cells, their one-to-one part and each image's own), COLMAP's
+  LO-RANSAC with 10000 trials (as hloc), the pose refined by guided matching, accepted
+  with at least 10 RANSAC inliers (8 with a single image or merge "mutual"). Measured
+  against merge "mutual" on 208 leave-one-out queries of seven unseen scenes: +5.7 AUC@5
+  (paired 95 % interval 1.8-9.8; docs/results.md).
 - `accurate`: top-1, three network passes on the query rolled by -12 / 0 / 12 degrees,
   each followed by a pass on its 256 most matchable keypoints, the matches united (every
   accepted cell of every pass, merge "after"),
@@ -250,7 +253,7 @@ class InferenceRecipe:
 # gets the 100000 trials united passes need, `--pose-solver ap3p` the protocol unrefined.
 RECIPES: dict[str, InferenceRecipe] = {
     "reference": InferenceRecipe(name="reference", topk=1, merge="after", pose_solver="ap3p"),
-    "default": InferenceRecipe(name="default", topk=10, merge="mutual", pose_solver="colmap"),
+    "default": InferenceRecipe(name="default", topk=10, merge=merging.BEST, pose_solver="colmap"),
     "accurate": InferenceRecipe(name="accurate", topk=1, merge="after", pose_solver="colmap",
                                 query_rolls=(-12.0, 0.0, 12.0), prune_query=256),
 }

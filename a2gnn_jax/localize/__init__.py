@@ -44,15 +44,16 @@ Per query:
 4. each database image matched on its own, then the one solve path of evaluate.py
    (`inference.solve`) under the test-time recipe (`--recipe`, default `default`:
    `inference.recipe`): the accepted matches (classifier probability above the model's
-   `match_threshold`) merged by 3D point id over the kept images, by default only the
-   merged table's mutual best cells (`--merge mutual`: one 3D point per keypoint and one
-   keypoint per point; `after`: every accepted cell, the reference's evaluation; `best`:
-   the merged cells, their mutual best ones and each image's own solved apart, the pose
-   with the most inliers kept), then PnP-RANSAC (COLMAP's LO-RANSAC with 10000 trials
-   as hloc localises; `--pose-solver ap3p` for the reference's OpenCV protocol);
-5. the pose is accepted only with at least `--min-inliers` RANSAC inliers (8; 10 with
-   `--merge after` or `best` over several images, whose wrong poses gather up to 8:
-   docs/results.md) making up at least `--min-inlier-ratio` (default 0: off) of the
+   `match_threshold`) merged by 3D point id over the kept images, by default solved as
+   several match sets, the pose with the most inliers kept (`--merge best`: the merged
+   cells, their mutual best ones and each image's own; `mutual`: only the merged
+   table's mutual best cells, one 3D point per keypoint and one keypoint per point;
+   `after`: every accepted cell, the reference's evaluation), each by PnP-RANSAC
+   (COLMAP's LO-RANSAC with 10000 trials as hloc localises; `--pose-solver ap3p` for
+   the reference's OpenCV protocol);
+5. the pose is accepted only with at least `--min-inliers` RANSAC inliers (10 with
+   `--merge best`, the default, or `after` over several images, whose wrong poses gather
+   up to 8: docs/results.md; 8 for one image or `--merge mutual`) making up at least `--min-inlier-ratio` (default 0: off) of the
    matches it was solved on; below that the query is reported as not localised (a few
    inliers fit a wrong pose as well);
 6. an accepted pose is refined by guided matching (`refinement`: the retrieved images'

@@ -31,7 +31,7 @@ from a2gnn_jax.localize.localization import LOCALIZE_MERGES, Localization, local
 from a2gnn_jax.localize.poses import (read_poses, recipe_path, status_path, write_recipe,
                                       write_results)
 
-DEFAULT_RECIPE = "default"   # `inference.recipe.RECIPES`: top-10, merge mutual, LO-RANSAC, refined
+DEFAULT_RECIPE = "default"   # `inference.recipe.RECIPES`: top-10, merge best, LO-RANSAC, refined
 
 
 def build_parser() -> argparse.ArgumentParser:
