@@ -73,7 +73,7 @@ def test_build_registers_the_photos_and_writes_the_map(built, photos, model):
     assert (built["work"] / build.DATABASE_NAME).is_file()     # --keep-work
     assert sorted(path.name for path in out.iterdir()) == sorted(
         ["sparse", mapfile.FILE_NAME, map_cli.TOP_VIEW, map_cli.HELD_OUT, outputs.MARKER])
-    assert len(model.cameras) == 1                     # --camera-mode single (default)
+    assert len(model.cameras) == 1      # --camera-mode auto: one size, one camera
 
 
 def test_map_file_holds_the_model(built, model):
@@ -350,6 +350,46 @@ def test_auto_matching_switches_above_the_exhaustive_limit(num_images, matching)
 def test_build_options_name_the_bad_field(field, value):
     with pytest.raises(ValueError, match=f"BuildOptions.{field}"):
         build.BuildOptions(**{field: value})
+
+
+FOX_SIZE = (320, 180)
+
+
+@pytest.mark.parametrize("mode, cameras, expected", [
+    ("auto", {"a": (320, 180, ""), "b": (320, 180, "")}, "single"),
+    ("auto", {"a": (320, 180, "Canon X"), "b": (320, 180, "Canon X")}, "single"),
+    ("auto", {"a": (320, 180, ""), "b": (180, 320, "")}, "per-image"),          # portrait
+    ("auto", {"a": (320, 180, "Canon X"), "b": (320, 180, "Nikon Y")}, "per-image"),
+    ("per-image", {"a": (320, 180, ""), "b": (320, 180, "")}, "per-image"),
+    ("single", {"a": (320, 180, "Canon X"), "b": (320, 180, "Nikon Y")}, "single"),
+])
+def test_camera_mode_for_the_photos(mode, cameras, expected):
+    assert build.BuildOptions(camera_mode=mode).camera_mode_for(cameras) == expected
+
+
+def test_single_camera_is_refused_for_photos_of_two_sizes():
+    cameras = {"b.jpg": (640, 480, ""), "a.jpg": (320, 180, ""), "c.jpg": (640, 480, "")}
+    with pytest.raises(ValueError, match=r"2 sizes \(a.jpg is 320x180, b.jpg 640x480\)"):
+        build.BuildOptions(camera_mode="single").camera_mode_for(cameras)
+
+
+@pytest.mark.parametrize("orientation, make, model", [(None, None, None), (1, "Canon", "X"),
+                                                       (6, "Apple", "iPhone 7"), (8, "", "Z")])
+def test_photo_camera_reads_the_upright_size_and_the_exif_camera(tmp_path, orientation, make,
+                                                                 model):
+    import PIL.Image
+    from PIL.ExifTags import Base
+    exif = PIL.Image.Exif()
+    for tag, value in ((Base.Orientation, orientation), (Base.Make, make), (Base.Model, model)):
+        if value is not None:
+            exif[tag] = value
+    path = tmp_path / "photo.jpg"
+    PIL.Image.new("RGB", FOX_SIZE).save(path, exif=exif.tobytes())
+    width, height = FOX_SIZE[::-1] if orientation in (6, 8) else FOX_SIZE
+    device = " ".join(v for v in (make, model) if v) if (make or model) else ""
+    assert build.photo_camera(path) == (width, height, device)
+    if orientation == 6:      # OpenCV shows it the same way
+        assert cv2.imread(str(path)).shape[:2] == (height, width)
 
 
 @pytest.mark.parametrize("name, expected", [("a/b.jpg", "a__b.jpg"), ("b.jpg", "b.jpg"),

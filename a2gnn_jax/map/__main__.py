@@ -55,9 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--out", required=True, type=pathlib.Path, help="map folder to write")
     bd.add_argument("--camera-model", default=build.BuildOptions.camera_model,
                     help="COLMAP camera model (default: %(default)s; e.g. PINHOLE, OPENCV)")
-    bd.add_argument("--camera-mode", choices=build.CAMERA_MODES, default="single",
-                    help="'single' (default): one camera for all photos (one device, fixed "
-                         "zoom); 'per-image': intrinsics of their own for each photo")
+    bd.add_argument("--camera-mode", choices=build.CAMERA_MODES,
+                    default=build.BuildOptions.camera_mode,
+                    help="'auto' (default): one camera when every photo has the same size "
+                         "and EXIF camera, else one per photo; 'single': one camera for all "
+                         "photos (one device, fixed zoom); 'per-image': intrinsics of their "
+                         "own for each photo (photos from many cameras)")
     bd.add_argument("--matching", choices=build.MATCHING, default="auto",
                     help="'exhaustive': every pair; 'sequential': each photo against its "
                          "--overlap next ones in name order (video-like sets); 'auto' "

@@ -1,7 +1,9 @@
 """Structure from motion on a folder of photos with pycolmap: the map's COLMAP model.
 
 Steps (all on the CPU): COLMAP SIFT extraction into a database in a work folder (one
-camera for all photos, or one per photo), matching (every pair up to
+camera for all photos, or one per photo: by default one when every photo has the same
+size and EXIF camera, as one device's photos do, and one per photo otherwise, as an
+internet photo collection needs), matching (every pair up to
 `BuildOptions.exhaustive_max_images` photos, else each photo against its neighbours in
 name order: no retrieval, no vocabulary tree), incremental mapping, and the model with
 the most registered photos kept. The SIFT database lives only in the work folder; the
@@ -15,13 +17,17 @@ import time
 from typing import Optional, Sequence
 
 import cv2
+import PIL.Image
 import pycolmap
 import tqdm
+from PIL.ExifTags import Base
 
 from a2gnn_jax.data import colmap
 
 MATCHING = ("auto", "exhaustive", "sequential")
-CAMERA_MODES = ("single", "per-image")
+CAMERA_MODES = ("auto", "single", "per-image")
+# EXIF orientations whose upright image swaps the stored width and height.
+TRANSPOSING_ORIENTATIONS = (5, 6, 7, 8)
 # Fewer photos cannot make a model worth localising against (COLMAP needs two to start).
 MIN_IMAGES = 3
 DATABASE_NAME = "database.db"
@@ -36,8 +42,9 @@ class BuildOptions:
 
     Attributes:
       camera_model: a COLMAP camera model name (e.g. SIMPLE_RADIAL, PINHOLE, OPENCV).
-      camera_mode: "single" (one camera for every photo: the same device and zoom) or
-        "per-image" (each photo its own intrinsics).
+      camera_mode: "single" (one camera for every photo: the same device and zoom),
+        "per-image" (each photo its own intrinsics) or "auto" (`camera_mode_for`: single
+        when every photo has the same size and EXIF camera, else per-image).
       matching: "exhaustive", "sequential" (each photo against the `sequential_overlap`
         next ones in name order, plus quadratic steps), or "auto": exhaustive up to
         `exhaustive_max_images` photos, sequential above.
@@ -49,7 +56,7 @@ class BuildOptions:
     """
 
     camera_model: str = "SIMPLE_RADIAL"
-    camera_mode: str = "single"
+    camera_mode: str = "auto"
     matching: str = "auto"
     exhaustive_max_images: int = 100
     sequential_overlap: int = 10
@@ -72,6 +79,23 @@ class BuildOptions:
             if getattr(self, field) < 1:
                 raise ValueError(f"BuildOptions.{field} must be >= 1, got {getattr(self, field)}")
 
+    def camera_mode_for(self, cameras: dict[str, tuple[int, int, str]]) -> str:
+        """"single" or "per-image" for photos with these `photo_camera`s (name ->
+        (width, height, EXIF camera)). "auto" is single when they all agree; "single"
+        is refused for photos of different sizes, which one COLMAP camera cannot hold."""
+        sizes = {}
+        for name, (width, height, _) in sorted(cameras.items()):
+            sizes.setdefault((width, height), name)
+        if self.camera_mode == "single" and len(sizes) > 1:
+            (size_a, name_a), (size_b, name_b) = list(sizes.items())[:2]
+            raise ValueError(f"--camera-mode single: the photos are of {len(sizes)} sizes "
+                             f"({name_a} is {size_a[0]}x{size_a[1]}, {name_b} "
+                             f"{size_b[0]}x{size_b[1]}); one camera cannot hold them: use "
+                             f"--camera-mode per-image (or auto)")
+        if self.camera_mode != "auto":
+            return self.camera_mode
+        return "single" if len(set(cameras.values())) <= 1 else "per-image"
+
     def matching_for(self, num_images: int) -> str:
         """The matching `run_sfm` uses for `num_images` photos."""
         if self.matching != "auto":
@@ -90,6 +114,8 @@ class SfmReport:
       matching: "exhaustive" or "sequential"; seconds: stage -> wall time.
       num_points, mean_reprojection_error (px), mean_track_length: of the kept model.
       cameras: its cameras, one line each (model, size, parameters).
+      camera_mode: "single" or "per-image", as extraction used it; camera_groups: the
+        number of distinct (size, EXIF camera) among the photos.
     """
 
     images: list[str]
@@ -102,6 +128,8 @@ class SfmReport:
     mean_reprojection_error: float = float("nan")
     mean_track_length: float = float("nan")
     cameras: list[str] = dataclasses.field(default_factory=list)
+    camera_mode: str = ""
+    camera_groups: int = 0
 
     @property
     def unregistered(self) -> list[str]:
@@ -125,6 +153,19 @@ def readable_images(image_dir: pathlib.Path) -> tuple[list[str], dict[str, str]]
         else:
             unreadable[name] = "not a readable image"
     return readable, unreadable
+
+
+def photo_camera(path: pathlib.Path) -> tuple[int, int, str]:
+    """(width, height, EXIF "Make Model") of a photo as it is shown upright (EXIF
+    orientation applied, as OpenCV and COLMAP read it); "" without EXIF camera tags."""
+    with PIL.Image.open(path) as image:
+        width, height = image.size
+        exif = image.getexif()
+    if exif.get(Base.Orientation) in TRANSPOSING_ORIENTATIONS:
+        width, height = height, width
+    device = " ".join(str(exif.get(tag, "")).strip().strip("\x00")
+                      for tag in (Base.Make, Base.Model)).strip()
+    return int(width), int(height), device
 
 
 def check_photos(image_dir: pathlib.Path) -> tuple[list[str], dict[str, str]]:
@@ -220,8 +261,12 @@ def run_sfm(image_dir: pathlib.Path, names: Sequence[str], unreadable: Sequence[
     """
     colmap.quiet_pycolmap()
     names = sorted(names)
+    cameras = {name: photo_camera(image_dir / name) for name in names}
+    options = dataclasses.replace(options, camera_mode=options.camera_mode_for(cameras))
     report = SfmReport(images=list(names), unreadable=list(unreadable),
-                       matching=options.matching_for(len(names)))
+                       matching=options.matching_for(len(names)),
+                       camera_mode=options.camera_mode,
+                       camera_groups=len(set(cameras.values())))
     work_dir.mkdir(parents=True, exist_ok=True)
     database = work_dir / DATABASE_NAME
     if database.exists():
@@ -267,6 +312,9 @@ def summary_lines(report: SfmReport) -> list[str]:
         "time: " + ", ".join(f"{stage} {seconds:.1f} s"
                              for stage, seconds in report.seconds.items()),
     ]
+    if report.camera_mode:
+        lines.append(f"camera mode: {report.camera_mode} ({report.camera_groups} distinct "
+                     f"photo size(s) and EXIF camera(s) among the photos)")
     shown = report.cameras[:3]
     lines += [f"camera: {line}" for line in shown]
     if len(report.cameras) > len(shown):
