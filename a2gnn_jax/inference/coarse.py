@@ -18,7 +18,7 @@ matrix product and the `shortlist` best are kept (ties by map order).
 What it is worth, measured (docs/benchmarks.md, "Coarse retrieval"): on one map of the
 15 shared real scenes (375 images, 90 leave-one-out queries) its first 10 hold half of
 a query's 10 most co-visible images (its first 30, three quarters), and the network on
-those 10 localises as many queries as on all 375, in 0.8 s a query instead of ~30 s.
+those 10 localises as many queries as on all 375, in 0.8-1.1 s a query instead of ~23 s.
 On synthetic plazas drawn from one generator (one façade palette) it tells the plazas
 apart barely better than chance at 10,000 images. It finds the right *scene* more often
 than the right *images* of it.
