@@ -157,10 +157,15 @@ def readable_images(image_dir: pathlib.Path) -> tuple[list[str], dict[str, str]]
 
 def photo_camera(path: pathlib.Path) -> tuple[int, int, str]:
     """(width, height, EXIF "Make Model") of a photo as it is shown upright (EXIF
-    orientation applied, as OpenCV and COLMAP read it); "" without EXIF camera tags."""
-    with PIL.Image.open(path) as image:
-        width, height = image.size
-        exif = image.getexif()
+    orientation applied, as OpenCV and COLMAP read it); "" without EXIF camera tags. A
+    photo Pillow cannot open (OpenCV could: `readable_images`) gets OpenCV's size."""
+    try:
+        with PIL.Image.open(path) as image:
+            width, height = image.size
+            exif = image.getexif()
+    except (OSError, ValueError, SyntaxError, PIL.Image.DecompressionBombError):
+        height, width = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).shape[:2]
+        return int(width), int(height), ""
     if exif.get(Base.Orientation) in TRANSPOSING_ORIENTATIONS:
         width, height = height, width
     device = " ".join(str(exif.get(tag, "")).strip().strip("\x00")
