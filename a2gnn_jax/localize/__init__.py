@@ -53,8 +53,8 @@ Per query:
    the reference's OpenCV protocol);
 5. the pose is accepted only with at least `--min-inliers` RANSAC inliers (10 with
    `--merge best`, the default, or `after` over several images, whose wrong poses gather
-   up to 8: docs/results.md; 8 for one image or `--merge mutual`) making up at least `--min-inlier-ratio` (default 0: off) of the
-   matches it was solved on; below that the query is reported as not localised (a few
+   up to 8: docs/results.md; 8 for one image or `--merge mutual`) making up at least
+   `--min-inlier-ratio` (default 0: off) of the matches it was solved on; below that the query is reported as not localised (a few
    inliers fit a wrong pose as well);
 6. an accepted pose is refined by guided matching (`refinement`: the retrieved images'
    3D points it projects next to a keypoint, solved again at a shrinking radius; on the
