@@ -4,7 +4,7 @@
 
 Re-running the same command continues from the latest checkpoint in DIR (bit for bit as
 if never stopped); `--set train.steps=N` with a larger N trains further. The work
-directory layout is described in a2gnn_jax/training.py.
+directory layout is described in a2gnn_jax/training/workdir.py.
 
 Several processes (hosts, or one per GPU): run the same command in each, adding
 `--coordinator HOST:PORT --num-processes N --process-id I` (process 0 serves HOST:PORT),

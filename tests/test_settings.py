@@ -190,7 +190,7 @@ def _run_with_step(monkeypatch, tmp_path, wrap):
         optimizer, train_step, eval_step = real(*args, **kwargs)
         return optimizer, wrap(train_step), eval_step
 
-    monkeypatch.setattr(training, "compiled_steps", compiled_steps)
+    monkeypatch.setattr(training.loop, "compiled_steps", compiled_steps)
     config = tiny_experiment(STEPS, 1)
     workdir = tmp_path / "run"
     with pytest.raises(training.TrainingError) as caught:
