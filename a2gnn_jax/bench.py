@@ -572,7 +572,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=pathlib.Path, default=None, help="write the results here")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
-    maps = parser.add_argument_group("map size (a2gnn_jax/bench_maps.py)")
+    maps = parser.add_argument_group("map size (a2gnn_jax/bench_maps/)")
     maps.add_argument("--map-sizes", type=positive_int, nargs="+", default=None, metavar="D",
                       help="time queries against synthetic maps of D database images each, "
                            "as `localize --map` without --pairs / --prior-poses")
