@@ -588,6 +588,10 @@ def build_parser() -> argparse.ArgumentParser:
                       default=recipe_lib.DEFAULT_COARSE_SHORTLIST,
                       help="images the coarse first stage keeps (default: %(default)s, the "
                            "recipe's)")
+    maps.add_argument("--second-round", action=argparse.BooleanOptionalAction, default=True,
+                      help="with --retrieval coarse: the second round from the first pose, "
+                           "as localize's default recipe (a2gnn_jax/inference/second_round.py; "
+                           "default: on)")
     maps.add_argument("--map-queries", type=positive_int, default=3,
                       help="queries timed per map size, or per scene with --real-scenes "
                            "(default: %(default)s)")

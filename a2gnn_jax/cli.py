@@ -136,6 +136,10 @@ def add_recipe_arguments(parser: argparse.ArgumentParser, default_recipe: str,
     parser.add_argument("--coarse-shortlist", type=positive_int, default=None,
                         help="database images the coarse first stage keeps for the network "
                              f"(default: {recipe_lib.DEFAULT_COARSE_SHORTLIST})")
+    parser.add_argument("--second-round", action=argparse.BooleanOptionalAction, default=None,
+                        help="with the coarse first stage: match the --topk database images "
+                             "the first pose (accepted or not) sees best and solve again "
+                             "(default: the recipe's; on in the default recipe)")
 
 
 # Every recipe field has a flag `--<field with dashes>` whose argparse destination is the

@@ -176,6 +176,7 @@ def test_measure_map_size_reports_every_field():
     assert result["map_size"] == 10 and result["queries_timed"] == 1
     assert result["extrapolated"] is False and result["topk_matching_ms"] == 0.0
     assert result["ms_per_query"] == pytest.approx(result["retrieval_ms"] + result["pose_ms"])
+    assert result["second_round"] is False and result["second_round_ms"] == 0.0
     assert 0.0 <= result["shortlist_recall"] <= 1.0
     assert result["peak_rss_mb"] > 0 and result["cache_mb"] > 0
     assert len(result["per_query"][0]["shortlist"]) == 10
@@ -202,10 +203,13 @@ def test_coarse_search_matches_the_colour_shortlist_then_ranks_by_matches(
     settings = bench_maps.MapBenchSettings(map_size=40, queries=1, shortlist=3,
                                            retrieval="coarse", coarse_shortlist=6,
                                            batch_size=4)
-    search = bench_maps.coarse_search(city, matcher, settings)
+    first_round = dataclasses.replace(recipe, second_round=False)
+    search = bench_maps.coarse_search(city, matcher, settings, first_round)
     assert (search.images_matched, search.extrapolated) == (6, False)
+    assert search.second_round is None
     bench_query = city.queries[0]
-    result = bench_maps.time_query(bench_query, city, search, recipe, 3)
+    result = bench_maps.time_query(bench_query, city, search, first_round, 3)
+    assert result["second_round_ms"] == 0.0 and result["second_round_kept"] is False
 
     # the first stage: the 6 best Bhattacharyya coefficients of colour histograms
     database = city.localization_map.database
@@ -221,6 +225,21 @@ def test_coarse_search_matches_the_colour_shortlist_then_ranks_by_matches(
         [database[i].name for i in first], result["covisible"])
     assert result["topk_matching_ms"] == pytest.approx(result["retrieval_ms"]
                                                        - result["first_stage_ms"])
+
+    # with the recipe's second round: what localize.second_round gives from that pose
+    search = bench_maps.coarse_search(city, matcher, settings, recipe)
+    second = bench_maps.time_query(bench_query, city, search, recipe, 3)
+    kept = [database[i] for i in ranked]
+    solution, _ = localize.solve_query(bench_query.query, kept,
+                                       matcher(bench_query.query, kept), recipe)
+    point_index = localize.second_round_index(recipe, city.localization_map,
+                                              localize.coarse_index_of(city.localization_map))
+    expected = localize.second_round(bench_query.query, city.localization_map, matcher,
+                                     recipe, point_index, kept,
+                                     matcher(bench_query.query, kept), solution)
+    assert second["second_round_kept"] is (expected is not None)
+    assert second["shortlist"] == ([image.name for image in expected[0]] if expected
+                                   else result["shortlist"])
 
 
 def test_real_map_joins_scenes_with_disjoint_points_and_leave_one_out_queries(

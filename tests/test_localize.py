@@ -243,11 +243,12 @@ def test_cli_retrieval_coarse_matches_only_the_colour_shortlist(subset, colmap_m
         "--out", str(out), "--topk", "2", "--retrieval", "coarse", "--coarse-shortlist", "2",
         "--max-keypoints", str(MAX_KEYPOINTS), "--batch-size", str(BATCH_SIZE),
         "--match-threshold", str(MATCH_THRESHOLD), "--min-inliers", "1",
-        "--no-database-cache"])
+        "--no-database-cache", "--no-second-round"])
     assert code in (0, 1)
     assert "retrieval: coarse" in capsys.readouterr().out
     recipe = json.loads(localize.recipe_path(out).read_text())
     assert (recipe["retrieval"], recipe["coarse_shortlist"]) == ("coarse", 2)
+    assert recipe["second_round"] is False
     # the pose rests on images of the colour first stage's 2 best (brute force) only
     query = localize.prepare_query(subset["image_dir"] / name, colmap_map)
     query_hist = coarse.colour_embedding(query.color2d).astype(np.float64)

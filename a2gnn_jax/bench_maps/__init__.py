@@ -2,6 +2,7 @@
 
     python -m a2gnn_jax.bench --map-sizes 10 100 1000 [10000] --json OUT
                               [--retrieval exhaustive|coarse] [--coarse-shortlist 10]
+                              [--no-second-round]
                               [--map-queries 3] [--shortlist 10] [--max-matched 2000]
                               [--checkpoint CKPT] [--batch-size 8] [--sharded]
     python -m a2gnn_jax.bench --real-scenes DATA --map-queries 2 --retrieval coarse ...
@@ -33,7 +34,11 @@ itself:
    matches the shortlist as part of ranking it, so `topk_matching_ms` is 0 and
    `ms_per_query` = `retrieval_ms` + `pose_ms`. Coarse: the first stage (timed apart
    as `first_stage_ms`, its shortlist's recall `first_stage_recall`), then its
-   shortlist matched (`topk_matching_ms`). The network is compiled before the timed
+   shortlist matched (`topk_matching_ms`), and, as `localize`'s default recipe does
+   (`--no-second-round`: off), the second round from its pose
+   (`localize.second_round`: the images the pose sees best matched and solved again,
+   timed as `second_round_ms` and part of `ms_per_query`; `shortlist_recall` is then
+   the recall of the images the kept pose was solved on). The network is compiled before the timed
    queries (one database image of each padding bucket). With `--sharded` the database
    side is spread over every JAX device: exhaustive ranking by
    `sharded_retrieval.retrieve` (the same shortlist; the kept images matched again by
@@ -64,7 +69,9 @@ Per map size (JSON `map_results`): `map_size`, `source`, `retrieval`,
 `topk_matching_ms`, `pose_ms`, `shortlist_recall`, `first_stage_recall`, `right`,
 `auc_5px` (real scenes: evaluate.py's AUC of the reprojection error of each query's own
 SfM matches under its pose, failures infinite),
-`index_mb` (the first stage's embeddings), `covisible_per_query`,
+`second_round` (whether it ran), `second_round_ms`, `second_rounds_kept` (queries
+whose pose came from it), `index_mb` (the first stage's embeddings and the second
+round's point index), `covisible_per_query`,
 `peak_rss_mb` (the worker process's peak, building included), `query_peak_rss_mb`
 (the peak while querying the warm map, where the kernel can reset the mark, else None),
 `cache_mb` (the cache's entries in memory), `cache_build_s`, `map_build_s`,

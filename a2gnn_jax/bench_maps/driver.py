@@ -74,7 +74,8 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
 
     params, config = bench._load_model({**model_spec, "precision": "float32"})
     recipe = get_recipe(localize.DEFAULT_RECIPE, topk=settings.shortlist,
-                        max_points=settings.max_points)
+                        max_points=settings.max_points,
+                        second_round=settings.second_round and settings.retrieval == "coarse")
     start = time.perf_counter()
     if settings.real_scenes is not None:
         city = build_real_map(settings.real_scenes, settings.queries, recipe.max_points,
@@ -95,7 +96,7 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
     matcher = localize.Matcher(params, config, recipe, settings.batch_size,
                                database_cache=cache)
     start = time.perf_counter()
-    search = (coarse_search(city, matcher, settings) if settings.retrieval == "coarse"
+    search = (coarse_search(city, matcher, settings, recipe) if settings.retrieval == "coarse"
               else exhaustive_search(city, matcher, settings))
     shard_build_s = time.perf_counter() - start
     warm_up(matcher, city.queries[0].query, city.localization_map.database)
@@ -118,7 +119,11 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
         "shortlist_size": settings.shortlist,
         "coarse_shortlist": settings.coarse_shortlist if settings.retrieval == "coarse"
         else None,
-        "ms_per_query": _median([r + p for r, p in zip(retrieval, pose)]),
+        "second_round": recipe.second_round,
+        "second_round_ms": _median(entry["second_round_ms"] for entry in per_query),
+        "second_rounds_kept": sum(entry["second_round_kept"] for entry in per_query),
+        "ms_per_query": _median([r + p + entry["second_round_ms"] for r, p, entry
+                                 in zip(retrieval, pose, per_query)]),
         "retrieval_ms": _median(retrieval),
         "first_stage_ms": _median(entry["first_stage_ms"] for entry in per_query),
         "topk_matching_ms": _median(entry["topk_matching_ms"] for entry in per_query),
@@ -181,6 +186,9 @@ def format_result(result: dict) -> str:
     if result["retrieval"] == "coarse":
         variant += (f" (first stage {figure(result['first_stage_ms'], '.1f')} ms, recall "
                     f"{figure(result['first_stage_recall'])} in its {result['coarse_shortlist']})")
+        if result.get("second_round"):
+            variant += (f" + second round ({figure(result['second_round_ms'], '.1f')} ms, "
+                        f"kept for {result['second_rounds_kept']})")
     right = "" if result.get("right") is None else (
         f" ({result['right']} right, AUC@5px {result['auc_5px']:.1f})")
     return (f"map D={result['map_size']:>6} {result['retrieval']}{variant}: "
@@ -203,6 +211,7 @@ def run_map_sizes(args: argparse.Namespace, model_spec: dict) -> int:
         settings = MapBenchSettings(map_size=map_size, queries=args.map_queries,
                                     shortlist=args.shortlist, retrieval=args.retrieval,
                                     coarse_shortlist=args.coarse_shortlist,
+                                    second_round=args.second_round,
                                     max_matched=args.max_matched, seed=args.seed,
                                     batch_size=args.batch_size, sharded=args.sharded,
                                     real_scenes=None if args.real_scenes is None

@@ -5,6 +5,7 @@ judged (`time_query`: its result fields)."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Callable, Optional, Sequence
 
@@ -12,6 +13,7 @@ import numpy as np
 
 from a2gnn_jax import localize, metrics, sharded_retrieval
 from a2gnn_jax.data.batching import bucket_size
+from a2gnn_jax.inference.recipe import InferenceRecipe
 from a2gnn_jax.map.database import DatabaseImage, LocalizationMap
 from a2gnn_jax.bench_maps.maps import BenchMap, BenchQuery, covisible_images, shortlist_recall
 from a2gnn_jax.bench_maps.settings import MapBenchSettings
@@ -51,7 +53,11 @@ class Search:
       shard_mb_per_device: the most MB of the sharded database side one device holds
         (None when not sharded).
       first_stage: query -> the names the coarse first stage keeps (None: exhaustive).
-      index_mb: the first stage's index in memory.
+      index_mb: the first stage's index in memory (its second round's point index
+        included).
+      second_round: (query, databases, scores, solution) -> the second round's
+        (databases, scores, solution, points) or None (`localize.second_round`; None:
+        no second round).
     """
 
     retrieve: Callable[[localize.QueryImage], tuple[list, list]]
@@ -61,6 +67,7 @@ class Search:
     shard_mb_per_device: Optional[float] = None
     first_stage: Optional[Callable[[localize.QueryImage], list[str]]] = None
     index_mb: float = 0.0
+    second_round: Optional[Callable] = None
 
 
 def exhaustive_search(city: BenchMap, matcher: localize.Matcher,
@@ -87,16 +94,18 @@ def exhaustive_search(city: BenchMap, matcher: localize.Matcher,
                   max(sharded.bytes_per_device().values()) / 1e6)
 
 
-def coarse_search(city: BenchMap, matcher: localize.Matcher,
-                  settings: MapBenchSettings) -> Search:
+def coarse_search(city: BenchMap, matcher: localize.Matcher, settings: MapBenchSettings,
+                  recipe: InferenceRecipe) -> Search:
     """`localize.retrieve` with the coarse first stage (`inference.coarse`): the
     `coarse_shortlist` best-scored images matched by the network, the `shortlist` with
     the most accepted matches kept. Its `first_stage` returns the coarse shortlist's
     names (timed apart: the colour embedding and the scores of every image). With
     `settings.sharded` the first stage's embeddings are spread over every device
-    (`sharded_retrieval.ShardedCoarseIndex`)."""
+    (`sharded_retrieval.ShardedCoarseIndex`). With the recipe's `second_round`, its
+    `point_index` (`localize.second_round_index`)."""
     localization_map = city.localization_map
     index = localize.coarse_index_of(localization_map)
+    point_index = localize.second_round_index(recipe, localization_map, index)
     devices, shard_mb = 1, None
     if settings.sharded:
         index = sharded_retrieval.ShardedCoarseIndex(index, sharded_retrieval.device_mesh())
@@ -110,7 +119,11 @@ def coarse_search(city: BenchMap, matcher: localize.Matcher,
                                                   settings.shortlist, matcher, None, index,
                                                   settings.coarse_shortlist),
                   min(settings.coarse_shortlist, len(localization_map.database)), False,
-                  devices, shard_mb, first_stage=first_stage, index_mb=index.nbytes / 1e6)
+                  devices, shard_mb, first_stage=first_stage,
+                  index_mb=(index.nbytes + (point_index.nbytes if point_index else 0)) / 1e6,
+                  second_round=None if point_index is None else functools.partial(
+                      localize.second_round, localization_map=localization_map,
+                      matcher=matcher, recipe=recipe, point_index=point_index))
 
 
 def time_query(bench_query: BenchQuery, city: BenchMap, search: Search, recipe,
@@ -129,6 +142,14 @@ def time_query(bench_query: BenchQuery, city: BenchMap, search: Search, recipe,
     retrieved = time.perf_counter()
     solution, _ = localize.solve_query(query, databases, scores, recipe)
     solved = time.perf_counter()
+    second_kept, second_round_ms = False, 0.0
+    if search.second_round is not None:
+        second = search.second_round(query, databases=databases, scores=scores,
+                                     solution=solution)
+        second_round_ms = 1000.0 * (time.perf_counter() - solved)
+        if second is not None:
+            databases, scores, solution, _ = second
+            second_kept = True
     retrieval_ms = 1000.0 * (retrieved - start)
     if search.extrapolated:
         retrieval_ms *= len(localization_map.database) / search.images_matched
@@ -138,6 +159,7 @@ def time_query(bench_query: BenchQuery, city: BenchMap, search: Search, recipe,
               "topk_matching_ms": retrieval_ms - first_stage_ms if coarse_names is not None
               else 0.0,
               "pose_ms": 1000.0 * (solved - retrieved),
+              "second_round_ms": second_round_ms, "second_round_kept": second_kept,
               "images_matched": search.images_matched, "shortlist": shortlist,
               "localized": bool(solution.success), "inliers": int(solution.num_inliers or 0),
               "rotation_error_deg": None, "translation_error": None}

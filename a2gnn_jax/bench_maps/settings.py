@@ -31,6 +31,8 @@ class MapBenchSettings:
       shortlist: database images kept per query (the recipe's topk).
       retrieval: "exhaustive" or "coarse" (`RETRIEVALS`; `recipe.retrieval`).
       coarse_shortlist: images the coarse first stage keeps for the network.
+      second_round: with "coarse", the second round from the first pose (the recipe's
+        `second_round`: `inference.second_round`).
       max_matched: above this many database images a query is matched against a strided
         sample of this many and the time extrapolated.
       tile_images: images per synthetic tile (queries and database images).
@@ -51,6 +53,7 @@ class MapBenchSettings:
     shortlist: int = 10
     retrieval: str = "exhaustive"
     coarse_shortlist: int = DEFAULT_COARSE_SHORTLIST
+    second_round: bool = True
     max_matched: int = DEFAULT_MAX_MATCHED
     tile_images: int = DEFAULT_TILE_IMAGES
     seed: int = 0

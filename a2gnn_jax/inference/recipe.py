@@ -14,7 +14,8 @@ The presets, as hloc names its configurations (`RECIPES`):
   LO-RANSAC with 10000 trials (as hloc), the pose refined by guided matching, accepted
   with at least 10 RANSAC inliers (8 with a single image or merge "mutual"). Measured
   against merge "mutual" on 208 leave-one-out queries of seven unseen scenes: +5.7 AUC@5
-  (paired 95 % interval 1.8-9.8; docs/results.md).
+  (paired 95 % interval 1.8-9.8; docs/results.md). On maps searched by the coarse first
+  stage, a second round matches the images the first pose sees best (`second_round`).
 - `accurate`: top-1, three network passes on the query rolled by -12 / 0 / 12 degrees,
   each followed by a pass on its 256 most matchable keypoints, the matches united (every
   accepted cell of every pass, merge "after"),
@@ -110,6 +111,9 @@ class InferenceRecipe:
         `inference.coarse`, shortlists `coarse_shortlist` images, the network ranks
         those) or "auto" (coarse for maps of more than COARSE_ABOVE database images).
       coarse_shortlist: database images the coarse first stage keeps for the network.
+      second_round: after the coarse first stage's pose (accepted or not), match the
+        `topk` database images that pose sees best and solve again, keeping the second
+        pose when it is accepted (`inference.second_round`; coarse retrieval only).
     """
 
     name: str = ""
@@ -129,6 +133,7 @@ class InferenceRecipe:
     max_points: int = DEFAULT_MAX_POINTS
     retrieval: str = "auto"
     coarse_shortlist: int = DEFAULT_COARSE_SHORTLIST
+    second_round: bool = False
 
     def __post_init__(self):
         where = f"recipe {self.name or '(unnamed)'}"
@@ -167,6 +172,7 @@ class InferenceRecipe:
         need(self.retrieval in RETRIEVALS, "retrieval", f"one of {RETRIEVALS}")
         need(is_int(self.coarse_shortlist) and self.coarse_shortlist >= 1, "coarse_shortlist",
              "an integer >= 1")
+        need(isinstance(self.second_round, bool), "second_round", "true or false")
         if self.pose_solver == "poselib" and importlib.util.find_spec("poselib") is None:
             raise ValueError(f"{where}: pose_solver='poselib' needs the optional package "
                              "poselib, which is not installed (pip install poselib; or "
@@ -253,7 +259,8 @@ class InferenceRecipe:
 # gets the 100000 trials united passes need, `--pose-solver ap3p` the protocol unrefined.
 RECIPES: dict[str, InferenceRecipe] = {
     "reference": InferenceRecipe(name="reference", topk=1, merge="after", pose_solver="ap3p"),
-    "default": InferenceRecipe(name="default", topk=10, merge=merging.BEST, pose_solver="colmap"),
+    "default": InferenceRecipe(name="default", topk=10, merge=merging.BEST, pose_solver="colmap",
+                               second_round=True),
     "accurate": InferenceRecipe(name="accurate", topk=1, merge="after", pose_solver="colmap",
                                 query_rolls=(-12.0, 0.0, 12.0), prune_query=256),
 }

@@ -40,7 +40,11 @@ Per query:
    matcher's own score ranks them: no descriptor). The candidates are every database
    image (`--retrieval exhaustive`, maps of up to 200 images by default) or the
    `--coarse-shortlist` (10) a colour first stage scores best (`--retrieval coarse`,
-   larger maps: `inference.coarse`, a histogram of point colours per image);
+   larger maps: `inference.coarse`, a histogram of point colours per image). After the
+   coarse shortlist's pose (steps 4-6; accepted or not), a second round matches the
+   `--topk` database images that pose sees best (the map points it projects next to a
+   keypoint: `inference.second_round`) and solves again, keeping the second pose when
+   it is accepted (`--no-second-round`: off);
 4. each database image matched on its own, then the one solve path of evaluate.py
    (`inference.solve`) under the test-time recipe (`--recipe`, default `default`:
    `inference.recipe`): the accepted matches (classifier probability above the model's
@@ -98,10 +102,10 @@ from a2gnn_jax.localize.query import (PRIOR_INTRINSICS, QueryFailure, QueryImage
                                       unwritable_name_reason)
 from a2gnn_jax.localize.matching import DEFAULT_BATCH_SIZE, Matcher, pad_inputs
 from a2gnn_jax.localize.retrieval import (coarse_candidates, coarse_index_of, first_stage,
-                                          retrieve)
+                                          retrieve, second_round_index)
 from a2gnn_jax.localize.localization import (DEFAULT_POSE_THREADS, LOCALIZE_MERGES,
                                              Localization, focal_of_matches, localize_query,
-                                             solve_query)
+                                             second_round, solve_query)
 from a2gnn_jax.localize.poses import (STATUS_COLUMNS, pose_lines, read_poses, recipe_path,
                                       rotation_to_quaternion, status_path, write_recipe,
                                       write_results)

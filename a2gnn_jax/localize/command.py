@@ -26,7 +26,7 @@ from a2gnn_jax.map.database import (LocalizationMap, find_model_images, is_colma
                                     load_colmap_map, load_dataset_map, load_map_file)
 from a2gnn_jax.inference.recipe import InferenceRecipe
 from a2gnn_jax.localize.matching import DEFAULT_BATCH_SIZE, Matcher
-from a2gnn_jax.localize.retrieval import first_stage
+from a2gnn_jax.localize.retrieval import first_stage, second_round_index
 from a2gnn_jax.localize.localization import LOCALIZE_MERGES, Localization, localize_query
 from a2gnn_jax.localize.poses import (read_poses, recipe_path, status_path, write_recipe,
                                       write_results)
@@ -268,9 +268,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     matcher = Matcher(params, config, recipe, args.batch_size, database_cache=cache)
-    coarse_index = None
+    coarse_index = point_index = None
     if pairs is None and prior_poses is None:
         coarse_index = first_stage(recipe, localization_map)
+        point_index = second_round_index(recipe, localization_map, coarse_index)
     written = write_recipe(out, recipe)
     print(f"recipe {recipe.name}: {written}")
     results = []
@@ -278,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
         results.append(localize_query(path, localization_map, matcher, recipe, pairs,
                                       args.focal, args.seed, prior_poses,
                                       args.estimate_focal, args.map_camera_by_size,
-                                      coarse_index=coarse_index))
+                                      coarse_index=coarse_index, point_index=point_index))
         status = write_results(out, results)     # as they come: a later crash keeps them
     if args.viz is not None:
         pictures = write_pictures(args.viz, args.queries, results, localization_map)

@@ -1,7 +1,9 @@
 """One query from its image file to its pose (`localize_query`): the query prepared,
 its database images retrieved and matched, the one solve path's call (`solve_query`:
-`inference.solve`, steps 4 to 6 of the package docstring) and, for a query of unknown
-focal, the focal estimated from its matches (step 2e); the result is a `Localization`."""
+`inference.solve`, steps 4 to 6 of the package docstring), on a map searched by the
+coarse first stage the second round of retrieval from the first pose (`second_round`),
+and, for a query of unknown focal, the focal estimated from its matches (step 2e); the
+result is a `Localization`."""
 from __future__ import annotations
 
 import dataclasses
@@ -15,6 +17,7 @@ from a2gnn_jax.inference import merging
 from a2gnn_jax.map.database import DatabaseImage, LocalizationMap
 from a2gnn_jax.inference import focal as focal_lib
 from a2gnn_jax.inference import solve
+from a2gnn_jax.inference.second_round import RADIUS_FACTOR, PointIndex
 from a2gnn_jax.inference.recipe import InferenceRecipe
 from a2gnn_jax.localize.matching import Matcher
 from a2gnn_jax.localize.query import (QueryFailure, QueryImage, prepare_query, query_name,
@@ -44,6 +47,47 @@ def solve_query(query: QueryImage, databases: Sequence[DatabaseImage],
                            acceptance=recipe, num_images=len(databases),
                            num_threads=num_threads)
     return solution, xyz
+
+
+def second_round(query: QueryImage, localization_map: LocalizationMap, matcher: Matcher,
+                 recipe: InferenceRecipe, point_index: PointIndex,
+                 databases: Sequence[DatabaseImage], scores: Sequence[np.ndarray],
+                 solution: solve.Solution
+                 ) -> Optional[tuple[list[DatabaseImage], list[np.ndarray], solve.Solution,
+                                     np.ndarray]]:
+    """The second round of retrieval (`inference.second_round`): the `recipe.topk`
+    database images the first pose sees best (the refined pose, or RANSAC's when the
+    acceptance rule refused it), matched (the first round's matches reused) and solved.
+
+    Returns (databases, scores, solution, merged points) of the second round when its
+    pose is accepted, else None (the first round stands; also when the first round has
+    no pose at all or its pose sees no map point).
+    """
+    if point_index.names != tuple(image.name for image in localization_map.database):
+        raise ValueError("second round: the point index is not of this map's database images")
+    if solution.success:
+        R, t = solution.R, solution.t
+    elif solution.estimate is not None and solution.estimate.success:
+        R, t = solution.estimate.R, solution.estimate.t
+    else:
+        return None
+    position = point_index.position
+    seeds = [position[databases[i].name] for i in solution.images]
+    ranked = point_index.rank(query.pts2d, R, t, seeds,
+                              RADIUS_FACTOR * recipe.ransac_threshold, recipe.topk,
+                              exclude={query.map_name} if query.map_name else None)
+    if not ranked:
+        return None
+    chosen = [localization_map.database[i] for i in ranked]
+    matched = {image.name: image_scores for image, image_scores in zip(databases, scores)}
+    missing = [image for image in chosen if image.name not in matched]
+    if missing:
+        matched.update(zip((image.name for image in missing), matcher(query, missing)))
+    chosen_scores = [matched[image.name] for image in chosen]
+    candidate, xyz = solve_query(query, chosen, chosen_scores, recipe)
+    if not candidate.success:
+        return None
+    return chosen, chosen_scores, candidate, xyz
 
 
 @dataclasses.dataclass
@@ -98,14 +142,16 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                    prior_poses: Optional[dict[str, tuple[np.ndarray, np.ndarray]]] = None,
                    estimate_focal: bool = True, map_camera_by_size: bool = True,
                    focal_estimation: focal_lib.FocalEstimation = focal_lib.FocalEstimation(),
-                   coarse_index: Optional[coarse.CoarseIndex] = None) -> Localization:
+                   coarse_index: Optional[coarse.CoarseIndex] = None,
+                   point_index: Optional[PointIndex] = None) -> Localization:
     """Localises one image file against the map (steps in the package docstring).
 
     `matcher(query, databases)` gives the accepted matches' scores per database image
     (`Matcher`, built from the same recipe); `pairs` or `prior_poses` choose the
     database images (`retrieve`; at most `recipe.topk`), else `coarse_index` shortlists
     `recipe.coarse_shortlist` of them for the network to rank (None: all of them are
-    matched); `solve_query` merges, solves,
+    matched) and, with `point_index` (`retrieval.second_round_index`), a second round
+    matches the images the first pose sees best (`second_round`); `solve_query` merges, solves,
     accepts and refines under `recipe`. A RANSAC pose the recipe does not accept is
     reported as a failure, with its inliers.
 
@@ -130,7 +176,14 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
     def match_and_solve(query: QueryImage):
         databases, scores = retrieve(query, localization_map, pairs, recipe.topk, matcher,
                                      prior_poses, coarse_index, recipe.coarse_shortlist)
-        return (databases, scores) + solve_query(query, databases, scores, recipe)
+        solution, xyz = solve_query(query, databases, scores, recipe)
+        if (point_index is not None and coarse_index is not None and pairs is None
+                and prior_poses is None):
+            second = second_round(query, localization_map, matcher, recipe, point_index,
+                                  databases, scores, solution)
+            if second is not None:
+                return second
+        return databases, scores, solution, xyz
 
     seed_of_ransac = recipe.ransac().seed
     try:

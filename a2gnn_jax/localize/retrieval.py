@@ -1,7 +1,9 @@
 """Which database images a query is matched against (step 3 of the package docstring):
 an hloc pairs file, the co-visibility of a prior pose, or the candidates matched and
 ranked by their accepted matches: every database image, or the colour first stage's
-shortlist (`first_stage`, `coarse_candidates`: `inference.coarse`)."""
+shortlist (`first_stage`, `coarse_candidates`: `inference.coarse`); after a first pose
+on that shortlist, the images the pose sees best (`second_round_index`:
+`inference.second_round`; the round itself is `localization.second_round`)."""
 from __future__ import annotations
 
 import pathlib
@@ -11,6 +13,7 @@ from typing import Optional
 import numpy as np
 
 from a2gnn_jax.inference import coarse
+from a2gnn_jax.inference.second_round import PointIndex
 from a2gnn_jax.map.database import DatabaseImage, LocalizationMap
 from a2gnn_jax.map.retrieval import rank_by_prior_pose
 from a2gnn_jax.inference.recipe import DEFAULT_COARSE_SHORTLIST, InferenceRecipe
@@ -67,6 +70,18 @@ def first_stage(recipe: InferenceRecipe, localization_map: LocalizationMap
         print(f"retrieval: exhaustive (the network matches all {size} database images; "
               f"--retrieval coarse shortlists them first)")
     return index
+
+
+def second_round_index(recipe: InferenceRecipe, localization_map: LocalizationMap,
+                       coarse_index: Optional[coarse.CoarseIndex]) -> Optional[PointIndex]:
+    """The point index of the second round (`inference.second_round`) when the recipe
+    asks for one and the map is searched by the coarse first stage, else None."""
+    if not recipe.second_round or coarse_index is None:
+        return None
+    database = localization_map.database
+    return PointIndex.of_images([image.name for image in database],
+                                [image.point_ids for image in database],
+                                [image.xyz for image in database])
 
 
 def retrieve(query: QueryImage, localization_map: LocalizationMap,
