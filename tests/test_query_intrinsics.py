@@ -165,6 +165,19 @@ def test_estimated_focal_recovers_the_focal_of_the_scene(true_focal, num_inliers
     assert estimate.num_inliers >= 0.9 * num_inliers
 
 
+def test_focal_of_a_few_right_matches_among_many_wrong_ones_is_estimated():
+    """10 right matches of 100 (the fewest a default estimate may rest on is 8)."""
+    rng = np.random.default_rng(11)
+    pixels, xyz = synthetic_matches(rng, 1100.0, rotation(2), np.array([0.1, 0.2, 5.0]),
+                                    10, 90)
+    estimate = focal_lib.estimate_focal(pixels, xyz, 1600, 1200)
+    assert estimate.success, estimate.reason
+    assert abs(estimate.focal / 1100.0 - 1) < 0.05 and estimate.num_inliers >= 8
+    strict = focal_lib.estimate_focal(pixels, xyz, 1600, 1200,
+                                      focal_lib.FocalEstimation(min_inliers=11))
+    assert not strict.success and "fewer than 11" in strict.reason
+
+
 def test_focal_of_random_matches_is_not_estimated():
     rng = np.random.default_rng(0)
     pixels = rng.uniform([0, 0], [1600, 1200], (200, 2))

@@ -81,7 +81,9 @@ class FocalEstimation:
         1 in 10000 samples is all right).
       confidence: RANSAC stops early once this confident of its best model.
       min_inliers: fewer inliers are a failed estimate (the focal is one more unknown
-        than the pose, which chance inliers fit too).
+        than the pose, which chance inliers fit too). 8: on 103 leave-one-out queries of
+        nine real scenes with the focal hidden, 4 more right poses than 12 and no more
+        wrong ones (docs/localize-your-photos.md, "Photos of an unknown camera").
       min_factor, max_factor: the range of plausible focal lengths, times max(w, h)
         (0.2: a 136-degree field of view across the long side; 5: 11 degrees).
     """
@@ -89,7 +91,7 @@ class FocalEstimation:
     max_error: float = 0.004
     iterations: int = 100000
     confidence: float = 0.9999
-    min_inliers: int = 12
+    min_inliers: int = 8
     min_factor: float = 0.2
     max_factor: float = 5.0
 
