@@ -180,6 +180,11 @@ def test_localize_second_round_matches_what_the_first_pose_sees_and_solves_it():
                                   chosen_scores, second_solution)
     assert [image.name for image in reuse[0]] == ["im1", "im2", "im4"]
     assert calls == [["im4"]]
+    # nothing new to match (the first round had them all): the first round stands
+    calls.clear()
+    assert localize.second_round(query, localization_map, matcher, recipe, point_index,
+                                 reuse[0], reuse[1], reuse[2]) is None
+    assert calls == []
     # no point index: none is built unless the recipe asks and the map is searched coarse
     assert localize.second_round_index(get_recipe("default", second_round=False),
                                        localization_map, coarse_index) is None

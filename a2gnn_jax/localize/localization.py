@@ -61,7 +61,7 @@ def second_round(query: QueryImage, localization_map: LocalizationMap, matcher: 
 
     Returns (databases, scores, solution, merged points) of the second round when its
     pose is accepted, else None (the first round stands; also when the first round has
-    no pose at all or its pose sees no map point).
+    no pose at all, or its pose sees no image the first round did not match).
     """
     if point_index.names != tuple(image.name for image in localization_map.database):
         raise ValueError("second round: the point index is not of this map's database images")
@@ -76,9 +76,9 @@ def second_round(query: QueryImage, localization_map: LocalizationMap, matcher: 
     ranked = point_index.rank(query.pts2d, R, t, seeds,
                               RADIUS_FACTOR * recipe.ransac_threshold, recipe.topk,
                               exclude={query.map_name} if query.map_name else None)
-    if not ranked:
-        return None
     chosen = [localization_map.database[i] for i in ranked]
+    if {image.name for image in chosen} <= {image.name for image in databases}:
+        return None          # nothing new to match: the same solve would follow
     matched = {image.name: image_scores for image, image_scores in zip(databases, scores)}
     missing = [image for image in chosen if image.name not in matched]
     if missing:
