@@ -64,11 +64,20 @@ def prior_query(query: localize.QueryImage, factor: float = 1.2) -> localize.Que
     return dataclasses.replace(prior, prior_focal=True)
 
 
-def map_focal_factor(cameras: dict, exclude: str) -> float:
+def focal_factors(model_dir: pathlib.Path) -> dict[str, float]:
+    """Image name -> its camera's f / max(w, h), from a COLMAP model."""
+    reconstruction = pycolmap.Reconstruction(str(model_dir))
+    factors = {}
+    for image in reconstruction.images.values():
+        camera = reconstruction.cameras[image.camera_id]
+        factors[image.name] = (float(camera.calibration_matrix()[0, 0])
+                               / max(camera.width, camera.height))
+    return factors
+
+
+def map_focal_factor(factors: dict[str, float], exclude: str) -> float:
     """Median f / max(w, h) of the map's cameras but the image `exclude`'s."""
-    ratios = [float(camera.calibration_matrix()[0, 0]) / max(camera.width, camera.height)
-              for name, camera in cameras.items() if name != exclude]
-    return float(np.median(ratios))
+    return float(np.median([value for name, value in factors.items() if name != exclude]))
 
 
 def judge(result, bench_query, K_true: np.ndarray, tolerance: float) -> dict:
@@ -123,9 +132,7 @@ def main() -> None:
             city = bench_maps.build_real_map(root, args.queries_per_scene,
                                              recipe.max_points)
         lmap = city.localization_map
-        cameras = {image.name: image.camera for image in
-                   pycolmap.Reconstruction(str(args.shared / "data" / scene / "sparse" / "0")
-                                           ).images.values()}
+        factors = focal_factors(args.shared / "data" / scene / "sparse" / "0")
         centres = np.stack([-R.T @ t for R, t in
                             (lmap.poses or {}).values()]) if lmap.poses else None
         if centres is None:
@@ -149,7 +156,7 @@ def main() -> None:
                     prepared[query.name] = prior_query(query)
                 else:
                     own = query.name.split("/", 1)[1]
-                    prepared[query.name] = prior_query(query, map_focal_factor(cameras, own))
+                    prepared[query.name] = prior_query(query, map_focal_factor(factors, own))
                 result = localize.localize_query(query.name, lmap, matcher, recipe,
                                                  pairs={query.name: covisible},
                                                  focal_estimation=estimation)
