@@ -95,6 +95,11 @@ class PointIndex:
 
     def __post_init__(self):
         object.__setattr__(self, "_position", {name: i for i, name in enumerate(self.names)})
+        # each image's place in name order (`rank`'s ties), computed once
+        by_name = sorted(range(len(self.names)), key=lambda i: self.names[i])
+        name_rank = np.empty(len(self.names), np.int64)
+        name_rank[by_name] = np.arange(len(self.names))
+        object.__setattr__(self, "_name_rank", name_rank)
 
     @property
     def nbytes(self) -> int:
@@ -129,6 +134,6 @@ class PointIndex:
         hit[rows[point_index]] = 1.0
         counts = np.asarray(self.incidence @ hit).ravel()
         excluded = set(exclude or ())
-        order = np.lexsort((np.asarray(self.names, dtype=object).astype(str), -counts))
+        order = np.lexsort((self._name_rank, -counts))
         return [int(i) for i in order
                 if counts[i] > 0 and self.names[i] not in excluded][:k]
