@@ -15,8 +15,9 @@ linked by shared points: one COLMAP model, or one scene of a map of several), so
 of another model that happen to fall in the frustum cannot draw its images in.
 
 Measured (docs/benchmarks.md, "Coarse retrieval"): on the map of the 15 shared scenes the
-shortlist then holds 0.66 of the co-visible images instead of 0.50 (0.92 on the
-queries the first pose is right for), and 6 more of the 90 queries are right, none fewer.
+shortlist then holds 0.65 of the co-visible images instead of 0.50 (0.91 on the
+queries it gets right), and 4 more of the 90 queries are right, none fewer, for 0.5 s
+more a query.
 
     index = PointIndex.of_images(names, point_ids, xyz)      # once per map
     order = index.rank(bearing_vectors, R, t, seeds=[3], radius=0.004, k=10)
