@@ -16,8 +16,8 @@ of another model that happen to fall in the frustum cannot draw its images in.
 
 Measured (docs/benchmarks.md, "Coarse retrieval"): on the map of the 15 shared scenes the
 shortlist then holds 0.65 of the co-visible images instead of 0.50 (0.91 on the
-queries it gets right), and 4 more of the 90 queries are right, none fewer, for 0.5 s
-more a query.
+queries it gets right), and 2 more of 171 queries are right (4 more of another 90),
+none fewer, for 0.4-0.5 s more a query.
 
     index = PointIndex.of_images(names, point_ids, xyz)      # once per map
     order = index.rank(bearing_vectors, R, t, seeds=[3], radius=0.004, k=10)
