@@ -230,13 +230,14 @@ def metrics_rows(workdir: pathlib.Path) -> list[dict]:
 # must record for each.
 PROTOCOL_RECIPE = {"name": "reference", "merge": "after", "pose_solver": "ap3p",
                    "ransac_iterations": 1000, "refine_pose": False, "query_rolls": [],
-                   "prune_query": 0}
+                   "prune_query": 0, "second_round": False}
 ACCURATE_RECIPE = {"name": "accurate", "topk": 1, "merge": "after", "pose_solver": "colmap",
                    "ransac_iterations": 100000, "refine_pose": True,
-                   "query_rolls": [-12.0, 0.0, 12.0], "prune_query": 256}
+                   "query_rolls": [-12.0, 0.0, 12.0], "prune_query": 256,
+                   "second_round": False}
 LOCALIZE_RECIPE = {"name": "default", "topk": 10, "merge": "best", "pose_solver": "colmap",
                    "ransac_iterations": 10000, "refine_pose": True, "query_rolls": [],
-                   "prune_query": 0}
+                   "prune_query": 0, "second_round": True}
 
 
 def assert_recipe(recorded: dict, expected: dict, where: str) -> None:
