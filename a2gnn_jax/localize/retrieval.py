@@ -63,9 +63,11 @@ def first_stage(recipe: InferenceRecipe, localization_map: LocalizationMap
             if fallback:
                 index = None
     if index is not None:
+        second = (", then the ones its pose sees best (--no-second-round: not)"
+                  if recipe.second_round else "")
         print(f"retrieval: coarse (the network matches the {min(recipe.coarse_shortlist, size)}"
-              f" of the {size} database images whose colours are closest to each query's; "
-              f"--retrieval exhaustive matches all)")
+              f" of the {size} database images whose colours are closest to each query's"
+              f"{second}; --retrieval exhaustive matches all)")
     else:
         print(f"retrieval: exhaustive (the network matches all {size} database images; "
               f"--retrieval coarse shortlists them first)")
