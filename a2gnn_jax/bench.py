@@ -63,7 +63,6 @@ import os
 import pathlib
 import resource
 import statistics
-import subprocess
 import sys
 import time
 from typing import Any, Callable, Optional, Sequence
@@ -508,17 +507,10 @@ def measure_training(spec: dict) -> dict:
 # ----------------------------------------------------------------------------- driver
 def run_worker(spec: dict) -> dict:
     """Runs `spec` in a fresh `python -m a2gnn_jax.bench --worker` process."""
-    command = [sys.executable, "-m", "a2gnn_jax.bench", "--worker", json.dumps(spec)]
-    completed = subprocess.run(command, stdout=subprocess.PIPE, text=True)
-    lines = [line for line in completed.stdout.splitlines() if line.startswith(RESULT_PREFIX)]
-    if completed.returncode == cli.BAD_INPUT_EXIT:
-        # A bad input (a checkpoint, a config): the worker printed its one error line.
-        raise SystemExit(cli.BAD_INPUT_EXIT)
-    if completed.returncode != 0 or not lines:
-        raise RuntimeError(f"bench: the worker for {spec['mode']} n2d={spec['n2d']} "
-                           f"n3d={spec['n3d']} batch={spec['batch']} failed with exit code "
-                           f"{completed.returncode} (its stderr is above)")
-    return json.loads(lines[-1][len(RESULT_PREFIX):])
+    return cli.run_worker_process(
+        "a2gnn_jax.bench", spec, RESULT_PREFIX,
+        f"bench: the worker for {spec['mode']} n2d={spec['n2d']} n3d={spec['n3d']} "
+        f"batch={spec['batch']}")
 
 
 def inference_grid(sizes: Sequence[int], batches: Sequence[int],

@@ -11,8 +11,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import json
 import math
 import os
+import subprocess
 import sys
 import zipfile
 from typing import Callable, Optional, Sequence
@@ -236,6 +238,23 @@ def add_prune_query_argument(parser: argparse.ArgumentParser,
                              "keypoints whose transport-plan column lies most outside the "
                              "dustbin, and keep the union of the matches (0: off; default "
                              f"{'the recipe' if default is None else default or 'off'})")
+
+
+def run_worker_process(module: str, spec: dict, result_prefix: str, failure: str) -> dict:
+    """Runs `python -m MODULE --worker JSON` on `spec` in a fresh process (its own memory
+    and compilations) and returns the JSON of the last stdout line starting with
+    `result_prefix`. A bad input (the worker exits BAD_INPUT_EXIT after printing its one
+    error line) exits the same way; any other failure raises RuntimeError("`failure`
+    failed with exit code N (its stderr is above)")."""
+    command = [sys.executable, "-m", module, "--worker", json.dumps(spec)]
+    completed = subprocess.run(command, stdout=subprocess.PIPE, text=True)
+    lines = [line for line in completed.stdout.splitlines() if line.startswith(result_prefix)]
+    if completed.returncode == BAD_INPUT_EXIT:
+        raise SystemExit(BAD_INPUT_EXIT)
+    if completed.returncode != 0 or not lines:
+        raise RuntimeError(f"{failure} failed with exit code {completed.returncode} (its "
+                           "stderr is above)")
+    return json.loads(lines[-1][len(result_prefix):])
 
 
 def debug_requested(argv: Sequence[str]) -> bool:

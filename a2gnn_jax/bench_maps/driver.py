@@ -11,8 +11,6 @@ import json
 import pathlib
 import resource
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from typing import Optional, Sequence
@@ -166,15 +164,8 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
 def run_worker(settings: MapBenchSettings, model_spec: dict) -> dict:
     """`measure_map_size` in a fresh `python -m a2gnn_jax.bench_maps --worker` process."""
     spec = {"settings": dataclasses.asdict(settings), "model": model_spec}
-    command = [sys.executable, "-m", "a2gnn_jax.bench_maps", "--worker", json.dumps(spec)]
-    completed = subprocess.run(command, stdout=subprocess.PIPE, text=True)
-    lines = [line for line in completed.stdout.splitlines() if line.startswith(RESULT_PREFIX)]
-    if completed.returncode == cli.BAD_INPUT_EXIT:
-        raise SystemExit(cli.BAD_INPUT_EXIT)
-    if completed.returncode != 0 or not lines:
-        raise RuntimeError(f"bench --map-sizes: the worker for D={settings.map_size} failed "
-                           f"with exit code {completed.returncode} (its stderr is above)")
-    return json.loads(lines[-1][len(RESULT_PREFIX):])
+    return cli.run_worker_process("a2gnn_jax.bench_maps", spec, RESULT_PREFIX,
+                                  f"bench --map-sizes: the worker for D={settings.map_size}")
 
 
 def format_result(result: dict) -> str:
