@@ -5,7 +5,7 @@
         [--retrieval-rank 1] [--outlier-rates 0 0.25 0.5 0.75 1]
         [--match-threshold 0.5] [--pose-solver ap3p|colmap|poselib] [--ransac-iterations N]
         [--refine-pose | --no-refine-pose] [--query-rolls DEG ...] [--prune-query K]
-        [--oracle] [--sift] [--out DIR] [--overwrite]
+        [--fallback-checkpoint CKPT0] [--oracle] [--sift] [--out DIR] [--overwrite]
 
 (The same command as `python -m a2gnn_jax.evaluate` and the `a2gnn-evaluate` entry point,
 which look for the shipped weights in the repository's weights/.)
@@ -22,7 +22,9 @@ refinement). Each recipe flag overrides one field; `--topk` may list several run
 outlier rejection).
 With checkpoints, an oracle row (ground-truth matches) and, when the dataset has
 descriptors, a SIFT mutual-nearest-neighbour row are added (`--no-baselines` drops them);
-`--oracle` / `--sift` ask for them alone; every row is solved by the same recipe. Writes
+`--oracle` / `--sift` ask for them alone; every row is solved by the same recipe.
+`--fallback-checkpoint CKPT0` adds a row per checkpoint scored with CKPT0 as its fallback
+(`localize`'s rule for a map's fine-tuned weights: `evaluation.fallback`). Writes
 results.json (each run with its resolved recipe), results.md and PNG plots under --out
 (refusing existing results unless --overwrite) and prints the table.
 
@@ -50,6 +52,14 @@ def parse_args(argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", action="append", default=[],
                         help="orbax directory or reference .ckpt (repeatable)")
+    parser.add_argument("--fallback-checkpoint", type=pathlib.Path, default=None,
+                        metavar="CKPT",
+                        help="also score each --checkpoint with CKPT as its fallback, the "
+                             "way localize uses a map's fine-tuned weights and the weights "
+                             "they started from: where a checkpoint's pose would be refused "
+                             "by the recipe's acceptance rule, CKPT's is taken when it has "
+                             "more RANSAC inliers (an extra row per checkpoint; CKPT's own "
+                             "row comes with it)")
     parser.add_argument("--data", help="released-format folder with datasets.yml, 'demo' (the "
                                        "real scene shipped with the package) or 'synthetic'")
     parser.add_argument("--dataset-entry", help="datasets.yml entry (when it has several)")
@@ -106,6 +116,14 @@ def check_retrieval_rank(dataset, rank: int) -> None:
                          f"most {max(lengths)} database images each")
 
 
+def fallback_runs(runs: list[dict], primaries: list[str], fallback: str) -> list[dict]:
+    """Each primary checkpoint's runs combined with the fallback's run of the same
+    top-k (`evaluation.fallback_run`)."""
+    by_topk = {run["topk"]: run for run in runs if run["checkpoint"] == fallback}
+    return [evaluation.fallback_run(run, by_topk[run["topk"]]) for label in primaries
+            for run in runs if run["checkpoint"] == label]
+
+
 def run(argv, weights_root: pathlib.Path = WEIGHTS_ROOT) -> int:
     """The benchmark of `argv` (no arguments: `shipped_args(weights_root)`)."""
     args = parse_args(argv if argv else shipped_args(weights_root))
@@ -130,9 +148,18 @@ def run(argv, weights_root: pathlib.Path = WEIGHTS_ROOT) -> int:
         dataset = evaluation.load_released_dataset(args.data, args.split, args.dataset_entry)
     check_retrieval_rank(dataset, args.retrieval_rank)
 
+    if args.fallback_checkpoint is not None and not args.checkpoint:
+        print("error: --fallback-checkpoint needs a --checkpoint to fall back from",
+              file=sys.stderr)
+        return 2
+    fallback = args.fallback_checkpoint
+    scored = list(args.checkpoint)
+    if fallback is not None and all(str(fallback) != str(path) for path in scored):
+        scored.append(fallback)
     matchers = []
     caches = []
-    for checkpoint in args.checkpoint:
+    labels = {}
+    for checkpoint in scored:
         params, config = evaluation.load_checkpoint(checkpoint, recipe.precision)
         cache = None
         if args.database_cache is not None:
@@ -141,6 +168,7 @@ def run(argv, weights_root: pathlib.Path = WEIGHTS_ROOT) -> int:
             caches.append((cache, cache_path))
             print(status)
         label = str(checkpoint) + ("" if recipe.precision == "float32" else f" [{recipe.precision}]")
+        labels[str(checkpoint)] = label
         matchers.append(evaluation.NetworkMatcher.from_recipe(params, config, recipe, label,
                                                               database_cache=cache))
     baselines = bool(args.checkpoint) and not args.no_baselines
@@ -164,6 +192,11 @@ def run(argv, weights_root: pathlib.Path = WEIGHTS_ROOT) -> int:
         outlier_rates=args.outlier_rates, settings=settings, progress=not args.no_progress,
         on_run=lambda so_far: evaluation.write_results(so_far, out_dir, overwrite=True,
                                                        plots=False))
+    if fallback is not None:
+        results["runs"] += fallback_runs(results["runs"], [labels[str(path)] for path in
+                                                           args.checkpoint
+                                                           if str(path) != str(fallback)],
+                                         labels[str(fallback)])
     paths = evaluation.write_results(results, out_dir, overwrite=True)
     for cache, cache_path in caches:
         cache.save(cache_path)

@@ -6,8 +6,9 @@
 For each fold f of the scene's registered photos sorted by name (photo i is a query of
 fold i % folds): the COLMAP model without the fold's queries becomes the map
 (`map export`; the points only queries saw are dropped), `map finetune` trains on it for
-`--minutes`, and `evaluate.py` scores the shipped weights, the fine-tuned ones, the
-oracle and SIFT mutual NN on the fold's queries, each matched against the map's photos
+`--minutes`, and `evaluate.py` scores the shipped weights, the fine-tuned ones (also with
+the shipped ones as their fallback, as `localize --map` uses them), the oracle and SIFT
+mutual NN on the fold's queries, each matched against the map's photos
 only (a pairs file: the map photos ranked by the 3D points they share with the query in
 the full model). With --folds 3 every photo is a query once against a map of the other
 two thirds. Writes OUT/SCENE/fold{f}/{model,map,eval,results}; `experiments/kept_apart.py
@@ -99,7 +100,9 @@ def main() -> None:
                  "--pairs", str(base / "pairs.txt"), "--split", "test"], log)
         checkpoints = ["--checkpoint", args.checkpoint]
         if (base / "map" / "finetuned").is_dir():
-            checkpoints += ["--checkpoint", str(base / "map" / "finetuned")]
+            # With the start weights as its fallback too: what `localize --map` does.
+            checkpoints += ["--checkpoint", str(base / "map" / "finetuned"),
+                            "--fallback-checkpoint", args.checkpoint]
         for recipe in args.recipes:
             out = base / f"results_{recipe}"
             run([python, "evaluate.py", "--data", str(base / "eval"), "--split", "test",

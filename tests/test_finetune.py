@@ -231,15 +231,25 @@ def test_localize_takes_the_maps_finetuned_weights_without_checkpoint(built, pho
     params, config, _ = orbax_io.restore_params(checkpoint)
     orbax_io.save_params(copy / map_weights.WEIGHTS_DIR, params, config,
                          extra={"map_sha256": hashlib.sha256(
-                             (copy / mapfile.FILE_NAME).read_bytes()).hexdigest()})
+                             (copy / mapfile.FILE_NAME).read_bytes()).hexdigest(),
+                                "start_checkpoint": str(checkpoint)})
     query = sorted(photos.iterdir())[0]
     out = tmp_path / "poses.txt"
-    code = localize.main(["--map", str(copy), "--map-images", str(photos), "--queries",
-                          str(query), "--out", str(out), "--no-database-cache"])
+    argv = ["--map", str(copy), "--map-images", str(photos), "--queries", str(query),
+            "--no-database-cache"]
+    code = localize.main(argv + ["--out", str(out)])
     assert code in (0, 1)          # random weights need not localise it
-    assert f"weights: the map's fine-tuned ones, {copy / map_weights.WEIGHTS_DIR}" in \
-        capsys.readouterr().out
-    assert localize.status_path(out).is_file()
+    printed = capsys.readouterr().out
+    assert f"weights: the map's fine-tuned ones, {copy / map_weights.WEIGHTS_DIR}" in printed
+    # Their start is the fallback (the same weights here: never more inliers, so the
+    # fine-tuned weights' result stands, and the status table names them).
+    assert f"fallback weights: {checkpoint}, the fine-tuned weights' start" in printed
+    with open(localize.status_path(out)) as stream:
+        header, row = [line.rstrip("\n").split("\t") for line in stream]
+    assert header == list(localize.STATUS_COLUMNS)
+    assert row[header.index("weights")] == str(copy / map_weights.WEIGHTS_DIR)
+    code = localize.main(argv + ["--out", str(tmp_path / "alone.txt"), "--no-fallback"])
+    assert code in (0, 1) and "fallback weights" not in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("preset", sorted(finetune.PRESETS))

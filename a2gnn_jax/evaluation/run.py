@@ -275,7 +275,8 @@ def score_query(query: _QueryMatches, match_ms: float,
                   R_err=None, t_err=None, reproj_err_px=math.inf,
                   n2d=len(query.pts2d), n3d=len(query.pts3d_world), n_gt=len(query.gt_i3d),
                   n_matches=len(i3d), n_correct=_num_correct(query, i3d, i2d),
-                  n_inliers=solution.num_inliers, reason=solution.reason, time_ms=timings)
+                  n_inliers=solution.num_inliers, reason=solution.reason, time_ms=timings,
+                  n_images=1 if query.merge == "before" else len(query.item.samples))
     if query.merge == merging.BEST:
         record["pose_from"] = solution.label if solution.chosen >= 0 else ""
     if solution.num_support is not None:
@@ -440,6 +441,7 @@ def evaluate_run(matcher, dataset: Dataset, settings: RunSettings, progress: boo
                        "reproj_err_px": _json_float(r["reproj_err_px"]), "n2d": r["n2d"],
                        "n3d": r["n3d"], "n_gt": r["n_gt"], "n_matches": r["n_matches"],
                        "n_correct": r["n_correct"], "n_inliers": r["n_inliers"],
+                       "n_images": r["n_images"],
                        **({"pose_from": r["pose_from"]} if "pose_from" in r else {}),
                        **({"n_support": r["n_support"]} if "n_support" in r else {})}
                       for r in records],

@@ -184,3 +184,17 @@ def solve(bearings: np.ndarray, points_xyz: np.ndarray, sets: Sequence[MatchSet]
 def refinement_of(recipe: InferenceRecipe) -> Optional[refinement_lib.GuidedRefinement]:
     """The recipe's guided refinement (None when it does not refine)."""
     return refinement_lib.GuidedRefinement() if recipe.refines else None
+
+
+def takes_fallback(recipe: InferenceRecipe, num_images: int, refused: bool,
+                   primary_inliers: int, primary_matches: int, fallback_inliers: int) -> bool:
+    """Whether a query's pose from the fallback weights replaces the one from the first
+    weights (`localize --fallback-checkpoint`; the map's fine-tuned weights fall back on
+    the weights they started from): when the first pose is refused (no pose, or one the
+    recipe's acceptance rule refuses, `InferenceRecipe.rejects`) and the fallback's has
+    more RANSAC inliers. `refused`: the first pose is already known to be refused (it
+    failed, or `localize` refused it); else the acceptance rule decides (evaluate.py,
+    which scores every pose).
+    """
+    refused = refused or bool(recipe.rejects(primary_inliers, primary_matches, num_images))
+    return refused and fallback_inliers > primary_inliers

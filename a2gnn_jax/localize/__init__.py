@@ -11,6 +11,11 @@ written by `prepare colmap`, or the released GoMatch files). Each database image
 the map's 3D points tied to its own keypoints, as the evaluation's samples do. The
 weights are `--checkpoint`'s, or, without it, the map folder's fine-tuned ones
 (MAP/finetuned, written by `map finetune` and keyed to the map file: `map.map_weights`).
+With the fine-tuned weights, the weights they started from are the fallback: a photo
+whose pose the fine-tuned weights cannot give (refused in step 5) is localised again
+with them, and their pose is kept when it has more RANSAC inliers
+(`--fallback-checkpoint CKPT` names other fallback weights, `--no-fallback` none; the
+status table's `weights` column says whose pose it is).
 
 Per query:
 1. keypoints detected as the map's were (detector, pixel convention, undistortion; a
@@ -70,7 +75,8 @@ Outputs: `--out` is in hloc's format, one `name qw qx qy qz tx ty tz` line per l
 image (world-to-camera, `x_cam = R X + t`, quaternion w first as in COLMAP) and nothing
 else, so hloc's readers parse it. Beside it, `<out stem>_status.tsv` lists every query,
 localised or not, with its number of RANSAC inliers and matches, the database images used,
-where its intrinsics came from, and, for a query that could not be localised, why;
+where its intrinsics came from, for a query that could not be localised why, and the
+weights whose matches it was solved on;
 `<out stem>_recipe.json` holds the resolved recipe. The pose and status
 files are rewritten (atomically) after every query, so a crash keeps the finished ones; a
 query whose name the pose format cannot hold (white space) is recorded as failed without
@@ -104,8 +110,8 @@ from a2gnn_jax.localize.matching import DEFAULT_BATCH_SIZE, Matcher, pad_inputs
 from a2gnn_jax.localize.retrieval import (coarse_candidates, coarse_index_of, first_stage,
                                           retrieve, second_round_index)
 from a2gnn_jax.localize.localization import (DEFAULT_POSE_THREADS, LOCALIZE_MERGES,
-                                             Localization, focal_of_matches, localize_query,
-                                             second_round, solve_query)
+                                             Localization, fall_back, focal_of_matches,
+                                             localize_query, second_round, solve_query)
 from a2gnn_jax.localize.poses import (STATUS_COLUMNS, pose_lines, read_poses, recipe_path,
                                       rotation_to_quaternion, status_path, write_recipe,
                                       write_results)

@@ -27,7 +27,8 @@ from a2gnn_jax.map.database import (LocalizationMap, find_model_images, is_colma
 from a2gnn_jax.inference.recipe import InferenceRecipe
 from a2gnn_jax.localize.matching import DEFAULT_BATCH_SIZE, Matcher
 from a2gnn_jax.localize.retrieval import first_stage, second_round_index
-from a2gnn_jax.localize.localization import LOCALIZE_MERGES, Localization, localize_query
+from a2gnn_jax.localize.localization import (LOCALIZE_MERGES, Localization, fall_back,
+                                             localize_query)
 from a2gnn_jax.localize.poses import (read_poses, recipe_path, status_path, write_recipe,
                                       write_results)
 
@@ -57,6 +58,15 @@ def build_parser() -> argparse.ArgumentParser:
                         help="our orbax parameter directory or a reference .ckpt file "
                              "(default: the map's fine-tuned weights, MAP/finetuned, written "
                              "by `map finetune`; required for a map without them)")
+    fallback = parser.add_mutually_exclusive_group()
+    fallback.add_argument("--fallback-checkpoint", type=pathlib.Path, default=None,
+                          metavar="CKPT",
+                          help="weights to localise a photo again with when the first "
+                               "weights' pose is refused; their pose is kept when it has "
+                               "more RANSAC inliers (default: with the map's fine-tuned "
+                               "weights, the weights they started from; none otherwise)")
+    fallback.add_argument("--no-fallback", dest="fallback", action="store_false",
+                          help="no fallback weights, not even the fine-tuned weights' start")
     parser.add_argument("--out", required=True, type=pathlib.Path,
                         help="hloc pose file to write; <stem>_status.tsv is written beside it")
     retrieval = parser.add_mutually_exclusive_group()
@@ -245,10 +255,16 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         checkpoint, lines = map_weights.checkpoint_for_map(args.checkpoint, args.map)
-        for line in lines:
+        fallback, fallback_lines = map_weights.fallback_for_map(
+            args.fallback_checkpoint, args.fallback, args.checkpoint, args.map)
+        for line in lines + fallback_lines:
             print(line)
         params, config = convert.load_any_checkpoint(checkpoint)
         config = dataclasses.replace(config, compute_dtype=recipe.precision)
+        if fallback is not None:
+            fallback_params, fallback_config = convert.load_any_checkpoint(fallback)
+            fallback_config = dataclasses.replace(fallback_config,
+                                                  compute_dtype=recipe.precision)
         localization_map = load_map(args)
         pairs = colmap.read_pairs(args.pairs) if args.pairs else None
         prior_poses = read_poses(args.prior_poses) if args.prior_poses else None
@@ -264,10 +280,16 @@ def run(args: argparse.Namespace) -> int:
              else ""))
     try:
         cache = open_database_cache(args, params, config, localization_map)
+        fallback_cache = (open_database_cache(args, fallback_params, fallback_config,
+                                              localization_map)
+                          if fallback is not None else None)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     matcher = Matcher(params, config, recipe, args.batch_size, database_cache=cache)
+    fallback_matcher = (Matcher(fallback_params, fallback_config, recipe, args.batch_size,
+                                database_cache=fallback_cache)
+                        if fallback is not None else None)
     coarse_index = point_index = None
     if pairs is None and prior_poses is None:
         coarse_index = first_stage(recipe, localization_map)
@@ -276,10 +298,18 @@ def run(args: argparse.Namespace) -> int:
     print(f"recipe {recipe.name}: {written}")
     results = []
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
-        results.append(localize_query(path, localization_map, matcher, recipe, pairs,
-                                      args.focal, args.seed, prior_poses,
-                                      args.estimate_focal, args.map_camera_by_size,
-                                      coarse_index=coarse_index, point_index=point_index))
+        def with_weights(weights_matcher: Matcher, weights: pathlib.Path) -> Localization:
+            result = localize_query(path, localization_map, weights_matcher, recipe, pairs,
+                                    args.focal, args.seed, prior_poses, args.estimate_focal,
+                                    args.map_camera_by_size, coarse_index=coarse_index,
+                                    point_index=point_index)
+            return dataclasses.replace(result, weights=str(weights))
+
+        result = with_weights(matcher, checkpoint)
+        if fallback_matcher is not None:
+            result = fall_back(result, lambda: with_weights(fallback_matcher, fallback),
+                               recipe)
+        results.append(result)
         status = write_results(out, results)     # as they come: a later crash keeps them
     if args.viz is not None:
         pictures = write_pictures(args.viz, args.queries, results, localization_map)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -107,6 +107,8 @@ class Localization:
         RANSAC inliers. None when it failed before matching (for `--viz`).
       num_support: the pairs the refined pose explains (`refinement.support`), 0 when the
         pose was not refined.
+      weights: the checkpoint whose matches it was solved on ("" until `localize` names
+        it; the fallback's when `fall_back` took its pose).
     """
 
     name: str
@@ -123,6 +125,7 @@ class Localization:
     match_xyz: Optional[np.ndarray] = None
     inlier_mask: Optional[np.ndarray] = None
     num_support: int = 0
+    weights: str = ""
 
 
 def focal_of_matches(query: QueryImage, solution: solve.Solution, xyz: np.ndarray,
@@ -217,4 +220,19 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
     if solution.success:
         result.R, result.t = solution.R, solution.t
         result.num_support = solution.num_support or 0
+    return result
+
+
+def fall_back(result: Localization, fallback: Callable[[], Localization],
+              recipe: InferenceRecipe) -> Localization:
+    """`result`, or the query localised again by the fallback weights (`fallback()`,
+    `localize_query` with their matcher) when `result`'s pose is refused and the
+    fallback's has more RANSAC inliers (`solve.takes_fallback`). A query that failed
+    before matching (no image, no keypoints: no K) is not tried again."""
+    if result.success or result.K is None:
+        return result
+    other = fallback()
+    if solve.takes_fallback(recipe, max(len(result.database), 1), True, result.num_inliers,
+                            result.num_matches, other.num_inliers):
+        return other
     return result

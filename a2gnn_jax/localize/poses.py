@@ -15,7 +15,8 @@ import numpy as np
 from a2gnn_jax.inference.recipe import InferenceRecipe
 from a2gnn_jax.localize.localization import Localization
 
-STATUS_COLUMNS = ("name", "status", "inliers", "matches", "intrinsics", "database", "reason")
+STATUS_COLUMNS = ("name", "status", "inliers", "matches", "intrinsics", "database", "reason",
+                  "weights")
 
 
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
@@ -103,7 +104,7 @@ def write_results(out: pathlib.Path, results: Sequence[Localization]) -> pathlib
         for result in results:
             writer.writerow([result.name, "localized" if result.success else "failed",
                              result.num_inliers, result.num_matches, result.intrinsics,
-                             ",".join(result.database), result.reason])
+                             ",".join(result.database), result.reason, result.weights])
     _write_atomically(status, write_status)
     return status
 
