@@ -153,6 +153,24 @@ def test_match_shared_query_in_steps_equals_repeated_query(setup, samples_per_st
     assert_same_outputs(stepped, plain)
 
 
+def test_match_shared_query_skips_the_fillers_it_is_told_of(setup):
+    """`sample_valid`: the real samples' outputs of the plain batch, zeros for the
+    filler (its step not run)."""
+    config, params = setup
+    repeated, shared = one_query_against_three(6, 13)
+    valid = np.asarray(repeated["sample_valid"], bool)
+    assert valid.tolist() == [True, True, True, False]
+    net = model_lib.A2GNN(config)
+    plain = jax.device_get(jax.jit(lambda p, b: net.apply({"params": p}, b))(params, repeated))
+    skipped = jax.device_get(jax.jit(
+        lambda p, b, v: model_lib.match_shared_query(net, {"params": p}, b, 1, sample_valid=v)
+    )(params, shared, valid))
+    assert_same_outputs({key: value[:3] for key, value in skipped.items()},
+                        {key: value[:3] for key, value in plain.items()})
+    for key, value in skipped.items():
+        assert not np.any(value[3]), key
+
+
 def database_keys(batch: dict) -> dict:
     return {key: batch[key] for key in ("pts3d", "color3d", "mask3d")}
 

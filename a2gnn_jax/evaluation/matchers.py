@@ -208,18 +208,21 @@ class NetworkMatcher:
 
     def inputs(self, batch: dict) -> dict:
         """The model's inputs. When the batch's real samples are one query against
-        several database images (top-k), in the model's shared-query layout: the 2D
-        keys with batch 1, so the query side runs once and the database images one
-        after another (`model.apply_matcher`; same outputs)."""
+        one or more database images (top-k; the rest fillers), in the model's
+        shared-query layout: the 2D keys with batch 1, so the query side runs once, the
+        database images one after another and the fillers not at all
+        (`model.apply_matcher`; same outputs for the real samples)."""
         inputs = _device_inputs(batch, model_lib.required_keys(self.config))
         keys2d = [key for key in inputs if key.endswith("2d")]
-        real = np.flatnonzero(np.asarray(batch.get("sample_valid", np.ones(len(batch["mask3d"]), bool))))
-        shared = len(real) > 1 and real[0] == 0 and all(
+        valid = np.asarray(batch.get("sample_valid", np.ones(len(batch["mask3d"]), bool)), bool)
+        real = np.flatnonzero(valid)
+        shared = len(valid) > 1 and len(real) >= 1 and real[0] == 0 and all(
             np.array_equal(np.asarray(inputs[key])[real], np.broadcast_to(
                 np.asarray(inputs[key])[:1], (len(real),) + np.shape(inputs[key])[1:]))
             for key in keys2d)
         if shared:
             inputs.update({key: np.asarray(inputs[key])[:1] for key in keys2d})
+            inputs["sample_valid"] = valid
         return inputs
 
     def database_state(self, batch: dict) -> Optional[dict]:

@@ -266,8 +266,8 @@ def _first_cross_layer(config: ModelConfig) -> int:
 
 def match_shared_query(module: A2GNN, variables: Mapping[str, Any], batch: Mapping[str, Any],
                        samples_per_step: int = 1, iters: int | None = None,
-                       database_state: Mapping[str, jax.Array] | None = None
-                       ) -> dict[str, jax.Array]:
+                       database_state: Mapping[str, jax.Array] | None = None,
+                       sample_valid: jax.Array | None = None) -> dict[str, jax.Array]:
     """One query against B database images, the database images `samples_per_step` at
     a time.
 
@@ -284,8 +284,12 @@ def match_shared_query(module: A2GNN, variables: Mapping[str, Any], batch: Mappi
       samples_per_step: database images per step; must divide B.
       database_state: `encode_database` of the 3D keys (B, ...), e.g. from the
         database cache; the database images' part is then not recomputed.
+      sample_valid: (B,) bool, False for a filler sample (a batch padded to its
+        compiled size): a step whose samples are all fillers is skipped (`lax.cond`),
+        its outputs zeros, so a chunk of k < B images costs k steps, not B.
     Returns:
-      The outputs of `A2GNN.__call__`, each with leading axis B.
+      The outputs of `A2GNN.__call__`, each with leading axis B (zeros for the skipped
+      fillers).
     """
     keys = required_keys(module.config)
     query = {key: batch[key] for key in keys if key.endswith("2d")}
@@ -299,13 +303,24 @@ def match_shared_query(module: A2GNN, variables: Mapping[str, Any], batch: Mappi
                          f">= 1 and divide the {samples} database samples")
     query_state = module.apply(variables, query, method="encode_query")
     steps = samples // samples_per_step
+    valid = (jnp.ones((samples,), bool) if sample_valid is None
+             else jnp.asarray(sample_valid, bool).reshape((samples,)))
     grouped = jax.tree.map(lambda x: x.reshape((steps, samples_per_step) + x.shape[1:]),
-                           (database, database_state))
+                           (database, database_state, valid))
 
     def one_step(group):
-        keys3d, state = group
-        return module.apply(variables, {**query, **keys3d}, iters, query_state=query_state,
-                            database_state=state)
+        keys3d, state, step_valid = group
+
+        def compute(_):
+            return module.apply(variables, {**query, **keys3d}, iters,
+                                query_state=query_state, database_state=state)
+
+        if sample_valid is None:
+            return compute(None)
+        shapes = jax.eval_shape(compute, None)
+        return jax.lax.cond(jnp.any(step_valid), compute,
+                            lambda _: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
+                                                   shapes), None)
 
     outputs = jax.lax.map(one_step, grouped)
     return jax.tree.map(lambda x: x.reshape((samples,) + x.shape[2:]), outputs)
@@ -315,12 +330,14 @@ def apply_matcher(module: A2GNN, variables: Mapping[str, Any], batch: Mapping[st
                   database_state: Mapping[str, jax.Array] | None = None
                   ) -> dict[str, jax.Array]:
     """The evaluation's forward pass: `match_shared_query` one database image per step
-    for a shared-query batch (2D batch 1, 3D batch > 1), else `module.apply`.
-    Same outputs either way; the choice depends on shapes only (static under jit).
-    `database_state`: see `A2GNN.__call__`."""
+    for a shared-query batch (2D batch 1, 3D batch > 1; its fillers, `sample_valid`
+    False when the batch has that key, skipped), else `module.apply`. Same outputs
+    either way (zeros for skipped fillers); the choice depends on shapes only (static
+    under jit). `database_state`: see `A2GNN.__call__`."""
     if np.shape(batch["pts2d"])[0] == 1 and np.shape(batch["pts3d"])[0] > 1:
         return match_shared_query(module, variables, batch, samples_per_step=1,
-                                  database_state=database_state)
+                                  database_state=database_state,
+                                  sample_valid=batch.get("sample_valid"))
     return module.apply(variables, batch, database_state=database_state)
 
 
