@@ -55,7 +55,7 @@ class Search:
       first_stage: query -> the names the coarse first stage keeps (None: exhaustive).
       index_mb: the first stage's index in memory (its second round's point index
         included).
-      second_round: (query, databases, scores, solution) -> the second round's
+      second_round: (query, databases, scores, solution, memo) -> the second round's
         (databases, scores, solution, points) or None (`localize.second_round`; None:
         no second round).
     """
@@ -140,12 +140,13 @@ def time_query(bench_query: BenchQuery, city: BenchMap, search: Search, recipe,
     start = time.perf_counter()
     databases, scores = search.retrieve(query)
     retrieved = time.perf_counter()
-    solution, _ = localize.solve_query(query, databases, scores, recipe)
+    memo: dict = {}
+    solution, _ = localize.solve_query(query, databases, scores, recipe, memo=memo)
     solved = time.perf_counter()
     second_kept, second_round_ms = False, 0.0
     if search.second_round is not None:
         second = search.second_round(query, databases=databases, scores=scores,
-                                     solution=solution)
+                                     solution=solution, memo=memo)
         second_round_ms = 1000.0 * (time.perf_counter() - solved)
         if second is not None:
             databases, scores, solution, _ = second

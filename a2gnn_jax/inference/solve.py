@@ -13,7 +13,10 @@ The steps, the same for evaluate.py, localize and training validation:
    each image's own (`merging.candidate_matches`);
 2. PnP-RANSAC on each set (`pose.estimate_pose`, row-major order over (3D, 2D): the
    order the reference's RANSAC samples in); the set whose pose has the most inliers is
-   kept (`pose.best_estimate`; the earlier one on ties);
+   kept (`pose.best_estimate`; the earlier one on ties). A set with no more matches
+   than the first two sets' best inliers cannot be kept and is not solved, and a set
+   solved before for the same query (`memo`: the second round of retrieval) takes the
+   estimate found then: the same pick as solving every set;
 3. acceptance (optional: `localize` reports a pose as a localisation only when the
    recipe accepts it; evaluate.py scores every pose, as the protocol does);
 4. refinement (optional): the guided-matching refinement of the pose over all of the
@@ -22,6 +25,7 @@ The steps, the same for evaluate.py, localize and training validation:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import time
 from typing import Optional, Sequence
 
@@ -132,7 +136,7 @@ def solve(bearings: np.ndarray, points_xyz: np.ndarray, sets: Sequence[MatchSet]
           ransac: pose_lib.RansacSettings,
           refinement: Optional[refinement_lib.GuidedRefinement] = None,
           acceptance: Optional[InferenceRecipe] = None, num_images: int = 1,
-          num_threads: int = 1) -> Solution:
+          num_threads: int = 1, memo: Optional[dict] = None) -> Solution:
     """Solves the sets, keeps the best, accepts and refines (module doc, steps 2-4).
 
     Args:
@@ -146,18 +150,15 @@ def solve(bearings: np.ndarray, points_xyz: np.ndarray, sets: Sequence[MatchSet]
         a merge over several).
       num_threads: threads solving the sets side by side (the solvers release the GIL;
         estimates as serial ones).
+      memo: estimates of earlier solves of the same query (`_estimates`), filled here;
+        a set solved before on the same matches (a database image matched in both
+        rounds of retrieval) is not solved again. None: no memo.
     """
     if not sets:
         raise ValueError("solve: no match set")
     start = time.perf_counter()
     pairs = [np.nonzero(match_set.cells) for match_set in sets]
-    if num_threads > 1 and len(sets) > 1:
-        with pose_lib.PoseSolverPool(num_threads, **ransac.options()) as pool:
-            futures = [pool.submit(bearings[i2d], points_xyz[i3d]) for i3d, i2d in pairs]
-            estimates = [future.result() for future in futures]
-    else:
-        estimates = [pose_lib.estimate_pose(bearings[i2d], points_xyz[i3d], **ransac.options())
-                     for i3d, i2d in pairs]
+    estimates = _estimates(bearings, points_xyz, pairs, ransac, num_threads, memo)
     chosen, estimate = pose_lib.best_estimate(estimates)
     pnp_ms = 1000.0 * (time.perf_counter() - start)
     kept = sets[max(chosen, 0)]
@@ -179,6 +180,64 @@ def solve(bearings: np.ndarray, points_xyz: np.ndarray, sets: Sequence[MatchSet]
         solution.refinement_ms = 1000.0 * (time.perf_counter() - start)
         solution.R, solution.t, solution.num_support = refined.R, refined.t, refined.support_after
     return solution
+
+
+def _estimates(bearings: np.ndarray, points_xyz: np.ndarray,
+               pairs: Sequence[tuple[np.ndarray, np.ndarray]], ransac: pose_lib.RansacSettings,
+               num_threads: int, memo: Optional[dict]) -> list[pose_lib.PoseEstimate]:
+    """Each set's PnP-RANSAC estimate, in order, or a stand-in for the sets that cannot
+    be kept, with the same pick (`pose.best_estimate`) as solving every one.
+
+    The first two sets (merge "best"'s "after" and "mutual") are solved first; a later
+    set with no more matches than their best estimate's inliers cannot have more
+    inliers than it (and a tie keeps the earlier set), so it is not solved: its stand-in
+    is a failure saying so. A set whose matches (and RANSAC settings) are in `memo`
+    takes the estimate found then: RANSAC is seeded, so it would find the same again.
+    """
+    options = ransac.options()
+
+    def key(i3d, i2d):
+        digest = hashlib.blake2b(digest_size=16)
+        for array in (bearings[i2d], points_xyz[i3d]):
+            digest.update(np.ascontiguousarray(array).tobytes())
+        return digest.hexdigest(), tuple(sorted(options.items()))
+
+    def run(indices) -> dict[int, pose_lib.PoseEstimate]:
+        found, todo = {}, []
+        for index in indices:
+            cached = memo.get(key(*pairs[index])) if memo is not None else None
+            if cached is not None:
+                found[index] = cached
+            else:
+                todo.append(index)
+        if num_threads > 1 and len(todo) > 1:
+            with pose_lib.PoseSolverPool(num_threads, **options) as pool:
+                futures = {index: pool.submit(bearings[pairs[index][1]],
+                                              points_xyz[pairs[index][0]]) for index in todo}
+                found.update({index: future.result() for index, future in futures.items()})
+        else:
+            found.update({index: pose_lib.estimate_pose(bearings[pairs[index][1]],
+                                                        points_xyz[pairs[index][0]], **options)
+                          for index in todo})
+        if memo is not None:
+            memo.update({key(*pairs[index]): found[index] for index in todo})
+        return found
+
+    first = min(2, len(pairs))
+    estimates = run(range(first))
+    best = max((int(estimate.inliers.sum()) for estimate in estimates.values()
+                if estimate.success), default=-1)
+    rest = []
+    for index in range(first, len(pairs)):
+        count = len(pairs[index][0])
+        if count <= best:
+            estimates[index] = pose_lib.PoseEstimate(
+                False, None, None, np.zeros(count, bool),
+                f"not solved: {count} matches, no more than an earlier set's {best} inliers")
+        else:
+            rest.append(index)
+    estimates.update(run(rest))
+    return [estimates[index] for index in range(len(pairs))]
 
 
 def refinement_of(recipe: InferenceRecipe) -> Optional[refinement_lib.GuidedRefinement]:

@@ -30,10 +30,12 @@ LOCALIZE_MERGES = ("mutual", "after", merging.BEST)   # "before" is evaluation o
 
 def solve_query(query: QueryImage, databases: Sequence[DatabaseImage],
                 scores: Sequence[np.ndarray], recipe: InferenceRecipe,
-                num_threads: int = DEFAULT_POSE_THREADS) -> tuple[solve.Solution, np.ndarray]:
+                num_threads: int = DEFAULT_POSE_THREADS, memo: Optional[dict] = None
+                ) -> tuple[solve.Solution, np.ndarray]:
     """The query's pose from its database images' accepted matches (`Matcher`'s
     scores): the one solve path (`inference.solve`: merge, PnP-RANSAC, the recipe's
-    acceptance rule, refinement), evaluate.py's.
+    acceptance rule, refinement), evaluate.py's. `memo`: the query's earlier estimates
+    (`solve.solve`), so the second round does not solve again what the first did.
 
     Returns the solution and the (P, 3) merged points its rows index.
     """
@@ -45,19 +47,20 @@ def solve_query(query: QueryImage, databases: Sequence[DatabaseImage],
     sets = solve.match_sets(rows, scores, len(xyz), recipe.merge)
     solution = solve.solve(query.pts2d, xyz, sets, recipe.ransac(), solve.refinement_of(recipe),
                            acceptance=recipe, num_images=len(databases),
-                           num_threads=num_threads)
+                           num_threads=num_threads, memo=memo)
     return solution, xyz
 
 
 def second_round(query: QueryImage, localization_map: LocalizationMap, matcher: Matcher,
                  recipe: InferenceRecipe, point_index: PointIndex,
                  databases: Sequence[DatabaseImage], scores: Sequence[np.ndarray],
-                 solution: solve.Solution
+                 solution: solve.Solution, memo: Optional[dict] = None
                  ) -> Optional[tuple[list[DatabaseImage], list[np.ndarray], solve.Solution,
                                      np.ndarray]]:
     """The second round of retrieval (`inference.second_round`): the `recipe.topk`
     database images the first pose sees best (the refined pose, or RANSAC's when the
-    acceptance rule refused it), matched (the first round's matches reused) and solved.
+    acceptance rule refused it), matched (the first round's matches reused) and solved
+    (with `memo`, the first round's estimates of the same match sets reused too).
 
     Returns (databases, scores, solution, merged points) of the second round when its
     pose is accepted, else None (the first round stands; also when the first round has
@@ -84,7 +87,7 @@ def second_round(query: QueryImage, localization_map: LocalizationMap, matcher: 
     if missing:
         matched.update(zip((image.name for image in missing), matcher(query, missing)))
     chosen_scores = [matched[image.name] for image in chosen]
-    candidate, xyz = solve_query(query, chosen, chosen_scores, recipe)
+    candidate, xyz = solve_query(query, chosen, chosen_scores, recipe, memo=memo)
     if not candidate.success:
         return None
     return chosen, chosen_scores, candidate, xyz
@@ -179,11 +182,12 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
     def match_and_solve(query: QueryImage):
         databases, scores = retrieve(query, localization_map, pairs, recipe.topk, matcher,
                                      prior_poses, coarse_index, recipe.coarse_shortlist)
-        solution, xyz = solve_query(query, databases, scores, recipe)
+        memo: dict = {}
+        solution, xyz = solve_query(query, databases, scores, recipe, memo=memo)
         if (point_index is not None and coarse_index is not None and pairs is None
                 and prior_poses is None):
             second = second_round(query, localization_map, matcher, recipe, point_index,
-                                  databases, scores, solution)
+                                  databases, scores, solution, memo)
             if second is not None:
                 return second
         return databases, scores, solution, xyz
