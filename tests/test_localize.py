@@ -469,7 +469,7 @@ def test_merged_matches_are_the_union_by_point_id(num_images, num_2d):
 
     def matches(merge):
         (match_set,) = solve.match_sets(rows, accepted_scores, len(ids), merge)
-        point_rows, keypoints = np.nonzero(match_set.cells)
+        point_rows, keypoints = match_set.point_rows, match_set.keypoints
         return ids[point_rows], keypoints
 
     point_ids, keypoints = matches("after")

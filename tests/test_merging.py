@@ -51,9 +51,16 @@ def test_union_and_max_merge_against_a_dense_table(num_images):
     for image_ids, image_scores in zip(ids, scores):
         for row, point_id in enumerate(image_ids):
             dense[point_id] = np.maximum(dense[point_id], np.maximum(image_scores[row], 0))
-    table = merging.merged_scores(rows, scores, len(union))
-    np.testing.assert_array_equal(table, dense[union])
-    np.testing.assert_array_equal(merging.merged_matches(table, "after"), dense[union] > 0)
+    point_rows, keypoints, values = merging.merged_entries(rows, scores)
+    expected_rows, expected_keypoints = np.nonzero(dense[union] > 0)     # row-major
+    np.testing.assert_array_equal(point_rows, expected_rows)
+    np.testing.assert_array_equal(keypoints, expected_keypoints)
+    np.testing.assert_array_equal(values, dense[union][expected_rows, expected_keypoints])
+    after = merging.merged_matches(rows, scores, "after")
+    np.testing.assert_array_equal(np.stack(after), np.stack([expected_rows, expected_keypoints]))
+    mutual_rows, mutual_keypoints = merging.merged_matches(rows, scores, "mutual")
+    np.testing.assert_array_equal(np.stack([mutual_rows, mutual_keypoints]),
+                                  np.stack(np.nonzero(_brute_mutual(dense[union]))))
 
 
 def test_mutual_keeps_one_match_per_keypoint_and_point():
@@ -63,21 +70,21 @@ def test_mutual_keeps_one_match_per_keypoint_and_point():
     np.testing.assert_array_equal(union, [10, 11, 20])
     scores = [np.array([[0.9, 0.0, 0.0], [0.0, 0.8, 0.0]]),
               np.array([[0.6, 0.0, 0.0], [0.0, 0.0, 0.7]])]
-    table = merging.merged_scores(rows, scores, len(union))
-    assert sorted(zip(*np.nonzero(merging.merged_matches(table, "after")))) == [
+    assert list(zip(*merging.merged_matches(rows, scores, "after"))) == [
         (0, 0), (1, 1), (1, 2), (2, 0)]
-    assert sorted(zip(*np.nonzero(merging.merged_matches(table, "mutual")))) == [(0, 0), (1, 1)]
+    assert list(zip(*merging.merged_matches(rows, scores, "mutual"))) == [(0, 0), (1, 1)]
 
 
 def test_unknown_merge_is_refused():
     with pytest.raises(ValueError, match="merge='sideways'"):
         merging.check_merge("sideways")
+    rows, scores = [np.arange(2)], [np.ones((2, 2))]
     with pytest.raises(ValueError, match="before"):
-        merging.merged_matches(np.ones((2, 2)), "before")
+        merging.merged_matches(rows, scores, "before")
     # "best" solves several tables apart (candidate_matches), not one merged table.
     assert merging.check_merge("best") == merging.BEST
     with pytest.raises(ValueError, match="candidate_matches"):
-        merging.merged_matches(np.ones((2, 2)), "best")
+        merging.merged_matches(rows, scores, "best")
 
 
 def test_candidate_matches_of_merge_best():
@@ -86,11 +93,12 @@ def test_candidate_matches_of_merge_best():
     union, rows = merging.union_of_points([np.array([10, 11]), np.array([20, 11])])
     scores = [np.array([[0.9, 0.0, 0.0], [0.0, 0.8, 0.0]]),
               np.array([[0.6, 0.0, 0.0], [0.0, 0.0, 0.7]])]
-    candidates = merging.candidate_matches(rows, scores, len(union))
+    candidates = merging.candidate_matches(rows, scores)
     # Image 0's own cells are the mutual best ones: the repeat is left out.
-    assert [label for label, _, _ in candidates] == ["after", "mutual", "image 1"]
-    assert [images for _, images, _ in candidates] == [(0, 1), (0, 1), (1,)]
-    cells = {label: sorted(zip(*np.nonzero(table))) for label, _, table in candidates}
+    assert [label for label, *_ in candidates] == ["after", "mutual", "image 1"]
+    assert [images for _, images, *_ in candidates] == [(0, 1), (0, 1), (1,)]
+    cells = {label: list(zip(point_rows, keypoints))            # row-major, as given
+             for label, _, point_rows, keypoints in candidates}
     assert cells["after"] == [(0, 0), (1, 1), (1, 2), (2, 0)]
     assert cells["mutual"] == [(0, 0), (1, 1)]
     assert cells["image 1"] == [(1, 2), (2, 0)]
@@ -100,6 +108,6 @@ def test_candidate_matches_of_merge_best():
 def test_candidate_matches_of_one_image_is_one_set(num_2d):
     rng = np.random.default_rng(num_2d)
     scores = [np.where(np.eye(3, num_2d, dtype=bool), rng.uniform(0.5, 1, (3, num_2d)), 0.0)]
-    candidates = merging.candidate_matches([np.arange(3)], scores, 3)
+    candidates = merging.candidate_matches([np.arange(3)], scores)
     assert len(candidates) == 1 and candidates[0][0] == "after"
-    np.testing.assert_array_equal(candidates[0][2], scores[0] > 0)
+    np.testing.assert_array_equal(np.stack(candidates[0][2:]), np.stack(np.nonzero(scores[0] > 0)))

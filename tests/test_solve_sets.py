@@ -36,7 +36,7 @@ def scene(seed: int = 0):
 def match_set(label: str, pairs: np.ndarray, shape) -> solve.MatchSet:
     cells = np.zeros(shape, bool)
     cells[pairs[:, 0], pairs[:, 1]] = True
-    return solve.MatchSet(label, (0,), cells)
+    return solve.MatchSet.of_cells(label, (0,), cells)
 
 
 def wrong_pairs(rng, count: int) -> np.ndarray:
@@ -60,7 +60,7 @@ def sets():
 def brute_force(keypoints, world, sets):
     estimates = []
     for match_set in sets:
-        i3d, i2d = np.nonzero(match_set.cells)
+        i3d, i2d = match_set.point_rows, match_set.keypoints
         estimates.append(pose_lib.estimate_pose(keypoints[i2d], world[i3d], **RANSAC.options()))
     return pose_lib.best_estimate(estimates)
 
@@ -91,7 +91,7 @@ def test_the_sets_too_small_to_win_are_not_solved_and_the_pick_is_the_same(
     if calls is not None:
         # "image 0" (20 matches) and "image 2" (59: its wrong pairs repeat one) cannot
         # beat the 60 inliers of "after": not solved; "image 1" (75) is.
-        counts = [int(s.cells.sum()) for s in match_sets]
+        counts = [len(s) for s in match_sets]
         assert counts[2:] == [20, 75, 59]
         assert sorted(calls) == sorted(counts[:2] + [75])
 
@@ -123,7 +123,7 @@ def test_the_memo_gives_the_estimates_found_before_and_only_for_the_same_setting
     np.testing.assert_array_equal(again.R, first.R)
     # A set of the first solve among new ones (the second round's case): only the new
     # ones are solved.
-    shape = match_sets[0].cells.shape
+    shape = (len(world), len(keypoints))
     extra = match_set("image 3", np.column_stack([np.arange(5, 65) % 60, np.arange(5, 65) % 60])
                       [:50], shape)
     solve.solve(keypoints, world, match_sets[:2] + [extra] + match_sets[3:], RANSAC, memo=memo)

@@ -198,18 +198,19 @@ class _QueryMatches:
     @property
     def est_i3d(self) -> np.ndarray:
         """The first set's pairs, row-major (the order RANSAC sees): the merged cells."""
-        return np.nonzero(self.sets[0].cells)[0]
+        return self.sets[0].point_rows
 
     @property
     def est_i2d(self) -> np.ndarray:
-        return np.nonzero(self.sets[0].cells)[1]
+        return self.sets[0].keypoints
 
     @property
     def candidates(self) -> Optional[list[tuple[str, np.ndarray, np.ndarray]]]:
         """Merge "best": the candidate sets as (label, est_i3d, est_i2d); None otherwise."""
         if self.merge != merging.BEST:
             return None
-        return [(match_set.label, *np.nonzero(match_set.cells)) for match_set in self.sets]
+        return [(match_set.label, match_set.point_rows, match_set.keypoints)
+                for match_set in self.sets]
 
 
 def merge_query_matches(item: QueryItem, accepted: Sequence[np.ndarray],
@@ -237,7 +238,7 @@ def merge_query_matches(item: QueryItem, accepted: Sequence[np.ndarray],
     for sample, sample_rows in zip(merged, rows):
         gt[sample_rows] |= sample.matches_bin[:-1, :-1]
     if merge == "before":
-        sets = [solve_lib.MatchSet("", (0,), np.asarray(accepted[0], bool))]
+        sets = [solve_lib.MatchSet.of_cells("", (0,), accepted[0])]
     else:
         accepted_scores = [np.where(cells, values, 0.0)
                            for cells, values in zip(accepted, scores)]

@@ -57,73 +57,106 @@ def union_of_points(point_ids: Sequence[np.ndarray]) -> tuple[np.ndarray, list[n
     return ids, [np.searchsorted(ids, image_ids) for image_ids in point_ids]
 
 
-def merged_scores(rows: Sequence[np.ndarray], scores: Sequence[np.ndarray],
-                  num_points: int) -> np.ndarray:
-    """(num_points, M) float64: per merged cell, the maximum score over the images.
+def merged_entries(rows: Sequence[np.ndarray], scores: Sequence[np.ndarray]
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The merged table's positive cells, sparse: per cell the maximum score over the
+    images.
 
     Args:
       rows: per image, (n_i,) rows in the merged points (`union_of_points`).
-      scores: per image, (n_i, M) scores, > 0 for an accepted cell, 0 (or below) else.
+      scores: per image, (n_i, M) scores, > 0 for an accepted cell, 0 (or below) else (a
+        bool table counts as score 1).
+    Returns:
+      (K,) int64 point rows, (K,) int64 keypoints and (K,) float64 scores of the cells
+      with a positive merged score, in row-major order (the order of `np.nonzero` on
+      the dense (P, M) table, the order RANSAC sees).
     """
-    num_2d = scores[0].shape[1] if len(scores) else 0
-    table = np.zeros((num_points, num_2d), np.float64)
+    num_2d = np.shape(scores[0])[1] if len(scores) else 0
+    keys, values = [np.zeros(0, np.int64)], [np.zeros(0, np.float64)]
     for image_rows, image_scores in zip(rows, scores):
-        image_scores = np.maximum(np.asarray(image_scores, np.float64), 0.0)
-        table[image_rows] = np.maximum(table[image_rows], image_scores)
-    return table
+        image_scores = np.asarray(image_scores)
+        local, keypoints = np.nonzero(image_scores > 0)
+        keys.append(np.asarray(image_rows, np.int64)[local] * num_2d + keypoints)
+        values.append(image_scores[local, keypoints].astype(np.float64))
+    keys, values = np.concatenate(keys), np.concatenate(values)
+    order = np.lexsort((-values, keys))          # by cell, its highest score first
+    keys, values = keys[order], values[order]
+    first = np.ones(len(keys), bool)
+    first[1:] = keys[1:] != keys[:-1]
+    keys, values = keys[first], values[first]
+    return keys // max(num_2d, 1), keys % max(num_2d, 1), values
+
+
+def mutual_best_of(point_rows: np.ndarray, keypoints: np.ndarray, values: np.ndarray
+                   ) -> np.ndarray:
+    """(K,) bool: the cells (positive scores, each cell once) that hold the maximum of
+    their row and of their column, the first index on ties (numpy's argmax over the
+    dense table's row, column)."""
+    keep_row = np.zeros(len(values), bool)
+    keep_column = np.zeros(len(values), bool)
+    for keep, group, other in ((keep_row, point_rows, keypoints),
+                               (keep_column, keypoints, point_rows)):
+        order = np.lexsort((other, -values, group))     # by group, best score, first index
+        leaders = np.ones(len(order), bool)
+        leaders[1:] = group[order][1:] != group[order][:-1]
+        keep[order[leaders]] = True
+    return keep_row & keep_column
 
 
 def mutual_best(table: np.ndarray) -> np.ndarray:
-    """(P, M) bool: the positive cells that hold the maximum of their row and of their
-    column (the first index on ties, as numpy's argmax)."""
+    """(P, M) bool: the positive cells of a dense table that hold the maximum of their
+    row and of their column (the first index on ties, as numpy's argmax):
+    `mutual_best_of` on its positive cells."""
     table = np.asarray(table)
     keep = np.zeros(table.shape, bool)
-    if table.size == 0:
-        return keep
-    best_column = table.argmax(axis=1)
-    best_row = table.argmax(axis=0)
-    rows = np.arange(table.shape[0])
-    mutual = best_row[best_column] == rows
-    chosen = rows[mutual & (table[rows, best_column] > 0)]
-    keep[chosen, best_column[chosen]] = True
+    point_rows, keypoints = np.nonzero(table > 0)
+    chosen = mutual_best_of(point_rows, keypoints, table[point_rows, keypoints])
+    keep[point_rows[chosen], keypoints[chosen]] = True
     return keep
 
 
-def merged_matches(table: np.ndarray, merge: str) -> np.ndarray:
-    """(P, M) bool matches of a merged score table under merge "after" or "mutual"."""
-    if check_merge(merge) == "mutual":
-        return mutual_best(table)
-    if merge == "after":
-        return table > 0
-    if merge == BEST:
+def merged_matches(rows: Sequence[np.ndarray], scores: Sequence[np.ndarray], merge: str
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(point rows, keypoints) of the merged table's matches under merge "after" or
+    "mutual", row-major (`merged_entries`)."""
+    if check_merge(merge) == BEST:
         raise ValueError("merge='best' solves several match tables (candidate_matches), "
                          "not one")
-    raise ValueError("merge='before' has one table: its accepted cells are the matches")
+    if merge == "before":
+        raise ValueError("merge='before' has one table: its accepted cells are the matches")
+    point_rows, keypoints, values = merged_entries(rows, scores)
+    if merge == "mutual":
+        chosen = mutual_best_of(point_rows, keypoints, values)
+        return point_rows[chosen], keypoints[chosen]
+    return point_rows, keypoints
 
 
-def candidate_matches(rows: Sequence[np.ndarray], scores: Sequence[np.ndarray],
-                      num_points: int) -> list[tuple[str, tuple[int, ...], np.ndarray]]:
-    """The match tables merge "best" solves, each on its own.
+def candidate_matches(rows: Sequence[np.ndarray], scores: Sequence[np.ndarray]
+                      ) -> list[tuple[str, tuple[int, ...], np.ndarray, np.ndarray]]:
+    """The match sets merge "best" solves, each on its own.
 
     Args:
       rows, scores: per image, its rows in the merged points and its (n_i, M) scores
-        (> 0 where accepted), as `merged_scores` takes them.
+        (> 0 where accepted), as `merged_entries` takes them.
     Returns:
-      (label, images, (num_points, M) bool) triples: "after" (every accepted cell of the
-      merged table) and "mutual" (its mutual best cells), drawn from all the images,
-      then "image i", the i-th image's own cells (images (i,)); a table equal to an
-      earlier one is left out (with one image the three are the same, so top-1 solves
-      once).
+      (label, images, point rows, keypoints) of each set, its matches row-major:
+      "after" (every accepted cell of the merged table) and "mutual" (its mutual best
+      cells), drawn from all the images, then "image i", the i-th image's own cells
+      (images (i,)); a set equal to an earlier one is left out (with one image the three
+      are the same, so top-1 solves once).
     """
-    table = merged_scores(rows, scores, num_points)
+    point_rows, keypoints, values = merged_entries(rows, scores)
     every = tuple(range(len(rows)))
-    tables = [("after", every, table > 0), ("mutual", every, mutual_best(table))]
+    mutual = mutual_best_of(point_rows, keypoints, values)
+    sets = [("after", every, point_rows, keypoints),
+            ("mutual", every, point_rows[mutual], keypoints[mutual])]
     for index, (image_rows, image_scores) in enumerate(zip(rows, scores)):
-        own = np.zeros(table.shape, bool)
-        own[image_rows] = np.asarray(image_scores, np.float64) > 0
-        tables.append((f"image {index}", (index,), own))
-    unique: list[tuple[str, tuple[int, ...], np.ndarray]] = []
-    for label, images, cells in tables:
-        if not any(np.array_equal(cells, kept) for *_, kept in unique):
-            unique.append((label, images, cells))
+        own_rows, own_keypoints, _ = merged_entries([image_rows], [image_scores])
+        sets.append((f"image {index}", (index,), own_rows, own_keypoints))
+    unique: list[tuple[str, tuple[int, ...], np.ndarray, np.ndarray]] = []
+    for label, images, set_rows, set_keypoints in sets:
+        if not any(np.array_equal(set_rows, kept_rows)
+                   and np.array_equal(set_keypoints, kept_keypoints)
+                   for *_, kept_rows, kept_keypoints in unique):
+            unique.append((label, images, set_rows, set_keypoints))
     return unique

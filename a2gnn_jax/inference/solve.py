@@ -7,7 +7,8 @@ The steps, the same for evaluate.py, localize and training validation:
 
 1. merge: the k database images' points are united by 3D point id (`merged_points`, the
    reference's sorted `np.unique`) and their (n_i, M) score tables merged onto the union
-   by the maximum (`merging.merged_scores`). The match sets to solve (`match_sets`):
+   by the maximum (`merging.merged_entries`, the positive cells only). The match sets to
+   solve (`match_sets`):
    merge "after" one set, every accepted cell of the merged table (the reference);
    "mutual" its mutual best cells; "best" the merged cells, their mutual best ones and
    each image's own (`merging.candidate_matches`);
@@ -45,12 +46,24 @@ class MatchSet:
       label: "" for the merged table's set; for merge "best" `merging.candidate_matches`'s
         label ("after", "mutual", "image 0", ...).
       images: positions of the database images the set's matches come from.
-      cells: (P, M) bool, the matches on the merged points x the query's keypoints.
+      point_rows, keypoints: (K,) int64, the matches (merged point row, query keypoint)
+        in row-major order (`np.nonzero` of the (P, M) table; the order RANSAC sees).
     """
 
     label: str
     images: tuple[int, ...]
-    cells: np.ndarray
+    point_rows: np.ndarray
+    keypoints: np.ndarray
+
+    @classmethod
+    def of_cells(cls, label: str, images: Sequence[int], cells: np.ndarray) -> "MatchSet":
+        """The set of a (P, M) bool table's True cells."""
+        point_rows, keypoints = np.nonzero(np.asarray(cells, bool))
+        return cls(label, tuple(images), point_rows.astype(np.int64),
+                   keypoints.astype(np.int64))
+
+    def __len__(self) -> int:
+        return len(self.point_rows)
 
 
 def merged_points(point_ids: Sequence[np.ndarray], xyz: Sequence[np.ndarray]
@@ -74,21 +87,24 @@ def match_sets(rows: Sequence[np.ndarray], scores: Sequence[np.ndarray], num_poi
     """The match sets a merge solves (module doc, step 1).
 
     Args:
-      rows: per image its rows in the merged points (`merged_points`).
+      rows: per image its rows in the merged points (`merged_points`), below
+        `num_points`.
       scores: per image its (n_i, M) scores, > 0 where the image accepted the cell (a
         bool array counts as score 1).
       merge: "after", "mutual" or "best" ("before" merges points before the network:
-        its one sample's accepted cells are the set, `MatchSet("", (0,), cells)`).
+        its one sample's accepted cells are the set, `MatchSet.of_cells("", (0,), cells)`).
     """
     merging.check_merge(merge)
+    if any(len(image_rows) and int(np.max(image_rows)) >= num_points for image_rows in rows):
+        raise ValueError(f"match_sets: a row is beyond the {num_points} merged points")
     if merge == "before":
         raise ValueError("match_sets: merge 'before' has one sample; its accepted cells are "
                          "the match set")
     if merge == merging.BEST:
-        return [MatchSet(label, tuple(images), cells)
-                for label, images, cells in merging.candidate_matches(rows, scores, num_points)]
-    table = merging.merged_scores(rows, scores, num_points)
-    return [MatchSet("", tuple(range(len(rows))), merging.merged_matches(table, merge))]
+        return [MatchSet(label, tuple(images), point_rows, keypoints)
+                for label, images, point_rows, keypoints
+                in merging.candidate_matches(rows, scores)]
+    return [MatchSet("", tuple(range(len(rows))), *merging.merged_matches(rows, scores, merge))]
 
 
 @dataclasses.dataclass
@@ -157,7 +173,7 @@ def solve(bearings: np.ndarray, points_xyz: np.ndarray, sets: Sequence[MatchSet]
     if not sets:
         raise ValueError("solve: no match set")
     start = time.perf_counter()
-    pairs = [np.nonzero(match_set.cells) for match_set in sets]
+    pairs = [(match_set.point_rows, match_set.keypoints) for match_set in sets]
     estimates = _estimates(bearings, points_xyz, pairs, ransac, num_threads, memo)
     chosen, estimate = pose_lib.best_estimate(estimates)
     pnp_ms = 1000.0 * (time.perf_counter() - start)

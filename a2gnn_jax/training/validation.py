@@ -118,7 +118,7 @@ def validate(eval_step: Callable, params: Any, batches: Iterable[Mapping[str, np
                 i3d, i2d = np.nonzero(sample_cells)   # row-major: the order RANSAC sees
                 n_correct = int(np.asarray(batch["matches_bin"])[b, i3d, i2d].sum())
                 future = pool.submit(solve.solve, batch["pts2d"][b], batch["pts3d_world"][b],
-                                     [solve.MatchSet("", (0,), sample_cells)], ransac, refinement)
+                                     [solve.MatchSet.of_cells("", (0,), sample_cells)], ransac, refinement)
                 futures.append((batch, out, b, future, len(i3d), n_correct))
         records = [dict(_sample_record(batch, out, b, future.result(), n_matches,
                                        scene_of(int(batch["index"][b])) if scene_of else "val"),
