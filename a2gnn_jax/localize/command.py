@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import pathlib
 import sys
 from typing import Optional, Sequence
@@ -296,19 +297,20 @@ def run(args: argparse.Namespace) -> int:
         point_index = second_round_index(recipe, localization_map, coarse_index)
     written = write_recipe(out, recipe)
     print(f"recipe {recipe.name}: {written}")
+    def localized_with(path: pathlib.Path, weights_matcher: Matcher,
+                       weights: pathlib.Path) -> Localization:
+        result = localize_query(path, localization_map, weights_matcher, recipe, pairs,
+                                args.focal, args.seed, prior_poses, args.estimate_focal,
+                                args.map_camera_by_size, coarse_index=coarse_index,
+                                point_index=point_index)
+        return dataclasses.replace(result, weights=str(weights))
+
     results = []
     for path in tqdm.tqdm(args.queries, desc="localizing", unit="query"):
-        def with_weights(weights_matcher: Matcher, weights: pathlib.Path) -> Localization:
-            result = localize_query(path, localization_map, weights_matcher, recipe, pairs,
-                                    args.focal, args.seed, prior_poses, args.estimate_focal,
-                                    args.map_camera_by_size, coarse_index=coarse_index,
-                                    point_index=point_index)
-            return dataclasses.replace(result, weights=str(weights))
-
-        result = with_weights(matcher, checkpoint)
+        result = localized_with(path, matcher, checkpoint)
         if fallback_matcher is not None:
-            result = fall_back(result, lambda: with_weights(fallback_matcher, fallback),
-                               recipe)
+            result = fall_back(result, functools.partial(localized_with, path,
+                                                         fallback_matcher, fallback), recipe)
         results.append(result)
         status = write_results(out, results)     # as they come: a later crash keeps them
     if args.viz is not None:
