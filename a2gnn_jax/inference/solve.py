@@ -220,8 +220,9 @@ def _estimates(bearings: np.ndarray, points_xyz: np.ndarray,
 
     def run(indices) -> dict[int, pose_lib.PoseEstimate]:
         found, todo = {}, []
+        keys = {index: key(*pairs[index]) for index in indices} if memo is not None else {}
         for index in indices:
-            cached = memo.get(key(*pairs[index])) if memo is not None else None
+            cached = memo.get(keys[index]) if memo is not None else None
             if cached is not None:
                 found[index] = cached
             else:
@@ -236,7 +237,7 @@ def _estimates(bearings: np.ndarray, points_xyz: np.ndarray,
                                                         points_xyz[pairs[index][0]], **options)
                           for index in todo})
         if memo is not None:
-            memo.update({key(*pairs[index]): found[index] for index in todo})
+            memo.update({keys[index]: found[index] for index in todo})
         return found
 
     first = min(2, len(pairs))
