@@ -567,7 +567,9 @@ def build_parser() -> argparse.ArgumentParser:
     maps = parser.add_argument_group("map size (a2gnn_jax/bench_maps/)")
     maps.add_argument("--map-sizes", type=positive_int, nargs="+", default=None, metavar="D",
                       help="time queries against synthetic maps of D database images each, "
-                           "as `localize --map` without --pairs / --prior-poses")
+                           "as `localize --map` without --pairs / --prior-poses; with "
+                           "--real-scenes, the real map replicated to D images by look-alike "
+                           "copies of its scenes")
     maps.add_argument("--real-scenes", type=pathlib.Path, default=None, metavar="DIR",
                       help="instead of synthetic maps: one map of every real scene in DIR "
                            "(<scene>/sparse[/0], <scene>/images; e.g. $A2GNN_SHARED/data), "
@@ -651,8 +653,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.warmup < 0:
         raise ConfigError(f"bench: --warmup must be >= 0, got {args.warmup}")
     config = None if args.checkpoint is not None else _model_config_dict(args)
-    if args.map_sizes is not None and args.real_scenes is not None:
-        raise ConfigError("bench: --map-sizes (synthetic maps) or --real-scenes, not both")
     if args.map_sizes is not None or args.real_scenes is not None:
         from a2gnn_jax import bench_maps     # imports localize: not in the timing workers
         args.retrieval = bench_maps.check_retrieval(args.retrieval or "exhaustive")

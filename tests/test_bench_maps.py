@@ -271,6 +271,63 @@ def test_real_map_joins_scenes_with_disjoint_points_and_leave_one_out_queries(
         bench_maps.build_real_map(tmp_path / "statue" / "images", 1)
 
 
+def kabsch(source, target):
+    """The least-squares rotation R and shift s with target ~ source @ R.T + s (SVD)."""
+    source_mean, target_mean = source.mean(axis=0), target.mean(axis=0)
+    u, _, vt = np.linalg.svd((target - target_mean).T @ (source - source_mean))
+    R = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    return R, target_mean - source_mean @ R.T
+
+
+def test_replicated_real_map_adds_moved_recoloured_copies_no_query_sees(shared_dir, tmp_path):
+    for scene in ("statue", "british_museum"):
+        (tmp_path / scene).symlink_to(shared_dir / "data" / scene)
+    real = bench_maps.build_real_map(tmp_path, queries_per_scene=2, max_points=256)
+    copied = bench_maps.build_real_map(tmp_path, queries_per_scene=2, max_points=256,
+                                       map_size=len(real.localization_map.database) * 2 + 5)
+    database = {image.name: image for image in copied.localization_map.database}
+    assert len(database) == len(real.localization_map.database) * 2 + 5
+    originals = {image.name: image for image in real.localization_map.database}
+    copies = {name: image for name, image in database.items() if name.startswith("copy")}
+    assert {name: image.name for name, image in database.items() if name in originals} == \
+        {name: name for name in originals}            # the scenes themselves, unchanged
+    assert sorted(name.split("/")[0] for name in copies) == \
+        ["copy001"] * len(originals) + ["copy002"] * 5         # the last copy cut
+    ids = {name: set(image.point_ids.tolist()) for name, image in database.items()}
+    for name, image in copies.items():
+        copy, scene, image_name = name.split("/")
+        original = originals[f"{scene}/{image_name}"]
+        for other, other_ids in ids.items():          # a copy's points are its own
+            if other.split("/")[:2] != [copy, scene]:
+                assert not ids[name] & other_ids, (name, other)
+        stride = bench_maps.POINT_ID_STRIDE
+        source_ids = image.point_ids % stride
+        row = {point: i for i, point in enumerate((original.point_ids % stride).tolist())}
+        common = [i for i, point in enumerate(source_ids.tolist()) if point in row]
+        assert len(common) >= 10
+        rows = [row[int(source_ids[i])] for i in common]
+        # moved rigidly (residual: the jitter), bearings as the camera moved with them
+        R, shift = kabsch(original.xyz[rows].astype(np.float64),
+                          image.xyz[common].astype(np.float64))
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0.99
+        assert not np.allclose(R, np.eye(3), atol=0.05)
+        moved = original.xyz[rows] @ R.T + shift
+        extent = np.linalg.norm(original.xyz[rows] - original.xyz[rows].mean(0), axis=1)
+        assert np.median(np.linalg.norm(image.xyz[common] - moved, axis=1)) < \
+            0.05 * np.median(extent)
+        assert np.median(np.abs(image.pts3d[common] - original.pts3d[rows])) < 0.01
+        # recoloured: not the same colours, still close to them
+        difference = np.abs(image.color3d[common] - original.color3d[rows])
+        assert difference.mean() > 0.01 and np.median(difference) < 0.5
+    for bench_query in copied.queries:       # the queries are the real scenes', as before
+        truth = brute_force_covisible(bench_query.observed, copied.observed,
+                                      bench_query.overlap_range, 10)
+        assert truth and not any(name.startswith("copy") for name in truth)
+    assert [q.query.name for q in copied.queries] == [q.query.name for q in real.queries]
+    with pytest.raises(ValueError, match="holds at least as many"):
+        bench_maps.build_real_map(tmp_path, 1, 256, map_size=5)
+
+
 SHARDED_SCRIPT = """
 import json, sys
 import jax, numpy as np

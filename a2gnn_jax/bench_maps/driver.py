@@ -77,7 +77,7 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
     start = time.perf_counter()
     if settings.real_scenes is not None:
         city = build_real_map(settings.real_scenes, settings.queries, recipe.max_points,
-                              settings.seed)
+                              settings.seed, settings.map_size)
     else:
         city = build_city(settings.map_size, settings.queries, settings.tile_images,
                           settings.seed, recipe.max_points, settings.queries_per_tile)
@@ -113,6 +113,7 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
     return {
         "map_size": len(city.localization_map.database),
         "source": settings.real_scenes or "synthetic",
+        "replicated": settings.real_scenes is not None and settings.map_size is not None,
         "retrieval": settings.retrieval,
         "shortlist_size": settings.shortlist,
         "coarse_shortlist": settings.coarse_shortlist if settings.retrieval == "coarse"
@@ -196,8 +197,8 @@ def run_map_sizes(args: argparse.Namespace, model_spec: dict) -> int:
     """`bench --map-sizes`: one worker per map size, smallest first; `--json` gets
     {"map_results": [...]}; the last line is `bench: map_size=<largest> ms_per_query=<x>`."""
     results = []
-    # A real-scene map's size is its scenes' (map_size is not read for it).
-    sizes = [1] if args.real_scenes is not None else sorted(set(args.map_sizes))
+    # A real-scene map without --map-sizes is its scenes once (map_size None).
+    sizes = [None] if args.map_sizes is None else sorted(set(args.map_sizes))
     for map_size in sizes:
         settings = MapBenchSettings(map_size=map_size, queries=args.map_queries,
                                     shortlist=args.shortlist, retrieval=args.retrieval,

@@ -186,14 +186,21 @@ def _scene_model(scene_dir: pathlib.Path) -> Optional[pathlib.Path]:
 
 
 def build_real_map(root: str | pathlib.Path, queries_per_scene: int, max_points: int = 1024,
-                   seed: int = 0) -> BenchMap:
+                   seed: int = 0, map_size: Optional[int] = None) -> BenchMap:
     """One map of every real scene under `root` (`<scene>/sparse[/0]` + `<scene>/images`,
     prepared in memory as `localize` prepares a COLMAP map), and queries that are map
     images left out of their own search (`QueryImage.map_name`: leave-one-out), the
     first `queries_per_scene` of each scene's images evenly spread over its names.
 
     Names are `<scene>/<image>`, point ids offset per scene (no two scenes share a
-    point); each scene keeps its own world frame (a pose is judged in its scene's)."""
+    point); each scene keeps its own world frame (a pose is judged in its scene's).
+
+    `map_size` (None: the scenes once) replicates the map to that many database images:
+    after the scenes come look-alike copies of them, scene after scene, copy after copy
+    (`_copy_of_scene`: moved elsewhere, points jittered, seen under other light), the
+    last one cut at `map_size`. Copy c of scene s is named `copyCCC/<scene>/<image>`, its
+    point ids its own; the queries stay the real scenes' (copy 0), so a copy's images
+    are never co-visible with a query and a pose found on a copy is wrong."""
     root = pathlib.Path(root)
     scene_dirs = [d for d in sorted(root.iterdir()) if d.is_dir() and _scene_model(d)]
     if not scene_dirs:
@@ -201,11 +208,12 @@ def build_real_map(root: str | pathlib.Path, queries_per_scene: int, max_points:
                          f"model (sparse/0 or sparse) in it")
     colmap.quiet_pycolmap()
     rng = np.random.default_rng(seed)
-    database, observed, queries = [], {}, []
+    database, observed, queries, scenes = [], {}, [], []
     for index, scene_dir in enumerate(scene_dirs):
         scene, _ = colmap.build_scene(_scene_model(scene_dir), scene_dir / "images",
                                       scene_dir.name, colmap.PrepareOptions())
         colmap.tie_database_points(scene)
+        scenes.append(scene)
         offset = index * POINT_ID_STRIDE
         records = sorted(scene.images.values(), key=lambda record: record.name)
         centres = np.stack([-record.R.T @ record.t for record in records])
@@ -234,11 +242,75 @@ def build_real_map(root: str | pathlib.Path, queries_per_scene: int, max_points:
                 0.05 * spread,
                 truth_pixels=np.asarray(record.keypoints, np.float64)[index_2d],
                 truth_xyz=observed_xyz[index_3d]))
+    name = f"{len(scene_dirs)} real scenes of {root}"
+    if map_size is not None:
+        if map_size < len(database):
+            raise ValueError(f"map bench: --real-scenes {root} with --map-sizes {map_size}: "
+                             f"the scenes alone hold {len(database)} database images; a "
+                             f"replicated map holds at least as many")
+        copy = 0
+        while len(database) < map_size:
+            copy += 1
+            for index, scene in enumerate(scenes):
+                offset = (copy * len(scenes) + index) * POINT_ID_STRIDE
+                for image, record_observed in _copy_of_scene(
+                        scene, np.random.SeedSequence([seed, copy, index]), max_points):
+                    if len(database) >= map_size:
+                        break
+                    database.append(dataclasses.replace(
+                        image, image_id=f"copy{copy}:{index}:{image.image_id}",
+                        name=f"copy{copy:03d}/{scene.name}/{image.name}",
+                        point_ids=image.point_ids + offset))
+                    observed[database[-1].name] = record_observed + offset
+        name += f", replicated to {map_size} images"
     database.sort(key=lambda image: image.name)
-    localization_map = LocalizationMap(name=f"{len(scene_dirs)} real scenes of {root}",
-                                       database=database, cameras={},
+    localization_map = LocalizationMap(name=name, database=database, cameras={},
                                        detection=colmap.PrepareOptions())
     return BenchMap(localization_map, observed, queries)
+
+
+# A copy's look: each colour channel times a gain of log-normal spread COPY_GAIN_SIGMA,
+# each point's colour plus noise of COPY_COLOR_NOISE (of 255), each point moved by noise
+# of COPY_POINT_JITTER x the scene's size (the spread of its camera centres).
+COPY_GAIN_SIGMA = 0.15
+COPY_COLOR_NOISE = 8.0
+COPY_POINT_JITTER = 0.002
+
+
+def _copy_of_scene(scene, sequence: np.random.SeedSequence, max_points: int
+                   ) -> list[tuple[DatabaseImage, np.ndarray]]:
+    """A look-alike of a real scene: (database image, (o,) observed point ids) per usable
+    image, in name order, ids not yet offset.
+
+    The scene's points are jittered (`COPY_POINT_JITTER`) and recoloured (a gain per
+    channel, noise per point: `COPY_GAIN_SIGMA`, `COPY_COLOR_NOISE`), each image's tied
+    points drawn again (`database_image`: bearing vectors of the jittered points in its
+    true camera), then the whole copy moved by a random rotation and a translation of a
+    few scene sizes: its cameras' poses move with it, so their bearing vectors stay.
+    """
+    rng = np.random.default_rng(sequence)
+    records = sorted(scene.images.values(), key=lambda record: record.name)
+    centres = np.stack([-record.R.T @ record.t for record in records])
+    size = float(np.median(np.linalg.norm(centres - np.median(centres, axis=0), axis=1)))
+    size = size if size > 0 else 1.0
+    xyz = scene.point_xyz + rng.normal(0.0, COPY_POINT_JITTER * size, scene.point_xyz.shape)
+    rgb = (np.asarray(scene.point_rgb, np.float64)
+           * np.exp(rng.normal(0.0, COPY_GAIN_SIGMA, 3))
+           + rng.normal(0.0, COPY_COLOR_NOISE, scene.point_rgb.shape))
+    look_alike = dataclasses.replace(scene, point_xyz=xyz, point_rgb=np.clip(rgb, 0, 255))
+    rotation, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    rotation *= np.sign(np.linalg.det(rotation))            # a rotation, not a reflection
+    shift = rng.normal(size=3)
+    shift *= 5 * size / np.linalg.norm(shift)
+    copies = []
+    for record in records:
+        image = database_image(look_alike, record.image_id, max_points, rng)
+        if isinstance(image, str):
+            continue
+        moved = (image.xyz.astype(np.float64) @ rotation.T + shift).astype(np.float32)
+        copies.append((dataclasses.replace(image, xyz=moved),
+                       np.asarray(record.observed_point_ids, np.int64)))
+    return copies
 
 
 # ----------------------------------------------------------------------------- the truth

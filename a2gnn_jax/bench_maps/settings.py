@@ -45,10 +45,11 @@ class MapBenchSettings:
         generator chose there, tile after tile; a tile's queries leave it few database
         images to be co-visible with).
       real_scenes: a folder of real scenes (`<scene>/sparse[/0]`, `<scene>/images`): the
-        map is all of them together and `map_size` is ignored (`maps.build_real_map`).
+        map is all of them together (`maps.build_real_map`), `map_size` None, or replicated
+        to `map_size` images by look-alike copies of them.
     """
 
-    map_size: int
+    map_size: Optional[int]
     queries: int = DEFAULT_QUERIES
     shortlist: int = 10
     retrieval: str = "exhaustive"
@@ -65,6 +66,8 @@ class MapBenchSettings:
 
     def __post_init__(self):
         check_retrieval(self.retrieval)
+        if self.map_size is None and self.real_scenes is None:
+            raise ValueError("map bench: a synthetic map needs its map_size")
         for name in ("map_size", "queries", "shortlist", "max_matched", "tile_images",
                      "batch_size", "max_points", "coarse_shortlist", "queries_per_tile"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
