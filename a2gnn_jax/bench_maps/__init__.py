@@ -6,6 +6,7 @@
                               [--map-queries 3] [--shortlist 10] [--max-matched 2000]
                               [--checkpoint CKPT] [--batch-size 8] [--sharded]
     python -m a2gnn_jax.bench --real-scenes DATA --map-queries 2 --retrieval coarse ...
+    python -m a2gnn_jax.bench --real-scenes DATA --map-sizes 1000 10000 --retrieval coarse ...
 
 Without `--pairs` or `--prior-poses`, `localize --map` finds a query's database images
 itself: exhaustively (the network matches every database image, the `--topk` with the
@@ -24,7 +25,10 @@ itself:
    every D. With `--real-scenes DIR` the map is instead every real scene in DIR at
    once (`build_real_map`: each scene's COLMAP model and photos, prepared as `localize`
    prepares a model), and the queries are `--map-queries` map images of each scene,
-   each left out of its own search (leave-one-out), judged in its scene's model.
+   each left out of its own search (leave-one-out), judged in its scene's model. With
+   `--map-sizes` as well, that map is replicated to D images by look-alike copies of its
+   scenes (moved, points jittered, recoloured: `maps._copy_of_scene`), the queries still
+   the real scenes' photos, never co-visible with a copy.
 2. The database side: the per-map database cache, opened, completed and saved in a
    temporary folder as `localize` does for a prepared map (`localize.open_database_cache`),
    so the timed queries run against a warm cache.
