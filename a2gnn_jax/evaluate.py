@@ -38,7 +38,7 @@ import dataclasses
 import pathlib
 import sys
 
-from a2gnn_jax import cli, evaluation
+from a2gnn_jax import cli, compilation_cache, evaluation
 from a2gnn_jax.inference import database_cache
 
 # The shipped weights live in the repository (a source checkout or an editable install),
@@ -127,6 +127,7 @@ def fallback_runs(runs: list[dict], primaries: list[str], fallback: str) -> list
 def run(argv, weights_root: pathlib.Path = WEIGHTS_ROOT) -> int:
     """The benchmark of `argv` (no arguments: `shipped_args(weights_root)`)."""
     args = parse_args(argv if argv else shipped_args(weights_root))
+    compilation_cache.enable()
     if not args.data:
         print("error: --data is required (a released-format folder, 'demo' or 'synthetic')",
               file=sys.stderr)

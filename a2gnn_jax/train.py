@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from a2gnn_jax import cli
+from a2gnn_jax import cli, compilation_cache
 from a2gnn_jax.cli import positive_int
 from a2gnn_jax.config import ConfigError
 from a2gnn_jax.training import (DEFAULT_DISTRIBUTED_TIMEOUT_S, initialize_distributed,
@@ -67,6 +67,7 @@ def main(argv=None) -> int:
                         help="how long to wait for the coordinator and the other processes "
                              "before giving up (default: %(default)s)")
     args = parser.parse_args(argv)
+    compilation_cache.enable()
     if args.distributed or args.coordinator or args.num_processes or \
             args.process_id is not None:
         initialize_distributed(args.coordinator, args.num_processes, args.process_id,

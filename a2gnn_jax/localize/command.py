@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import tqdm
 
-from a2gnn_jax import convert, viz
+from a2gnn_jax import compilation_cache, convert, viz
 from a2gnn_jax.inference import database_cache
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.data import colmap
@@ -343,4 +343,6 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
 
 @cli.tool
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    return run(parse_args(argv))
+    args = parse_args(argv)
+    compilation_cache.enable()
+    return run(args)

@@ -24,7 +24,7 @@ from typing import Optional, Sequence
 import numpy as np
 import tqdm
 
-from a2gnn_jax import cli, outputs, viz
+from a2gnn_jax import cli, compilation_cache, outputs, viz
 from a2gnn_jax.cli import positive_int
 from a2gnn_jax.data import colmap
 from a2gnn_jax.map import build, finetune, mapfile
@@ -404,6 +404,7 @@ def run_finetune(args: argparse.Namespace) -> int:
 @cli.tool
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    compilation_cache.enable()
     return {"build": run_build, "export": run_export, "finetune": run_finetune,
             "view": run_view}[args.command](args)
 
