@@ -23,16 +23,22 @@ def _brute_mutual(table: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("shape, seed", [((7, 5), 0), ((1, 9), 1), ((12, 1), 2), ((30, 40), 3)])
-def test_mutual_best_is_the_brute_force_rule(shape, seed):
+def test_mutual_best_of_is_the_brute_force_rule(shape, seed):
     rng = np.random.default_rng(seed)
     # Few distinct values so that ties occur, a third of the cells not accepted.
     table = rng.choice([0.0, 0.0, 0.3, 0.5, 0.5, 0.9], size=shape)
-    np.testing.assert_array_equal(merging.mutual_best(table), _brute_mutual(table))
+    point_rows, keypoints = np.nonzero(table > 0)
+    order = rng.permutation(len(point_rows))     # the cells in any order
+    point_rows, keypoints = point_rows[order], keypoints[order]
+    chosen = merging.mutual_best_of(point_rows, keypoints, table[point_rows, keypoints])
+    kept = np.zeros(table.shape, bool)
+    kept[point_rows[chosen], keypoints[chosen]] = True
+    np.testing.assert_array_equal(kept, _brute_mutual(table))
 
 
-def test_mutual_best_of_an_empty_table():
-    assert merging.mutual_best(np.zeros((0, 4))).shape == (0, 4)
-    assert not merging.mutual_best(np.zeros((3, 4))).any()
+def test_mutual_best_of_no_cells():
+    none = np.zeros(0, np.int64)
+    assert merging.mutual_best_of(none, none, np.zeros(0)).shape == (0,)
 
 
 @pytest.mark.parametrize("num_images", [1, 2, 4])

@@ -103,18 +103,6 @@ def mutual_best_of(point_rows: np.ndarray, keypoints: np.ndarray, values: np.nda
     return keep_row & keep_column
 
 
-def mutual_best(table: np.ndarray) -> np.ndarray:
-    """(P, M) bool: the positive cells of a dense table that hold the maximum of their
-    row and of their column (the first index on ties, as numpy's argmax):
-    `mutual_best_of` on its positive cells."""
-    table = np.asarray(table)
-    keep = np.zeros(table.shape, bool)
-    point_rows, keypoints = np.nonzero(table > 0)
-    chosen = mutual_best_of(point_rows, keypoints, table[point_rows, keypoints])
-    keep[point_rows[chosen], keypoints[chosen]] = True
-    return keep
-
-
 def merged_matches(rows: Sequence[np.ndarray], scores: Sequence[np.ndarray], merge: str
                    ) -> tuple[np.ndarray, np.ndarray]:
     """(point rows, keypoints) of the merged table's matches under merge "after" or
