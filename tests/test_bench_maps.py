@@ -271,6 +271,35 @@ def test_real_map_joins_scenes_with_disjoint_points_and_leave_one_out_queries(
         bench_maps.build_real_map(tmp_path / "statue" / "images", 1)
 
 
+def test_warm_up_compiles_every_query_bucket_against_every_database_bucket():
+    calls = []
+
+    class Recorder:
+        buckets = (128, 256, 512, 1024)
+
+        def __call__(self, query, images):
+            calls.append((query.name, tuple(len(image.point_ids) for image in images)))
+
+    def query(name, keypoints):
+        return localize.QueryImage(name=name, map_name=None, K=np.eye(3), intrinsics="",
+                                   pts2d=np.zeros((keypoints, 2), np.float32),
+                                   color2d=np.zeros((keypoints, 3), np.float32),
+                                   image_size=(640, 480))
+
+    def image(name, points):
+        return localize.DatabaseImage(image_id=name, name=name,
+                                      point_ids=np.arange(points), pts3d=np.zeros((points, 2)),
+                                      xyz=np.zeros((points, 3)), color3d=np.zeros((points, 3)))
+
+    queries = [query("a", 1000), query("b", 900), query("c", 200), query("d", 130)]
+    database = [image("x", 300), image("y", 100), image("z", 400)]
+    bench_maps.search.warm_up(Recorder(), queries, database)
+    # one query of each bucket (a: 1024, c: 256), one image of each (x: 512, y: 128)
+    expected = {(q, shape) for q in ("a", "c") for shape in ((300,), (300, 300), (100,),
+                                                              (100, 100))}
+    assert set(calls) == expected and len(calls) == len(expected)
+
+
 def kabsch(source, target):
     """The least-squares rotation R and shift s with target ~ source @ R.T + s (SVD)."""
     source_mean, target_mean = source.mean(axis=0), target.mean(axis=0)

@@ -43,7 +43,8 @@ itself:
    (`localize.second_round`: the images the pose sees best matched and solved again,
    timed as `second_round_ms` and part of `ms_per_query`; `shortlist_recall` is then
    the recall of the images the kept pose was solved on). The network is compiled before the timed
-   queries (one database image of each padding bucket). With `--sharded` the database
+   queries (one query of each padding bucket the queries use against one database image
+   of each bucket the map uses). With `--sharded` the database
    side is spread over every JAX device: exhaustive ranking by
    `sharded_retrieval.retrieve` (the same shortlist; the kept images matched again by
    `localize.Matcher` for their scores), the coarse first stage by

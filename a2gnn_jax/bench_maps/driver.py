@@ -97,7 +97,7 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
     search = (coarse_search(city, matcher, settings, recipe) if settings.retrieval == "coarse"
               else exhaustive_search(city, matcher, settings))
     shard_build_s = time.perf_counter() - start
-    warm_up(matcher, city.queries[0].query, city.localization_map.database)
+    warm_up(matcher, [query.query for query in city.queries], city.localization_map.database)
     if settings.sharded:
         search.retrieve(city.queries[0].query)      # compiles the sharded programs
     build_peak_mb = _peak_rss_mb()      # the reset below also resets getrusage's mark

@@ -19,17 +19,20 @@ from a2gnn_jax.bench_maps.maps import BenchMap, BenchQuery, covisible_images, sh
 from a2gnn_jax.bench_maps.settings import MapBenchSettings
 
 
-def warm_up(matcher: localize.Matcher, query: localize.QueryImage,
+def warm_up(matcher: localize.Matcher, queries: Sequence[localize.QueryImage],
             database: Sequence[DatabaseImage]) -> None:
-    """Compiles the matcher for the query against each padding bucket the database uses,
-    in both layouts a chunk can take (`NetworkMatcher.inputs`: one real image, or
-    several sharing the query)."""
-    seen = {}
+    """Compiles the matcher for each padding bucket the queries use against each one the
+    database uses, in both layouts a chunk can take (`NetworkMatcher.inputs`: one real
+    image, or several sharing the query), so no timed query compiles."""
+    images, firsts = {}, {}
     for image in database:
-        seen.setdefault(bucket_size(len(image.point_ids), matcher.buckets), image)
-    for image in seen.values():
-        matcher(query, [image])
-        matcher(query, [image, image])
+        images.setdefault(bucket_size(len(image.point_ids), matcher.buckets), image)
+    for query in queries:
+        firsts.setdefault(bucket_size(query.num_keypoints, matcher.buckets), query)
+    for query in firsts.values():
+        for image in images.values():
+            matcher(query, [image])
+            matcher(query, [image, image])
 
 
 def strided_sample(database: Sequence[DatabaseImage], count: int) -> list[DatabaseImage]:
