@@ -294,7 +294,7 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _load_model(spec: dict):
+def load_model(spec: dict):
     """(params on the device, ModelConfig) of a worker spec."""
     import jax
 
@@ -318,7 +318,7 @@ def measure_inference(spec: dict) -> dict:
 
     from a2gnn_jax.network import model as model_lib
 
-    params, config = _load_model(spec)
+    params, config = load_model(spec)
     n2d, n3d, batch_size, topk = spec["n2d"], spec["n3d"], spec["batch"], spec["topk"]
     samples = batch_size * topk
     host_batch = random_batch(config, n2d, n3d, samples, spec["seed"])
@@ -449,7 +449,7 @@ def measure_training(spec: dict) -> dict:
     from a2gnn_jax.network import model as model_lib
     from a2gnn_jax import training
 
-    params, config = _load_model(spec)
+    params, config = load_model(spec)
     n2d, n3d, batch_size = spec["n2d"], spec["n3d"], spec["batch"]
     host_batch = random_training_batch(config, n2d, n3d, batch_size, spec["seed"])
     model_lib.check_batch(host_batch, config)

@@ -196,7 +196,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     spec = {"checkpoint": args.checkpoint, "config": {}, "seed": args.seed,
             "precision": args.precision}
-    params, config = bench._load_model(spec)
+    params, config = bench.load_model(spec)
     results = []
     for n in args.sizes:
         result = profile_size(config, params, n, args.runs, args.seed)

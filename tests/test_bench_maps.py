@@ -122,7 +122,7 @@ def test_a_moved_tile_keeps_what_its_cameras_see():
 
 @pytest.fixture(scope="module")
 def small_network(city):
-    params, config = bench._load_model({**MODEL_SPEC, "precision": "float32"})
+    params, config = bench.load_model({**MODEL_SPEC, "precision": "float32"})
     recipe = get_recipe(localize.DEFAULT_RECIPE, topk=3, match_threshold=0.0, max_points=128)
     return params, config, recipe
 
@@ -367,7 +367,7 @@ from a2gnn_jax.inference import database_cache
 from a2gnn_jax.inference.recipe import get_recipe
 from small_model import SMALL_MODEL
 
-params, config = bench._load_model({"config": to_dict(SMALL_MODEL), "seed": 0,
+params, config = bench.load_model({"config": to_dict(SMALL_MODEL), "seed": 0,
                                     "precision": "float32"})
 # Every mutual pair a match and 4 inliers a pose: random weights still give poses.
 recipe = get_recipe("default", topk=3, match_threshold=0.0, max_points=128, min_inliers=4)

@@ -64,13 +64,13 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
     """One map size, in this process (the driver runs it in a subprocess).
 
     model_spec: bench's worker spec fields `checkpoint` or `config` and `seed`
-    (`bench._load_model`)."""
+    (`bench.load_model`)."""
     import os
 
     from a2gnn_jax import bench
     from a2gnn_jax.inference.recipe import get_recipe
 
-    params, config = bench._load_model({**model_spec, "precision": "float32"})
+    params, config = bench.load_model({**model_spec, "precision": "float32"})
     recipe = get_recipe(localize.DEFAULT_RECIPE, topk=settings.shortlist,
                         max_points=settings.max_points,
                         second_round=settings.second_round and settings.retrieval == "coarse")
