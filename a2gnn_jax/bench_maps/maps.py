@@ -252,6 +252,8 @@ def build_real_map(root: str | pathlib.Path, queries_per_scene: int, max_points:
         while len(database) < map_size:
             copy += 1
             for index, scene in enumerate(scenes):
+                if len(database) >= map_size:
+                    break
                 offset = (copy * len(scenes) + index) * POINT_ID_STRIDE
                 for image, record_observed in _copy_of_scene(
                         scene, np.random.SeedSequence([seed, copy, index]), max_points):
