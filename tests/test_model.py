@@ -171,6 +171,35 @@ def test_match_shared_query_skips_the_fillers_it_is_told_of(setup):
         assert not np.any(value[3]), key
 
 
+@pytest.mark.parametrize("with_state", [False, True])
+def test_match_each_sample_is_each_sample_alone_and_skips_fillers(setup, with_state):
+    """Independent samples one at a time: each real sample's outputs are `module.apply`
+    on it alone (batch 1), with and without the database state; the filler's zeros."""
+    config, params = setup
+    rng = np.random.default_rng(11)
+    batch = pad_batch([make_sample(rng, 12, 15), make_sample(rng, 16, 11),
+                       make_sample(rng, 10, 13)], M_MAX, N_MAX, filler=True)
+    valid = np.asarray(batch["sample_valid"], bool)
+    assert valid.tolist() == [True, True, True, False]
+    net = model_lib.A2GNN(config)
+    state = (jax.jit(lambda p, b: net.apply({"params": p}, b, method="encode_database"))(
+        params, database_keys(batch)) if with_state else None)
+    each = jax.device_get(jax.jit(
+        lambda p, b, s, v: model_lib.match_each_sample(net, {"params": p}, b, s, v)
+    )(params, batch, state, valid))
+    alone = jax.jit(lambda p, b: net.apply({"params": p}, b))
+    for b in range(3):
+        expected = jax.device_get(alone(params, {key: value[b:b + 1]
+                                                 for key, value in batch.items()}))
+        assert_same_outputs({key: value[b:b + 1] for key, value in each.items()}, expected)
+    for key, value in each.items():
+        assert not np.any(value[3]), key
+    routed = jax.device_get(jax.jit(lambda p, b, s: model_lib.apply_matcher(
+        net, {"params": p}, b, s))(params, batch, state))    # the evaluation's path
+    for key in each:
+        np.testing.assert_array_equal(routed[key], each[key], err_msg=key)
+
+
 def database_keys(batch: dict) -> dict:
     return {key: batch[key] for key in ("pts3d", "color3d", "mask3d")}
 

@@ -207,11 +207,12 @@ class NetworkMatcher:
                    prune_query=recipe.prune_query)
 
     def inputs(self, batch: dict) -> dict:
-        """The model's inputs. When the batch's real samples are one query against
+        """The model's inputs, with `sample_valid` (the fillers are not run:
+        `model.apply_matcher`). When the batch's real samples are one query against
         one or more database images (top-k; the rest fillers), in the model's
-        shared-query layout: the 2D keys with batch 1, so the query side runs once, the
-        database images one after another and the fillers not at all
-        (`model.apply_matcher`; same outputs for the real samples)."""
+        shared-query layout: the 2D keys with batch 1, so the query side runs once and
+        the database images one after another; else the samples one after another
+        (`model.match_each_sample`). Same outputs for the real samples."""
         inputs = _device_inputs(batch, model_lib.required_keys(self.config))
         keys2d = [key for key in inputs if key.endswith("2d")]
         valid = np.asarray(batch.get("sample_valid", np.ones(len(batch["mask3d"]), bool)), bool)
@@ -222,7 +223,7 @@ class NetworkMatcher:
             for key in keys2d)
         if shared:
             inputs.update({key: np.asarray(inputs[key])[:1] for key in keys2d})
-            inputs["sample_valid"] = valid
+        inputs["sample_valid"] = valid
         return inputs
 
     def database_state(self, batch: dict) -> Optional[dict]:

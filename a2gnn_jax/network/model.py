@@ -13,7 +13,7 @@ points, which equals the reference at batch 1 for every sample.
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import flax.linen as nn
 import jax
@@ -264,6 +264,23 @@ def _first_cross_layer(config: ModelConfig) -> int:
     return list(config.layers).index("cross")
 
 
+def _real_samples(sample_valid: jax.Array | None, samples: int) -> jax.Array:
+    """(samples,) bool: `sample_valid`, or all true, opaque to XLA either way: a
+    predicate known at compile time would fold the steps' `lax.cond` away, and with it
+    their lower cost (`match_each_sample`)."""
+    valid = (jnp.ones((samples,), bool) if sample_valid is None
+             else jnp.asarray(sample_valid, bool).reshape((samples,)))
+    return jax.lax.optimization_barrier(valid)
+
+
+def _unless_filler(real: jax.Array, compute: Callable[[Any], Any]) -> Any:
+    """`compute(None)` when `real`, else zeros of its shapes (`lax.cond`: not run)."""
+    shapes = jax.eval_shape(compute, None)
+    return jax.lax.cond(real, compute,
+                        lambda _: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes),
+                        None)
+
+
 def match_shared_query(module: A2GNN, variables: Mapping[str, Any], batch: Mapping[str, Any],
                        samples_per_step: int = 1, iters: int | None = None,
                        database_state: Mapping[str, jax.Array] | None = None,
@@ -285,8 +302,9 @@ def match_shared_query(module: A2GNN, variables: Mapping[str, Any], batch: Mappi
       database_state: `encode_database` of the 3D keys (B, ...), e.g. from the
         database cache; the database images' part is then not recomputed.
       sample_valid: (B,) bool, False for a filler sample (a batch padded to its
-        compiled size): a step whose samples are all fillers is skipped (`lax.cond`),
-        its outputs zeros, so a chunk of k < B images costs k steps, not B.
+        compiled size), or None (all real): a step whose samples are all fillers is
+        skipped (each step is a `lax.cond`), its outputs zeros, so a chunk of k < B
+        images costs k steps, not B.
     Returns:
       The outputs of `A2GNN.__call__`, each with leading axis B (zeros for the skipped
       fillers).
@@ -303,26 +321,47 @@ def match_shared_query(module: A2GNN, variables: Mapping[str, Any], batch: Mappi
                          f">= 1 and divide the {samples} database samples")
     query_state = module.apply(variables, query, method="encode_query")
     steps = samples // samples_per_step
-    valid = (jnp.ones((samples,), bool) if sample_valid is None
-             else jnp.asarray(sample_valid, bool).reshape((samples,)))
     grouped = jax.tree.map(lambda x: x.reshape((steps, samples_per_step) + x.shape[1:]),
-                           (database, database_state, valid))
+                           (database, database_state, _real_samples(sample_valid, samples)))
 
     def one_step(group):
         keys3d, state, step_valid = group
-
-        def compute(_):
-            return module.apply(variables, {**query, **keys3d}, iters,
-                                query_state=query_state, database_state=state)
-
-        if sample_valid is None:
-            return compute(None)
-        shapes = jax.eval_shape(compute, None)
-        return jax.lax.cond(jnp.any(step_valid), compute,
-                            lambda _: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
-                                                   shapes), None)
+        return _unless_filler(jnp.any(step_valid), lambda _: module.apply(
+            variables, {**query, **keys3d}, iters, query_state=query_state,
+            database_state=state))
 
     outputs = jax.lax.map(one_step, grouped)
+    return jax.tree.map(lambda x: x.reshape((samples,) + x.shape[2:]), outputs)
+
+
+def match_each_sample(module: A2GNN, variables: Mapping[str, Any], batch: Mapping[str, Any],
+                      database_state: Mapping[str, jax.Array] | None = None,
+                      sample_valid: jax.Array | None = None) -> dict[str, jax.Array]:
+    """B independent samples (each its own query and database image), one at a time.
+
+    Equals `module.apply(variables, batch)` sample by sample (batch 1 each), without
+    intermediates: a `lax.map` over the samples, each step under a `lax.cond` that skips a
+    filler (`sample_valid` False: zeros). On a 2-core CPU the step costs less inside the
+    `lax.cond` than the same batch-1 program does alone (8 x 1024 x 1024: ~30 % less wall
+    and CPU time than the batch of 8; docs/benchmarks.md, "One sample at a time").
+
+    Args:
+      batch: the model's keys with leading axis B (`required_keys`); others ignored.
+      database_state: `encode_database` of the 3D keys (B, ...), or None.
+      sample_valid: (B,) bool, or None (every sample real).
+    Returns:
+      The outputs of `A2GNN.__call__`, each with leading axis B.
+    """
+    inputs = {key: jnp.asarray(batch[key]) for key in required_keys(module.config)}
+    samples = inputs["pts2d"].shape[0]
+    one_each = jax.tree.map(lambda x: x[:, None], (inputs, database_state))
+
+    def one_step(step):
+        (sample, state), real = step
+        return _unless_filler(real, lambda _: module.apply(variables, sample,
+                                                           database_state=state))
+
+    outputs = jax.lax.map(one_step, (one_each, _real_samples(sample_valid, samples)))
     return jax.tree.map(lambda x: x.reshape((samples,) + x.shape[2:]), outputs)
 
 
@@ -330,15 +369,17 @@ def apply_matcher(module: A2GNN, variables: Mapping[str, Any], batch: Mapping[st
                   database_state: Mapping[str, jax.Array] | None = None
                   ) -> dict[str, jax.Array]:
     """The evaluation's forward pass: `match_shared_query` one database image per step
-    for a shared-query batch (2D batch 1, 3D batch > 1; its fillers, `sample_valid`
-    False when the batch has that key, skipped), else `module.apply`. Same outputs
-    either way (zeros for skipped fillers); the choice depends on shapes only (static
-    under jit). `database_state`: see `A2GNN.__call__`."""
+    for a shared-query batch (2D batch 1, 3D batch > 1), else `match_each_sample`; the
+    fillers (`sample_valid` False, when the batch has that key) skipped either way. Same
+    outputs as `module.apply` on each sample alone (zeros for skipped fillers); the
+    choice depends on shapes only (static under jit). `database_state`: see
+    `A2GNN.__call__`."""
     if np.shape(batch["pts2d"])[0] == 1 and np.shape(batch["pts3d"])[0] > 1:
         return match_shared_query(module, variables, batch, samples_per_step=1,
                                   database_state=database_state,
                                   sample_valid=batch.get("sample_valid"))
-    return module.apply(variables, batch, database_state=database_state)
+    return match_each_sample(module, variables, batch, database_state,
+                             batch.get("sample_valid"))
 
 
 # What `reject` contributes to the outputs without intermediates.
