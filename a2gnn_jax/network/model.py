@@ -342,8 +342,8 @@ def match_each_sample(module: A2GNN, variables: Mapping[str, Any], batch: Mappin
     Equals `module.apply(variables, batch)` sample by sample (batch 1 each), without
     intermediates: a `lax.map` over the samples, each step under a `lax.cond` that skips a
     filler (`sample_valid` False: zeros). On a 2-core CPU the step costs less inside the
-    `lax.cond` than the same batch-1 program does alone (8 x 1024 x 1024: ~30 % less wall
-    and CPU time than the batch of 8; docs/benchmarks.md, "One sample at a time").
+    `lax.cond` than the same batch-1 program does alone: 8 samples take 0.68x the batch's
+    time at 512 points, 0.81x at 1024 (docs/benchmarks.md, "One sample at a time").
 
     Args:
       batch: the model's keys with leading axis B (`required_keys`); others ignored.
