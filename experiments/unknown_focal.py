@@ -22,7 +22,9 @@ A pose is right within 5 degrees and 5 % of the scene's camera spread (the media
 distance of its camera centres from their median, as experiments/user_path.py judges);
 AUC@5px from the reprojection error of the query's ground-truth matches under the true
 intrinsics. Writes OUT.json: per query and variant, the focal used, its error against
-the model's, inliers, rotation and centre errors, right; prints a table per scene.
+the model's, inliers, rotation and centre errors, right, and the pose's standard errors
+(`centre_std`, `focal_std`, `relative_centre_std`: `Localization.uncertainty`); prints a
+table per scene.
 """
 from __future__ import annotations
 
@@ -95,6 +97,9 @@ def judge(result, bench_query, K_true: np.ndarray, tolerance: float) -> dict:
                    reprojection_px=float(metrics.mean_reprojection_error_px(
                        bench_query.truth_pixels, bench_query.truth_xyz, K_true, result.R,
                        result.t)))
+        spread = result.uncertainty
+        row.update(centre_std=spread.centre_std, focal_std=spread.focal_std,
+                   relative_centre_std=spread.relative_centre_std)
     else:
         row.update(right=False, reprojection_px=float("inf"))
     return row

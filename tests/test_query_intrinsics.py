@@ -236,11 +236,17 @@ def test_status_row_names_the_source_of_the_intrinsics(tmp_path, monkeypatch, so
     assert row["status"] == "localized", row["reason"]
     focal = result.K[0, 0]
     centre_error = np.linalg.norm(result.R.T @ result.t - R.T @ t)
+    # 150 inliers of 0.5 px noise at ~4 units: standard errors of a few thousandths
+    if source != "estimated":
+        assert row["focal_std"] == ""
+    if source != "prior":
+        assert 0 < float(row["centre_std"]) < 0.005 * np.linalg.norm(t)
     if source == "prior":
         assert focal == 1.2 * WIDTH and centre_error > 0.1 * np.linalg.norm(t)
         return
     assert abs(focal / TRUE_FOCAL - 1) < 0.02
     if source == "estimated":
         assert row["intrinsics"] == f"estimated (f={focal:.1f})"
+        assert 0 < float(row["focal_std"]) < 0.005
     rotation_error = np.degrees(np.arccos(np.clip((np.trace(R @ result.R.T) - 1) / 2, -1, 1)))
     assert rotation_error < 0.5 and centre_error < 0.02 * np.linalg.norm(t)

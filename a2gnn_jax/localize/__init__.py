@@ -69,14 +69,22 @@ Per query:
    3D points it projects next to a keypoint, solved again at a shrinking radius; on the
    validation scenes the poses reach the ground-truth matches' accuracy:
    docs/results.md); `--no-refine-pose` (or `--pose-solver ap3p`) keeps RANSAC's pose.
-   `--recipe accurate` adds query rolls and pruning and 100000 RANSAC trials.
+   `--recipe accurate` adds query rolls and pruning and 100000 RANSAC trials;
+7. how well the pose's RANSAC inliers pin it down (`inference.uncertainty`: the
+   standard errors of the camera centre, in map units along its worst direction, and of
+   an estimated focal, from the covariance of the reprojection residuals): the status
+   table's `centre_std` and `focal_std` columns, and a warning naming the poses whose
+   centre is uncertain by more than 1 % of their distance to the scene (most often an
+   estimated focal, which trades against that distance: docs/localize-your-photos.md).
 
 Outputs: `--out` is in hloc's format, one `name qw qx qy qz tx ty tz` line per localised
 image (world-to-camera, `x_cam = R X + t`, quaternion w first as in COLMAP) and nothing
 else, so hloc's readers parse it. Beside it, `<out stem>_status.tsv` lists every query,
 localised or not, with its number of RANSAC inliers and matches, the database images used,
-where its intrinsics came from, for a query that could not be localised why, and the
-weights whose matches it was solved on;
+where its intrinsics came from, for a query that could not be localised why, the
+weights whose matches it was solved on, and for a localised one its centre's and
+focal's standard errors (step 7; `focal_std` relative, 0.05 = 5 %, empty when the
+focal was not estimated);
 `<out stem>_recipe.json` holds the resolved recipe. The pose and status
 files are rewritten (atomically) after every query, so a crash keeps the finished ones; a
 query whose name the pose format cannot hold (white space) is recorded as failed without

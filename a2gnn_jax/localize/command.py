@@ -26,6 +26,7 @@ from a2gnn_jax.map import map_weights, mapfile
 from a2gnn_jax.map.database import (LocalizationMap, find_model_images, is_colmap_model,
                                     load_colmap_map, load_dataset_map, load_map_file)
 from a2gnn_jax.inference.recipe import InferenceRecipe
+from a2gnn_jax.inference.uncertainty import UNCERTAIN_POSITION
 from a2gnn_jax.localize.matching import DEFAULT_BATCH_SIZE, Matcher
 from a2gnn_jax.localize.retrieval import first_stage, second_round_index
 from a2gnn_jax.localize.localization import (LOCALIZE_MERGES, Localization, fall_back,
@@ -322,11 +323,36 @@ def run(args: argparse.Namespace) -> int:
     for result in results:
         if not result.success:
             print(f"  {result.name}: {result.reason}")
+    report_uncertain(results)
     if results and not localized:
         print(f"error: no query was localised ({len(results)} tried; reasons in {status})",
               file=sys.stderr)
         return 1
     return 0
+
+
+def report_uncertain(results: Sequence[Localization]) -> list[Localization]:
+    """Prints a warning naming the localised queries whose camera centre the inliers
+    pin down to worse than `uncertainty.UNCERTAIN_POSITION` of its distance to the
+    scene; returns them."""
+    uncertain = [result for result in results
+                 if result.success and result.uncertainty is not None
+                 and not result.uncertainty.relative_centre_std <= UNCERTAIN_POSITION]
+    if not uncertain:
+        return uncertain
+    print(f"warning: {len(uncertain)} pose(s) whose position the matches pin down to "
+          f"worse than {UNCERTAIN_POSITION:.0%} of the distance to the scene (standard "
+          "error; status columns centre_std, focal_std):")
+    for result in uncertain:
+        spread = result.uncertainty
+        focal = ("" if spread.focal_std is None
+                 else f"; its focal, estimated, +-{spread.focal_std:.1%}")
+        print(f"  {result.name}: centre +-{spread.centre_std:.3g} map units "
+              f"({spread.relative_centre_std:.1%} of its distance{focal})")
+    if any(result.uncertainty.focal_std is not None for result in uncertain):
+        print("  an estimated focal trades against the distance to the scene: give the "
+              "photo's focal (--focal, or keep its EXIF) to pin the camera along its axis")
+    return uncertain
 
 
 def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:

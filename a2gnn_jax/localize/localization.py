@@ -17,6 +17,7 @@ from a2gnn_jax.inference import merging
 from a2gnn_jax.map.database import DatabaseImage, LocalizationMap
 from a2gnn_jax.inference import focal as focal_lib
 from a2gnn_jax.inference import solve
+from a2gnn_jax.inference import uncertainty as uncertainty_lib
 from a2gnn_jax.inference.second_round import RADIUS_FACTOR, PointIndex
 from a2gnn_jax.inference.recipe import InferenceRecipe
 from a2gnn_jax.localize.matching import Matcher
@@ -112,6 +113,9 @@ class Localization:
         pose was not refined.
       weights: the checkpoint whose matches it was solved on ("" until `localize` names
         it; the fallback's when `fall_back` took its pose).
+      uncertainty: how well the pose's RANSAC inliers pin it down
+        (`inference.uncertainty`: the centre's standard error, and the focal's when it
+        was estimated); None without a pose.
     """
 
     name: str
@@ -129,6 +133,7 @@ class Localization:
     inlier_mask: Optional[np.ndarray] = None
     num_support: int = 0
     weights: str = ""
+    uncertainty: Optional[uncertainty_lib.PoseUncertainty] = None
 
 
 def focal_of_matches(query: QueryImage, solution: solve.Solution, xyz: np.ndarray,
@@ -193,6 +198,7 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
         return databases, scores, solution, xyz
 
     seed_of_ransac = recipe.ransac().seed
+    focal_estimated = False
     try:
         databases, scores, solution, xyz = match_and_solve(query)
         if query.prior_focal and estimate_focal:
@@ -208,6 +214,7 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                 if second.success:
                     query = query.with_focal(second.focal, f"estimated (f={second.focal:.1f})")
                     solution, xyz = solve_query(query, databases, scores, recipe)
+                focal_estimated = True
     except QueryFailure as failure:
         return Localization(name=query.name, success=False, intrinsics=query.intrinsics,
                             reason=str(failure))
@@ -224,6 +231,9 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
     if solution.success:
         result.R, result.t = solution.R, solution.t
         result.num_support = solution.num_support or 0
+        result.uncertainty = uncertainty_lib.pose_uncertainty(
+            result.match_pixels, result.match_xyz, query.K, result.R, result.t,
+            estimate.inliers, focal_free=focal_estimated)
     return result
 
 

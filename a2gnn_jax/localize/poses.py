@@ -16,7 +16,7 @@ from a2gnn_jax.inference.recipe import InferenceRecipe
 from a2gnn_jax.localize.localization import Localization
 
 STATUS_COLUMNS = ("name", "status", "inliers", "matches", "intrinsics", "database", "reason",
-                  "weights")
+                  "weights", "centre_std", "focal_std")
 
 
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
@@ -102,9 +102,13 @@ def write_results(out: pathlib.Path, results: Sequence[Localization]) -> pathlib
         writer = csv.writer(stream, delimiter="\t", lineterminator="\n")
         writer.writerow(STATUS_COLUMNS)
         for result in results:
+            spread = result.uncertainty
             writer.writerow([result.name, "localized" if result.success else "failed",
                              result.num_inliers, result.num_matches, result.intrinsics,
-                             ",".join(result.database), result.reason, result.weights])
+                             ",".join(result.database), result.reason, result.weights,
+                             "" if spread is None else f"{spread.centre_std:.4g}",
+                             "" if spread is None or spread.focal_std is None
+                             else f"{spread.focal_std:.4g}"])
     _write_atomically(status, write_status)
     return status
 
