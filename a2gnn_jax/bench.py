@@ -56,9 +56,7 @@ the same configurations, kept side by side so the two cannot drift apart.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import math
 import os
 import pathlib
 import resource
@@ -70,6 +68,7 @@ from typing import Any, Callable, Optional, Sequence
 from a2gnn_jax.config import (COMPUTE_DTYPES, ConfigError, ModelConfig, apply_override,
                               from_dict, load_yaml, to_dict)
 from a2gnn_jax import cli
+from a2gnn_jax.bench_inputs import load_model, random_batch, random_training_batch
 from a2gnn_jax.cli import positive_int
 from a2gnn_jax.inference import recipe as recipe_lib
 
@@ -162,85 +161,6 @@ def model_flops(config: ModelConfig, n2d: int, n3d: int) -> dict[str, float]:
     return counts
 
 
-# ----------------------------------------------------------------------------- inputs
-def random_batch(config: ModelConfig, n2d: int, n3d: int, samples: int,
-                 seed: int = 0) -> dict:
-    """An all-valid padded inference batch of distinct random points (numpy).
-
-    Returns `pts2d` (S, n2d, 2), `mask2d` (S, n2d), `pts3d` (S, n3d, 2), `mask3d`
-    (S, n3d), and `color2d` / `color3d` with the colour encoder, S = `samples`.
-    """
-    import numpy as np
-
-    rng = np.random.default_rng(seed)
-    batch = {
-        "pts2d": rng.uniform(-0.8, 0.8, (samples, n2d, 2)).astype(np.float32),
-        "pts3d": rng.uniform(-0.8, 0.8, (samples, n3d, 2)).astype(np.float32),
-        "mask2d": np.ones((samples, n2d), bool),
-        "mask3d": np.ones((samples, n3d), bool),
-    }
-    if config.use_color_encoder:
-        batch["color2d"] = rng.uniform(-1, 1, (samples, n2d, 3)).astype(np.float32)
-        batch["color3d"] = rng.uniform(-1, 1, (samples, n3d, 3)).astype(np.float32)
-    return batch
-
-
-def random_training_batch(config: ModelConfig, n2d: int, n3d: int, samples: int,
-                          seed: int = 0) -> dict:
-    """`random_batch` plus consistent training extras (identity pose, half the 3D
-    points matched to noisy projections, the rest in the dustbins)."""
-    import numpy as np
-
-    rng = np.random.default_rng(seed + 1)
-    batch = random_batch(config, n2d, n3d, samples, seed)
-    depth = rng.uniform(2.0, 10.0, (samples, n3d, 1))
-    image_xy = rng.uniform(-0.8, 0.8, (samples, n3d, 2))
-    world = np.concatenate([image_xy * depth, depth], axis=-1).astype(np.float32)
-    matches = np.zeros((samples, n3d + 1, n2d + 1), bool)
-    num_matched = min(n2d, n3d) // 2
-    for s in range(samples):
-        columns = rng.permutation(n2d)[:num_matched]
-        matches[s, np.arange(num_matched), columns] = True
-        batch["pts2d"][s, columns] = image_xy[s, :num_matched] + rng.normal(
-            0.0, 0.002, (num_matched, 2))
-        matches[s, num_matched:n3d, n2d] = True
-        unmatched = np.setdiff1d(np.arange(n2d), columns)
-        matches[s, n3d, unmatched] = True
-    batch.update({
-        "pts3d_world": world,
-        "R": np.broadcast_to(np.eye(3, dtype=np.float32), (samples, 3, 3)).copy(),
-        "t": np.zeros((samples, 3), np.float32),
-        "K": np.broadcast_to(np.eye(3, dtype=np.float32), (samples, 3, 3)).copy(),
-        "matches_bin": matches,
-        "sample_valid": np.ones(samples, bool),
-    })
-    return batch
-
-
-def random_params(config: ModelConfig, seed: int = 0):
-    """Parameters in the shapes of `A2GNN(config)`, drawn U(+-1/sqrt(fan_in)) like the
-    torch default (fan_in = first kernel axis; biases use feature_dim), without
-    compiling `init` (its compile would count in the peak RSS)."""
-    import jax
-    import numpy as np
-
-    from a2gnn_jax.network import model as model_lib
-
-    batch = model_lib.dummy_batch(config)
-    shapes = jax.eval_shape(lambda: model_lib.A2GNN(config).init(jax.random.PRNGKey(0), batch))
-    rng = np.random.default_rng(seed)
-
-    def draw(path, leaf):
-        name = getattr(path[-1], "key", "")
-        if name == "bin_score":
-            return np.full(leaf.shape, config.bin_score_init, np.float32)
-        fan_in = leaf.shape[0] if len(leaf.shape) >= 2 else config.feature_dim
-        bound = 1.0 / math.sqrt(fan_in)
-        return rng.uniform(-bound, bound, leaf.shape).astype(np.float32)
-
-    return jax.tree_util.tree_map_with_path(draw, shapes["params"])
-
-
 # ----------------------------------------------------------------------------- timing
 def _timed_runs(call: Callable[[], Any], runs: int, warmup: int) -> list[float]:
     """Wall-clock seconds of `runs` calls after `warmup` untimed ones (results awaited)."""
@@ -292,20 +212,6 @@ def matmul_roofline(rows: int, dim: int, runs: int, seed: int = 0,
 def _peak_rss_mb() -> float:
     """Peak resident set size of this process so far (Linux reports KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def load_model(spec: dict):
-    """(params on the device, ModelConfig) of a worker spec."""
-    import jax
-
-    if spec.get("checkpoint"):
-        from a2gnn_jax.convert import load_any_checkpoint
-        params, config = load_any_checkpoint(spec["checkpoint"])
-    else:
-        config = from_dict(ModelConfig, spec["config"], where="bench config")
-        params = random_params(config, spec["seed"])
-    config = dataclasses.replace(config, compute_dtype=spec.get("precision", "float32"))
-    return jax.device_put(params), config
 
 
 def measure_inference(spec: dict) -> dict:

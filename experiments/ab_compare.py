@@ -28,7 +28,7 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 WORKER = r'''
 import json, sys, time
 import jax, numpy as np
-from a2gnn_jax import bench
+from a2gnn_jax import bench_inputs
 try:
     from a2gnn_jax.network import model as model_lib
 except ImportError:          # commits before the layer folders
@@ -36,8 +36,8 @@ except ImportError:          # commits before the layer folders
 from a2gnn_jax.config import ModelConfig
 n, topk = int(sys.argv[1]), int(sys.argv[2])
 config = ModelConfig()
-params = bench.random_params(config)
-batch = bench.random_batch(config, n, n, topk, 0)
+params = bench_inputs.random_params(config)
+batch = bench_inputs.random_batch(config, n, n, topk, 0)
 if topk > 1:
     for key in ("pts2d", "color2d", "mask2d"):
         batch[key] = batch[key][:1]

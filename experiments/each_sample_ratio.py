@@ -4,7 +4,7 @@ interleaved in one process.
     python experiments/each_sample_ratio.py [--checkpoint weights/a2gnn] [--sizes 512 1024]
         [--batch 8] [--runs 7]
 
-Programs, per size n (n query keypoints, n 3D points, `bench.random_batch`, seed 0), all
+Programs, per size n (n query keypoints, n 3D points, `bench_inputs.random_batch`, seed 0), all
 computing `match_probs` only, as the evaluation consumes it:
 - `batch`: `module.apply` on the B samples at once (the evaluation's way before);
 - `lax.map`: the samples one at a time in a `lax.map`, the step a plain batch-1 apply;
@@ -27,7 +27,7 @@ import time
 import jax
 import numpy as np
 
-from a2gnn_jax.bench import random_batch
+from a2gnn_jax.bench_inputs import random_batch
 from a2gnn_jax.evaluation import load_checkpoint
 from a2gnn_jax.network import model as model_lib
 

@@ -36,7 +36,7 @@ import time
 
 import jax
 
-from a2gnn_jax import bench
+from a2gnn_jax import bench_inputs
 from a2gnn_jax.network import model as model_lib
 from a2gnn_jax.config import ModelConfig
 
@@ -125,7 +125,7 @@ def trace_durations(directory: str) -> collections.Counter:
 
 def profile_size(config: ModelConfig, params, n: int, runs: int, seed: int) -> dict:
     module = model_lib.A2GNN(config)
-    inputs = jax.device_put(bench.random_batch(config, n, n, 1, seed))
+    inputs = jax.device_put(bench_inputs.random_batch(config, n, n, 1, seed))
     forward = jax.jit(lambda p, b: model_lib.apply_matcher(module, {"params": p}, b)[
         "match_probs"]).lower(params, inputs).compile()
     for _ in range(2):
@@ -196,7 +196,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     spec = {"checkpoint": args.checkpoint, "config": {}, "seed": args.seed,
             "precision": args.precision}
-    params, config = bench.load_model(spec)
+    params, config = bench_inputs.load_model(spec)
     results = []
     for n in args.sizes:
         result = profile_size(config, params, n, args.runs, args.seed)

@@ -9,7 +9,7 @@ shared 2-core VM). Here the programs are compiled first and then run in turn, ro
 round, so every ratio compares runs of the same minutes. Programs: top-1 without the
 cache (the reference's way), top-1 with it, and top-k with it, the database images
 `--per-step` at a time (`model.match_shared_query`'s samples_per_step; the evaluation
-uses 1). Inputs: `bench.random_batch` (seed 0); the cache is warm (computed before the
+uses 1). Inputs: `bench_inputs.random_batch` (seed 0); the cache is warm (computed before the
 timing, as a map's is). Prints the median ms per query and each program's ratio to the
 uncached top-1.
 """
@@ -22,7 +22,7 @@ import time
 import jax
 
 from a2gnn_jax.network import model as model_lib
-from a2gnn_jax.bench import random_batch
+from a2gnn_jax.bench_inputs import random_batch
 from a2gnn_jax.evaluation import load_checkpoint
 
 

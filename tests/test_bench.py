@@ -11,7 +11,7 @@ import chex
 import numpy as np
 import pytest
 
-from a2gnn_jax import bench
+from a2gnn_jax import bench, bench_inputs
 from a2gnn_jax.config import ModelConfig
 
 GIGA = 1e9
@@ -67,7 +67,7 @@ def test_flop_count_follows_the_ablation_switches():
 @pytest.mark.parametrize("n2d, n3d, samples", [(16, 20, 1), (33, 17, 3)])
 def test_training_batch_is_a_consistent_padded_batch(n2d, n3d, samples):
     config = ModelConfig()
-    batch = bench.random_training_batch(config, n2d, n3d, samples, seed=1)
+    batch = bench_inputs.random_training_batch(config, n2d, n3d, samples, seed=1)
     chex.assert_shape([batch["pts2d"], batch["pts3d"]], (samples, None, 2))
     chex.assert_shape(batch["matches_bin"], (samples, n3d + 1, n2d + 1))
     chex.assert_shape(batch["color2d"], (samples, n2d, 3))

@@ -14,7 +14,7 @@ import sys
 import numpy as np
 import pytest
 
-from a2gnn_jax import bench, bench_maps, localize
+from a2gnn_jax import bench, bench_inputs, bench_maps, localize
 from a2gnn_jax.inference import coarse
 from a2gnn_jax.config import to_dict
 from a2gnn_jax.inference.recipe import get_recipe
@@ -122,7 +122,7 @@ def test_a_moved_tile_keeps_what_its_cameras_see():
 
 @pytest.fixture(scope="module")
 def small_network(city):
-    params, config = bench.load_model({**MODEL_SPEC, "precision": "float32"})
+    params, config = bench_inputs.load_model({**MODEL_SPEC, "precision": "float32"})
     recipe = get_recipe(localize.DEFAULT_RECIPE, topk=3, match_threshold=0.0, max_points=128)
     return params, config, recipe
 
@@ -361,13 +361,13 @@ SHARDED_SCRIPT = """
 import json, sys
 import jax, numpy as np
 sys.path[:0] = [sys.argv[1], sys.argv[1] + "/tests"]
-from a2gnn_jax import bench, bench_maps, localize, sharded_retrieval
+from a2gnn_jax import bench_inputs, bench_maps, localize, sharded_retrieval
 from a2gnn_jax.config import to_dict
 from a2gnn_jax.inference import database_cache
 from a2gnn_jax.inference.recipe import get_recipe
 from small_model import SMALL_MODEL
 
-params, config = bench.load_model({"config": to_dict(SMALL_MODEL), "seed": 0,
+params, config = bench_inputs.load_model({"config": to_dict(SMALL_MODEL), "seed": 0,
                                     "precision": "float32"})
 # Every mutual pair a match and 4 inliers a pose: random weights still give poses.
 recipe = get_recipe("default", topk=3, match_threshold=0.0, max_points=128, min_inliers=4)

@@ -18,6 +18,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from a2gnn_jax import cli, localize, metrics
+from a2gnn_jax.bench_inputs import load_model
 from a2gnn_jax.bench_maps.maps import build_city, build_real_map
 from a2gnn_jax.bench_maps.settings import MapBenchSettings
 from a2gnn_jax.bench_maps.search import coarse_search, exhaustive_search, time_query, warm_up
@@ -64,13 +65,12 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
     """One map size, in this process (the driver runs it in a subprocess).
 
     model_spec: bench's worker spec fields `checkpoint` or `config` and `seed`
-    (`bench.load_model`)."""
+    (`bench_inputs.load_model`)."""
     import os
 
-    from a2gnn_jax import bench
     from a2gnn_jax.inference.recipe import get_recipe
 
-    params, config = bench.load_model({**model_spec, "precision": "float32"})
+    params, config = load_model({**model_spec, "precision": "float32"})
     recipe = get_recipe(localize.DEFAULT_RECIPE, topk=settings.shortlist,
                         max_points=settings.max_points,
                         second_round=settings.second_round and settings.retrieval == "coarse")

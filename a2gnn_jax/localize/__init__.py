@@ -120,9 +120,9 @@ from a2gnn_jax.localize.retrieval import (coarse_candidates, coarse_index_of, fi
 from a2gnn_jax.localize.localization import (DEFAULT_POSE_THREADS, LOCALIZE_MERGES,
                                              Localization, fall_back, focal_of_matches,
                                              localize_query, second_round, solve_query)
-from a2gnn_jax.localize.poses import (STATUS_COLUMNS, pose_lines, read_poses, recipe_path,
-                                      rotation_to_quaternion, status_path, write_recipe,
-                                      write_results)
+from a2gnn_jax.data.pose_file import read_poses, rotation_to_quaternion
+from a2gnn_jax.localize.poses import (STATUS_COLUMNS, pose_lines, recipe_path, status_path,
+                                      write_recipe, write_results)
 from a2gnn_jax.localize.command import (DEFAULT_RECIPE, build_parser, load_map, main,
                                         open_database_cache, parse_args, run, viz_name,
                                         write_pictures)

@@ -19,6 +19,7 @@ from a2gnn_jax import compilation_cache, convert, viz
 from a2gnn_jax.inference import database_cache
 from a2gnn_jax.config import ModelConfig
 from a2gnn_jax.data import colmap
+from a2gnn_jax.data.pose_file import read_poses
 from a2gnn_jax.data.records import BadSampleError
 from a2gnn_jax import cli
 from a2gnn_jax.cli import positive_int
@@ -31,7 +32,7 @@ from a2gnn_jax.localize.matching import DEFAULT_BATCH_SIZE, Matcher
 from a2gnn_jax.localize.retrieval import first_stage, second_round_index
 from a2gnn_jax.localize.localization import (LOCALIZE_MERGES, Localization, fall_back,
                                              localize_query)
-from a2gnn_jax.localize.poses import (read_poses, recipe_path, status_path, write_recipe,
+from a2gnn_jax.localize.poses import (recipe_path, status_path, write_recipe,
                                       write_results)
 
 DEFAULT_RECIPE = "default"   # `inference.recipe.RECIPES`: top-10, merge best, LO-RANSAC, refined

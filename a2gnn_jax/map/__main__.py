@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import pathlib
 import sys
-import time
 from typing import Optional, Sequence
 
 import numpy as np
@@ -27,6 +26,7 @@ import tqdm
 from a2gnn_jax import cli, compilation_cache, outputs, viz
 from a2gnn_jax.cli import positive_int
 from a2gnn_jax.data import colmap
+from a2gnn_jax.data.pose_file import read_poses
 from a2gnn_jax.map import build, finetune, mapfile
 
 TOP_VIEW = "top_view.png"
@@ -355,7 +355,6 @@ def run_export(args: argparse.Namespace) -> int:
 
 
 def run_view(args: argparse.Namespace) -> int:
-    from a2gnn_jax.localize import read_poses   # deferred: imports the network code
     try:
         outputs.check_output_file(args.out, "map view", flag="--out", overwrite=args.overwrite,
                                   inputs=[("--map", mapfile.resolve_path(args.map)),
