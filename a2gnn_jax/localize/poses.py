@@ -1,6 +1,7 @@
 """`localize`'s output files: the hloc pose file (`pose_lines`, read back by
-`data.pose_file.read_poses`), the per-query status table beside it (`status_path`, `STATUS_COLUMNS`)
-and the resolved recipe (`recipe_path`, `write_recipe`), each written atomically."""
+`data.pose_file.read_poses`), the per-query status table beside it (`status_path`,
+`STATUS_COLUMNS`) and the resolved recipe (`recipe_path`, `write_recipe`), each written
+atomically."""
 from __future__ import annotations
 
 import csv
