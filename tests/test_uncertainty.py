@@ -9,6 +9,8 @@ import pycolmap
 import pytest
 
 from a2gnn_jax.inference import uncertainty
+from a2gnn_jax.localize.command import report_uncertain
+from a2gnn_jax.localize.localization import Localization
 
 WIDTH, HEIGHT = 1000, 800
 
@@ -125,9 +127,6 @@ def test_mismatched_inputs_raise(pixels, xyz, inliers, fragment):
 def test_localize_warns_of_the_poses_it_cannot_pin_down(capsys):
     """`localize` names the localised queries whose centre is uncertain by more than
     UNCERTAIN_POSITION of their distance, and suggests a focal when it was estimated."""
-    from a2gnn_jax.localize.command import report_uncertain
-    from a2gnn_jax.localize.localization import Localization
-
     limit = uncertainty.UNCERTAIN_POSITION
     sure = uncertainty.PoseUncertainty(0.5 * limit * 10, None, 50, 1.0, distance=10.0)
     unsure = uncertainty.PoseUncertainty(2 * limit * 10, 0.04, 50, 1.0, distance=10.0)
