@@ -60,13 +60,14 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.heavy)
 
 
-# LLVM's optimisation level for the tests' XLA programs (XLA's own HLO passes, fusion
-# included, are unchanged). Compiling dominates the tests on a CPU and level 0 cuts it by
-# ~40 % (measured: the tiny train step 72 -> 43 s); the programs compute the same
-# operations, rounded in another order (the tiny model's loss agreed to 1e-7). The
-# README's parity command runs at XLA's default level (`default_xla_env`), so parity is
-# also proven for the program users run.
-FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
+# LLVM's optimisation level for the tests' XLA programs, and LLVM's expensive passes off
+# (XLA's own HLO passes, fusion included, are unchanged). Compiling dominates the tests
+# on a CPU: level 0 cuts it by ~40 % (measured: the tiny train step 72 -> 43 s), the
+# expensive passes off by another ~16 % (tests/test_model.py in one process 138 -> 116
+# s); the programs compute the same operations, rounded in another order (the tiny
+# model's loss agreed to 1e-7). The README's parity command runs at XLA's default level
+# (`default_xla_env`), so parity is also proven for the program users run.
+FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 
 
 def _compile_fast_and_share() -> None:

@@ -4,6 +4,7 @@ torch-layout checkpoint files, a tiny training experiment."""
 from __future__ import annotations
 
 import collections
+import functools
 import io
 import pathlib
 import pickle
@@ -141,6 +142,15 @@ def pad_batch(samples, m_max, n_max, filler=False):
             batch[f"color{side}"][b, :n] = sample[f"color{side}"]
             batch[f"mask{side}"][b, :n] = True
     return batch
+
+@functools.lru_cache(maxsize=None)
+def compiled_forward(config: ModelConfig):
+    """`A2GNN(config).apply({"params": p}, batch)` jitted once per configuration: the
+    tests that compare against the plain forward share its compiled programs (one per
+    batch shape) instead of compiling a fresh lambda each."""
+    net = model_lib.A2GNN(config)
+    return jax.jit(lambda params, batch: net.apply({"params": params}, batch))
+
 
 def random_params(config, seed=3):
     """Parameters in the model's shapes without compiling `init`: kernels

@@ -13,7 +13,7 @@ import pytest
 from a2gnn_jax.network import losses
 from a2gnn_jax.network import model as model_lib
 
-from helpers import (A2GNN_SMALL, CONFIGS, GOMATCH_SMALL, M_MAX, N_MAX, SIZES,
+from helpers import (A2GNN_SMALL, CONFIGS, GOMATCH_SMALL, M_MAX, N_MAX, SIZES, compiled_forward,
                      make_sample, one_query_against_three, pad_batch, random_params)
 
 
@@ -134,7 +134,7 @@ def test_shared_query_layout_equals_repeated_query(setup):
     repeated, shared = one_query_against_three(5, 14)
     model_lib.check_batch(shared, config)
     net = model_lib.A2GNN(config)
-    run = jax.jit(lambda p, b: net.apply({"params": p}, b))
+    run = compiled_forward(config)
     plain, sharing = jax.device_get((run(params, repeated), run(params, shared)))
     assert_same_outputs(sharing, plain)
 
@@ -146,7 +146,7 @@ def test_match_shared_query_in_steps_equals_repeated_query(setup, samples_per_st
     config, params = setup
     repeated, shared = one_query_against_three(6, 13)
     net = model_lib.A2GNN(config)
-    plain = jax.device_get(jax.jit(lambda p, b: net.apply({"params": p}, b))(params, repeated))
+    plain = jax.device_get(compiled_forward(config)(params, repeated))
     stepped = jax.device_get(jax.jit(
         lambda p, b: model_lib.match_shared_query(net, {"params": p}, b, samples_per_step)
     )(params, shared))
@@ -161,7 +161,7 @@ def test_match_shared_query_skips_the_fillers_it_is_told_of(setup):
     valid = np.asarray(repeated["sample_valid"], bool)
     assert valid.tolist() == [True, True, True, False]
     net = model_lib.A2GNN(config)
-    plain = jax.device_get(jax.jit(lambda p, b: net.apply({"params": p}, b))(params, repeated))
+    plain = jax.device_get(compiled_forward(config)(params, repeated))
     skipped = jax.device_get(jax.jit(
         lambda p, b, v: model_lib.match_shared_query(net, {"params": p}, b, 1, sample_valid=v)
     )(params, shared, valid))
@@ -187,7 +187,7 @@ def test_match_each_sample_is_each_sample_alone_and_skips_fillers(setup, with_st
     each = jax.device_get(jax.jit(
         lambda p, b, s, v: model_lib.match_each_sample(net, {"params": p}, b, s, v)
     )(params, batch, state, valid))
-    alone = jax.jit(lambda p, b: net.apply({"params": p}, b))
+    alone = compiled_forward(config)
     for b in range(3):
         expected = jax.device_get(alone(params, {key: value[b:b + 1]
                                                  for key, value in batch.items()}))
@@ -215,7 +215,7 @@ def test_database_state_equals_full_forward(setup):
         params, database_keys(repeated))
     chex.assert_shape(state["desc3d"], (4, N_MAX, config.feature_dim))
     chex.assert_shape([state["knn_idx"], state["knn_valid"]], (4, N_MAX, config.num_neighbors))
-    plain = jax.device_get(jax.jit(lambda p, b: net.apply({"params": p}, b))(params, repeated))
+    plain = jax.device_get(compiled_forward(config)(params, repeated))
     cached = jax.device_get(jax.jit(
         lambda p, b, s: net.apply({"params": p}, b, database_state=s))(params, repeated, state))
     assert_same_outputs(cached, plain)
