@@ -122,6 +122,12 @@ def add_recipe_arguments(parser: argparse.ArgumentParser, default_recipe: str,
     parser.add_argument("--min-inlier-ratio", type=unit_interval, default=None,
                         help="inliers / matches a pose needs to be reported as localised "
                              "(default: 0, off)")
+    parser.add_argument("--max-position-uncertainty", type=positive_float, default=None,
+                        help="localize: refuse a pose whose camera centre its RANSAC inliers "
+                             "pin down to worse than this fraction of its distance to the "
+                             "scene (the centre's standard error; 0.01: 1 %%); most often a "
+                             "photo of unknown focal length (default: off, such poses are "
+                             "kept and named in a warning)")
     parser.add_argument("--precision", choices=recipe_lib.PRECISIONS, default=None,
                         help="dtype of the network's matmul inputs (model.compute_dtype; "
                              "default float32, the parity path)")

@@ -178,6 +178,9 @@ def test_measure_map_size_reports_every_field():
     assert result["ms_per_query"] == pytest.approx(result["retrieval_ms"] + result["pose_ms"])
     assert result["second_round"] is False and result["second_round_ms"] == 0.0
     assert 0.0 <= result["shortlist_recall"] <= 1.0
+    hits = [bool(set(q["shortlist"]) & set(q["covisible"])) for q in result["per_query"]
+            if q["covisible"]]
+    assert hits and result["shortlist_hit"] == sum(hits) / len(hits)
     assert result["peak_rss_mb"] > 0 and result["cache_mb"] > 0
     assert len(result["per_query"][0]["shortlist"]) == 10
 

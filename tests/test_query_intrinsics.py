@@ -197,19 +197,12 @@ class IdentityMatcher:
         return [np.eye(len(image.point_ids), query.num_keypoints) * 0.9 for image in databases]
 
 
-@pytest.mark.parametrize("source,label", [
-    ("estimated", "estimated (f="),
-    ("exif", "exif (FocalLengthIn35mmFilm"),
-    ("map camera", "map camera 800x600 (1 image)"),
-    ("--focal", "--focal"),
-    ("prior", "prior 1.2*max(w,h)"),
-])
-def test_status_row_names_the_source_of_the_intrinsics(tmp_path, monkeypatch, source, label):
+def localize_synthetic(tmp_path, monkeypatch, source: str, R, t, **recipe_fields):
     """A synthetic query whose keypoints (monkeypatched detection) are the map's points
-    seen by a camera of focal TRUE_FOCAL: each source gives it that focal (the prior does
-    not, and its pose is off), and the status table says which."""
+    seen by a camera of focal TRUE_FOCAL at (R, t), localised with its intrinsics from
+    `source` and written out: (its `Localization`, its status row, the pose file)."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(7)
-    R, t = rotation(3), np.array([0.2, 0.1, 4.0])
     pixels, xyz = synthetic_matches(rng, TRUE_FOCAL, R, t, 150, 50, size=(WIDTH, HEIGHT))
     keypoints = pixels.copy()
     monkeypatch.setattr(colmap, "detect_image", lambda path, camera, options: (
@@ -225,13 +218,28 @@ def test_status_row_names_the_source_of_the_intrinsics(tmp_path, monkeypatch, so
     localization_map = localize.LocalizationMap(name="m", database=[database], cameras=cameras,
                                                 detection=DETECTION)
     result = localize.localize_query(path, localization_map, IdentityMatcher(),
-                                     get_recipe("default", topk=1),
+                                     get_recipe("default", topk=1, **recipe_fields),
                                      focal=TRUE_FOCAL if source == "--focal" else None,
                                      estimate_focal=source != "prior")
     out = tmp_path / "poses.txt"
     localize.write_results(out, [result])
     with open(localize.status_path(out), newline="") as stream:
         (row,) = list(csv.DictReader(stream, delimiter="\t"))
+    return result, row, out
+
+
+@pytest.mark.parametrize("source,label", [
+    ("estimated", "estimated (f="),
+    ("exif", "exif (FocalLengthIn35mmFilm"),
+    ("map camera", "map camera 800x600 (1 image)"),
+    ("--focal", "--focal"),
+    ("prior", "prior 1.2*max(w,h)"),
+])
+def test_status_row_names_the_source_of_the_intrinsics(tmp_path, monkeypatch, source, label):
+    """Each source gives the synthetic query the focal TRUE_FOCAL (the prior does not, and
+    its pose is off), and the status table says which."""
+    R, t = rotation(3), np.array([0.2, 0.1, 4.0])
+    result, row, _ = localize_synthetic(tmp_path, monkeypatch, source, R, t)
     assert row["intrinsics"].startswith(label) and row["intrinsics"] == result.intrinsics
     assert row["status"] == "localized", row["reason"]
     focal = result.K[0, 0]
@@ -250,3 +258,26 @@ def test_status_row_names_the_source_of_the_intrinsics(tmp_path, monkeypatch, so
         assert 0 < float(row["focal_std"]) < 0.005
     rotation_error = np.degrees(np.arccos(np.clip((np.trace(R @ result.R.T) - 1) / 2, -1, 1)))
     assert rotation_error < 0.5 and centre_error < 0.02 * np.linalg.norm(t)
+
+
+@pytest.mark.parametrize("source", ["--focal", "estimated"])
+def test_a_pose_less_certain_than_the_limit_is_refused(tmp_path, monkeypatch, source):
+    """`max_position_uncertainty`: the same query refused under a limit half its centre's
+    relative standard error (failed, the reason naming both, no pose written, the
+    uncertainty kept), localised to the same pose under twice it."""
+    R, t = rotation(3), np.array([0.2, 0.1, 4.0])
+    free, _, _ = localize_synthetic(tmp_path / "free", monkeypatch, source, R, t)
+    relative = free.uncertainty.relative_centre_std
+    assert free.success and 0 < relative < 0.01
+    refused, row, out = localize_synthetic(tmp_path / "strict", monkeypatch, source, R, t,
+                                           max_position_uncertainty=relative / 2)
+    assert not refused.success and refused.R is None and refused.t is None
+    assert row["status"] == "failed" and out.read_text() == ""
+    assert f"uncertain by {relative:.2%}" in row["reason"]
+    assert f"--max-position-uncertainty {relative / 2:g}" in row["reason"]
+    assert refused.uncertainty == free.uncertainty and float(row["centre_std"]) > 0
+    kept, row, _ = localize_synthetic(tmp_path / "loose", monkeypatch, source, R, t,
+                                      max_position_uncertainty=2 * relative)
+    assert kept.success and row["status"] == "localized"
+    np.testing.assert_array_equal(kept.R, free.R)
+    np.testing.assert_array_equal(kept.t, free.t)

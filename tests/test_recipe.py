@@ -64,11 +64,23 @@ def test_needed_inliers(merge, num_images, needed):
     ("prune_query", 5), ("prune_query", -1), ("match_threshold", 1.0),
     ("match_threshold", float("nan")), ("match_threshold", -0.1), ("min_inliers", 0),
     ("min_inlier_ratio", 1.5), ("min_inlier_ratio", float("nan")), ("precision", "float16"),
-    ("max_points", 0), ("max_points", 2048),
+    ("max_points", 0), ("max_points", 2048), ("max_position_uncertainty", 0.0),
+    ("max_position_uncertainty", -0.01), ("max_position_uncertainty", float("inf")),
+    ("max_position_uncertainty", True),
 ])
 def test_every_field_is_checked_and_named(field, value):
     with pytest.raises(ValueError, match=field.replace("_", "[_ ]") + "|query (rolls|pruning)"):
         get_recipe("default", **{field: value})
+
+
+@pytest.mark.parametrize("limit,relative,refused", [
+    (None, 5.0, False), (0.01, 0.0099, False), (0.01, 0.01, False), (0.01, 0.0101, True),
+    (0.01, float("inf"), True), (0.005, 0.02, True)])
+def test_position_uncertainty_rule(limit, relative, refused):
+    reason = get_recipe("default", max_position_uncertainty=limit).rejects_uncertain(relative)
+    assert bool(reason) == refused
+    if refused:
+        assert "--max-position-uncertainty" in reason and f"{relative:.2%}" in reason
 
 
 def test_a_seed_ap3p_cannot_take_is_refused():
@@ -111,11 +123,13 @@ def test_flags_override_one_field_each():
                     "--merge", "best", "--ransac-seed", "4", "--no-refine-pose",
                     "--query-rolls", "-10", "10", "--prune-query", "128",
                     "--min-inliers", "12", "--min-inlier-ratio", "0.1", "--precision",
-                    "bfloat16", "--max-points", "512", "--ransac-iterations", "2000"])
+                    "bfloat16", "--max-points", "512", "--ransac-iterations", "2000",
+                    "--max-position-uncertainty", "0.02"])
     assert recipe == InferenceRecipe(
         name="reference", topk=5, merge="best", pose_solver="colmap", ransac_iterations=2000,
         ransac_seed=4, refine_pose=False, query_rolls=(-10.0, 10.0), prune_query=128,
-        min_inliers=12, min_inlier_ratio=0.1, precision="bfloat16", max_points=512)
+        min_inliers=12, min_inlier_ratio=0.1, precision="bfloat16", max_points=512,
+        max_position_uncertainty=0.02)
 
 
 def test_or_threshold_is_an_alias_of_match_threshold():
@@ -127,7 +141,8 @@ def test_or_threshold_is_an_alias_of_match_threshold():
     ["--match-threshold", "nan"], ["--match-threshold", "1.5"], ["--query-rolls", "400"],
     ["--query-rolls", "5", "5"], ["--prune-query", "3"], ["--max-points", "4096"],
     ["--recipe", "reference", "--ransac-seed", "2"], ["--recipe", "fast"],
-    ["--ransac-iterations", "1e20"],
+    ["--ransac-iterations", "1e20"], ["--max-position-uncertainty", "0"],
+    ["--max-position-uncertainty", "nan"],
 ])
 def test_bad_flags_are_parse_errors(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:

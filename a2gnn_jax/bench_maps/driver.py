@@ -130,6 +130,8 @@ def measure_map_size(settings: MapBenchSettings, model_spec: dict) -> dict:
         "ms_per_matched_image": _median([entry["retrieval_ms"] / search.images_matched
                                          for entry in per_query]),
         "shortlist_recall": _mean(entry["recall"] for entry in per_query),
+        "shortlist_hit": _mean(None if entry["recall"] is None else float(entry["recall"] > 0)
+                               for entry in per_query),
         "first_stage_recall": _mean(entry.get("first_stage_recall") for entry in per_query),
         "right": sum(rights) if rights else None,
         "auc_5px": (float(metrics.reprojection_auc(reprojection, (5.0,))[0]) if reprojection
@@ -186,7 +188,8 @@ def format_result(result: dict) -> str:
     return (f"map D={result['map_size']:>6} {result['retrieval']}{variant}: "
             f"{result['ms_per_query']:10.1f} ms/query (retrieval {result['retrieval_ms']:.1f}, "
             f"pose {result['pose_ms']:.1f}; {result['ms_per_matched_image']:.1f} ms per "
-            f"matched image) recall {figure(result['shortlist_recall'])}  "
+            f"matched image) recall {figure(result['shortlist_recall'])} (hit "
+            f"{figure(result.get('shortlist_hit'))})  "
             f"localized {result['localized']}/{result['queries_timed']}{right}  "
             f"rss {result['peak_rss_mb']:.0f} MB (querying "
             f"{figure(result['query_peak_rss_mb'], '.0f')})  "

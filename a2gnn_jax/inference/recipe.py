@@ -103,6 +103,11 @@ class InferenceRecipe:
         None: MIN_INLIERS, MIN_INLIERS_MERGED for merge "after" / "best" over several
         images. evaluate.py scores every pose, as the protocol does, and records this.
       min_inlier_ratio: inliers / matches a pose needs to count as localised.
+      max_position_uncertainty: `localize` refuses a pose whose camera centre its RANSAC
+        inliers pin down to worse than this fraction of its distance to the scene (the
+        centre's standard error, `inference.uncertainty`; 0.01: 1 %); None: off, the pose
+        is kept (and named in a warning above `uncertainty.UNCERTAIN_POSITION`).
+        evaluate.py scores every pose, as the protocol does, and records this.
       precision: dtype of the network's matmul inputs ("float32": the parity path).
       max_points: points per side at most (more are subsampled).
       retrieval: how `localize` finds a query's database images without pairs or prior
@@ -129,6 +134,7 @@ class InferenceRecipe:
     match_threshold: Optional[float] = None
     min_inliers: Optional[int] = None
     min_inlier_ratio: float = 0.0
+    max_position_uncertainty: Optional[float] = None
     precision: str = "float32"
     max_points: int = DEFAULT_MAX_POINTS
     retrieval: str = "auto"
@@ -166,6 +172,12 @@ class InferenceRecipe:
              "min_inliers", "None or an integer >= 1")
         need(math.isfinite(self.min_inlier_ratio) and 0.0 <= self.min_inlier_ratio <= 1.0,
              "min_inlier_ratio", "a ratio in [0, 1]")
+        need(self.max_position_uncertainty is None
+             or (isinstance(self.max_position_uncertainty, (int, float))
+                 and not isinstance(self.max_position_uncertainty, bool)
+                 and math.isfinite(self.max_position_uncertainty)
+                 and self.max_position_uncertainty > 0),
+             "max_position_uncertainty", "None or a finite fraction > 0 (0.01: 1 %)")
         need(self.precision in PRECISIONS, "precision", f"one of {PRECISIONS}")
         need(is_int(self.max_points) and 1 <= self.max_points <= DEFAULT_MAX_POINTS,
              "max_points", f"an integer in [1, {DEFAULT_MAX_POINTS}]")
@@ -225,6 +237,16 @@ class InferenceRecipe:
             return (f"pose not accepted: inlier ratio {ratio:.3f} ({num_inliers} / "
                     f"{num_matches}), below --min-inlier-ratio {self.min_inlier_ratio:g}")
         return ""
+
+    def rejects_uncertain(self, relative_centre_std: float) -> str:
+        """Why an accepted pose whose camera centre is uncertain by `relative_centre_std`
+        of its distance to the scene (`PoseUncertainty.relative_centre_std`) is refused
+        after all ("" when it is kept: the rule is off, or the centre is pinned down)."""
+        limit = self.max_position_uncertainty
+        if limit is None or relative_centre_std <= limit:
+            return ""
+        return (f"pose not accepted: its position is uncertain by {relative_centre_std:.2%} "
+                f"of its distance to the scene, above --max-position-uncertainty {limit:g}")
 
     def resolved(self) -> "InferenceRecipe":
         """The same recipe with the fields that follow others written out (the RANSAC

@@ -75,7 +75,8 @@ Per query:
    an estimated focal, from the covariance of the reprojection residuals): the status
    table's `centre_std` and `focal_std` columns, and a warning naming the poses whose
    centre is uncertain by more than 1 % of their distance to the scene (most often an
-   estimated focal, which trades against that distance: docs/localize-your-photos.md).
+   estimated focal, which trades against that distance: docs/localize-your-photos.md);
+   `--max-position-uncertainty F` refuses the poses uncertain by more than F instead.
 
 Outputs: `--out` is in hloc's format, one `name qw qx qy qz tx ty tz` line per localised
 image (world-to-camera, `x_cam = R X + t`, quaternion w first as in COLMAP) and nothing

@@ -353,6 +353,7 @@ def report_uncertain(results: Sequence[Localization]) -> list[Localization]:
     if any(result.uncertainty.focal_std is not None for result in uncertain):
         print("  an estimated focal trades against the distance to the scene: give the "
               "photo's focal (--focal, or keep its EXIF) to pin the camera along its axis")
+    print(f"  --max-position-uncertainty {UNCERTAIN_POSITION:g} refuses such poses")
     return uncertain
 
 

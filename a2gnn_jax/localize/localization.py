@@ -115,7 +115,8 @@ class Localization:
         it; the fallback's when `fall_back` took its pose).
       uncertainty: how well the pose's RANSAC inliers pin it down
         (`inference.uncertainty`: the centre's standard error, and the focal's when it
-        was estimated); None without a pose.
+        was estimated); None without a pose (kept for a pose the recipe's
+        `max_position_uncertainty` refused).
     """
 
     name: str
@@ -229,11 +230,15 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
     if estimate.success:
         result.num_inliers = solution.num_inliers
     if solution.success:
-        result.R, result.t = solution.R, solution.t
-        result.num_support = solution.num_support or 0
         result.uncertainty = uncertainty_lib.pose_uncertainty(
-            result.match_pixels, result.match_xyz, query.K, result.R, result.t,
+            result.match_pixels, result.match_xyz, query.K, solution.R, solution.t,
             estimate.inliers, focal_free=focal_estimated)
+        refusal = recipe.rejects_uncertain(result.uncertainty.relative_centre_std)
+        if refusal:
+            result.success, result.reason = False, refusal
+        else:
+            result.R, result.t = solution.R, solution.t
+            result.num_support = solution.num_support or 0
     return result
 
 
