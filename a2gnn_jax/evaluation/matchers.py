@@ -135,8 +135,9 @@ def match_with_rolls(module: model_lib.A2GNN, params, inputs: dict,
         if prune:
             share = pruning.matchable_share(outputs["scores"], rolled["mask2d"])
             kept, valid = pruning.most_matchable(share, rolled["mask2d"], prune_query)
-            second = module.apply({"params": params}, pruning.take_query(rolled, kept, valid),
-                                  database_state=database_state)
+            second = model_lib.apply_matcher(module, {"params": params},
+                                             pruning.take_query(rolled, kept, valid),
+                                             database_state)
             _, scores_k = _accepted_cells(second["match_probs"], threshold)
             # An accepted cell's score is positive, every other one 0: one scatter.
             scores_k = pruning.cells_to_query(scores_k, kept, valid, num_keypoints)
