@@ -87,6 +87,10 @@ def parse_args(argv):
                         help="keep the database images' part of the network (per checkpoint, "
                              "precision and image data) in DIR and reuse it (default: none)")
     args = parser.parse_args(argv)
+    if args.max_position_uncertainty is not None:
+        parser.error("--max-position-uncertainty: localize's rule alone (it refuses poses "
+                     "from their standard errors); evaluate.py scores every pose, as the "
+                     "protocol does")
     args.inference = cli.recipe_from_args(parser, args)
     args.topks = args.topk or [args.inference.topk]
     return args

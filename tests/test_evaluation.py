@@ -593,6 +593,13 @@ def test_the_no_argument_run_is_the_demo_with_its_baselines(tmp_path, monkeypatc
     assert all(run["recipe"] == get_recipe("reference").resolved().to_dict() for run in runs)
 
 
+def test_the_localize_only_uncertainty_rule_is_refused(capsys):
+    with pytest.raises(SystemExit) as exited:
+        evaluate.parse_args(["--data", "demo", "--oracle", "--max-position-uncertainty", "0.01"])
+    assert exited.value.code == 2
+    assert "--max-position-uncertainty: localize's rule alone" in capsys.readouterr().err
+
+
 def test_a_retrieval_rank_past_every_list_is_refused_before_any_query(tmp_path, capsys):
     # The demo's ten photos: each query retrieves the other nine.
     longest = max(len(scene.images[q].topk) for scene in evaluation.demo_dataset().scenes

@@ -107,7 +107,7 @@ class InferenceRecipe:
         inliers pin down to worse than this fraction of its distance to the scene (the
         centre's standard error, `inference.uncertainty`; 0.01: 1 %); None: off, the pose
         is kept (and named in a warning above `uncertainty.UNCERTAIN_POSITION`).
-        evaluate.py scores every pose, as the protocol does, and records this.
+        evaluate.py scores every pose, as the protocol does, and refuses the flag.
       precision: dtype of the network's matmul inputs ("float32": the parity path).
       max_points: points per side at most (more are subsampled).
       retrieval: how `localize` finds a query's database images without pairs or prior
