@@ -58,8 +58,8 @@ kept (`covisible_images`). For real scenes the rule is the same with a share of 
 of the query's observed points (`REAL_OVERLAP_RANGE`), the query's own image left out.
 `shortlist_recall` is the fraction of them in the shortlist, averaged over the queries
 (a query with none in the map is left out), `shortlist_hit` the fraction of those
-queries whose shortlist holds at least one of them (hloc's recall@k); a real query's pose is `right` within 5
-degrees and 5 % of its scene's camera spread (camera centres).
+queries whose shortlist holds at least one of them (hloc's recall@k); a real query's
+pose is `right` within 5 degrees and 5 % of its scene's camera spread (camera centres).
 
 Above `--max-matched` database images a query is not matched exhaustively (minutes per
 query): it is matched against an evenly strided sample of `--max-matched` of them, and
@@ -72,7 +72,8 @@ Coarse retrieval matches only its shortlist, so it is never extrapolated.
 
 Per map size (JSON `map_results`): `map_size`, `source`, `retrieval`,
 `coarse_shortlist`, `ms_per_query`, `retrieval_ms`, `first_stage_ms`,
-`topk_matching_ms`, `pose_ms`, `shortlist_recall`, `shortlist_hit`, `first_stage_recall`, `right`,
+`topk_matching_ms`, `pose_ms`, `shortlist_recall`, `shortlist_hit`, `first_stage_recall`,
+`right`,
 `auc_5px` (real scenes: evaluate.py's AUC of the reprojection error of each query's own
 SfM matches under its pose, failures infinite),
 `second_round` (whether it ran), `second_round_ms`, `second_rounds_kept` (queries

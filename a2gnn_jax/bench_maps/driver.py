@@ -189,7 +189,7 @@ def format_result(result: dict) -> str:
             f"{result['ms_per_query']:10.1f} ms/query (retrieval {result['retrieval_ms']:.1f}, "
             f"pose {result['pose_ms']:.1f}; {result['ms_per_matched_image']:.1f} ms per "
             f"matched image) recall {figure(result['shortlist_recall'])} (hit "
-            f"{figure(result.get('shortlist_hit'))})  "
+            f"{figure(result['shortlist_hit'])})  "
             f"localized {result['localized']}/{result['queries_timed']}{right}  "
             f"rss {result['peak_rss_mb']:.0f} MB (querying "
             f"{figure(result['query_peak_rss_mb'], '.0f')})  "
