@@ -39,6 +39,9 @@ HEAVY = (
     "tests/test_pruning.py::test_pruning_in_the_shared_query_layout",
     "tests/test_pruning.py::test_pruned_matcher_unites_a_second_pass_on_the_kept_keypoints[[]gomatch]",
     "tests/test_matcher_rolls.py::test_union_of_the_rolled_passes[[]gomatch-*",
+    # The GoMatch configuration of the layouts' equivalences (the A2-GNN one stays).
+    "tests/test_model.py::test_match_shared_query_in_steps_equals_repeated_query[[]gomatch-*",
+    "tests/test_model.py::test_match_each_sample_is_each_sample_alone_and_skips_fillers[[]gomatch-*",
     "tests/test_precision.py::test_bfloat16_forward_close_to_float32[[]a2gnn]",
     "tests/test_parity.py::test_gradient_cases_match_reference_padded[[]parity_gomatch]",
     "tests/test_bench.py::test_cli_both_precisions_with_database_cache_and_query_rolls",
