@@ -143,6 +143,7 @@ def pad_batch(samples, m_max, n_max, filler=False):
             batch[f"mask{side}"][b, :n] = True
     return batch
 
+
 @functools.lru_cache(maxsize=None)
 def compiled_forward(config: ModelConfig):
     """`A2GNN(config).apply({"params": p}, batch)` jitted once per configuration: the

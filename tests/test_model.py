@@ -133,7 +133,6 @@ def test_shared_query_layout_equals_repeated_query(setup):
     config, params = setup
     repeated, shared = one_query_against_three(5, 14)
     model_lib.check_batch(shared, config)
-    net = model_lib.A2GNN(config)
     run = compiled_forward(config)
     plain, sharing = jax.device_get((run(params, repeated), run(params, shared)))
     assert_same_outputs(sharing, plain)
