@@ -3,6 +3,7 @@ survives when the focal is estimated from the matches instead of known.
 
     python experiments/unknown_focal.py --scenes british_museum sceaux_castle ... \
         --queries-per-scene 12 --checkpoint weights/a2gnn --out OUT.json [--shared ../shared]
+        [--focal-min-inliers N] [--support-radius-factors [F ...]]
 
 Each scene's COLMAP model is a map (`bench_maps.build_real_map` on the scene alone: the
 map's photos prepared as `localize` prepares a COLMAP map); `--queries-per-scene` of its
@@ -118,13 +119,20 @@ def main() -> None:
     parser.add_argument("--out", type=pathlib.Path, required=True)
     parser.add_argument("--focal-min-inliers", type=int, default=None,
                         help="FocalEstimation.min_inliers of the estimate (default: its own)")
+    parser.add_argument("--support-radius-factors", type=float, nargs="*", default=None,
+                        help="FocalEstimation.support_radius_factors (default: its own; "
+                             "none given: the focal from the matches only)")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     parser.add_argument("--shared", type=pathlib.Path,
                         default=pathlib.Path(os.environ.get("A2GNN_SHARED", "../shared")))
     args = parser.parse_args()
     recipe = get_recipe("default")
-    estimation = (focal_lib.FocalEstimation() if args.focal_min_inliers is None
-                  else focal_lib.FocalEstimation(min_inliers=args.focal_min_inliers))
+    estimation = focal_lib.FocalEstimation()
+    if args.focal_min_inliers is not None:
+        estimation = dataclasses.replace(estimation, min_inliers=args.focal_min_inliers)
+    if args.support_radius_factors is not None:
+        estimation = dataclasses.replace(estimation,
+                                         support_radius_factors=tuple(args.support_radius_factors))
     params, config = convert.load_any_checkpoint(args.checkpoint)
     matcher = localize.Matcher(params, config, recipe, 8)
     prepared: dict[str, localize.QueryImage] = {}

@@ -178,6 +178,19 @@ def test_focal_of_a_few_right_matches_among_many_wrong_ones_is_estimated():
     assert not strict.success and "fewer than 11" in strict.reason
 
 
+@pytest.mark.parametrize("fields,name", [
+    (dict(support_radius_factors=(4.0, 0.0)), "support_radius_factors"),
+    (dict(support_radius_factors=(float("nan"),)), "support_radius_factors"),
+    (dict(max_error=-0.004), "max_error"),
+    (dict(min_factor=5.0, max_factor=0.2), "min_factor"),
+])
+def test_focal_estimation_settings_are_checked(fields, name):
+    with pytest.raises(ValueError, match=name):
+        focal_lib.FocalEstimation(**fields)
+    assert focal_lib.FocalEstimation(support_radius_factors=[2, 1]).support_radius_factors \
+        == (2.0, 1.0)
+
+
 def test_focal_of_random_matches_is_not_estimated():
     rng = np.random.default_rng(0)
     pixels = rng.uniform([0, 0], [1600, 1200], (200, 2))
@@ -191,18 +204,29 @@ TRUE_FOCAL = 620.0      # the prior 1.2 * 800 = 960 is 55 % too long
 
 
 class IdentityMatcher:
-    """Stands in for the network: keypoint j <-> the database image's point j."""
+    """Stands in for the network: keypoint j <-> the database image's point j, for the
+    keypoints `accepted` picks (all by default)."""
+
+    def __init__(self, accepted=None):
+        self.accepted = accepted
 
     def __call__(self, query, databases):
-        return [np.eye(len(image.point_ids), query.num_keypoints) * 0.9 for image in databases]
+        cells = [np.eye(len(image.point_ids), query.num_keypoints) * 0.9 for image in databases]
+        if self.accepted is not None:
+            cells = [cell * self.accepted[None, :] for cell in cells]
+        return cells
 
 
-def localize_synthetic(tmp_path, monkeypatch, source: str, R, t, **recipe_fields):
+def localize_synthetic(tmp_path, monkeypatch, source: str, R, t, seed: int = 7,
+                       accept=None, focal_estimation=focal_lib.FocalEstimation(),
+                       **recipe_fields):
     """A synthetic query whose keypoints (monkeypatched detection) are the map's points
-    seen by a camera of focal TRUE_FOCAL at (R, t), localised with its intrinsics from
-    `source` and written out: (its `Localization`, its status row, the pose file)."""
+    seen by a camera of focal TRUE_FOCAL at (R, t) (150 right pairs, 50 wrong ones),
+    matched by `IdentityMatcher` (`accept(pixels)`: the (M,) keypoints it accepts; all
+    when None), localised with its intrinsics from `source` and written out: (its
+    `Localization`, its status row, the pose file)."""
     tmp_path.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(7)
+    rng = np.random.default_rng(seed)
     pixels, xyz = synthetic_matches(rng, TRUE_FOCAL, R, t, 150, 50, size=(WIDTH, HEIGHT))
     keypoints = pixels.copy()
     monkeypatch.setattr(colmap, "detect_image", lambda path, camera, options: (
@@ -217,10 +241,12 @@ def localize_synthetic(tmp_path, monkeypatch, source: str, R, t, **recipe_fields
     cameras = {"db.jpg": camera(TRUE_FOCAL)} if source == "map camera" else {}
     localization_map = localize.LocalizationMap(name="m", database=[database], cameras=cameras,
                                                 detection=DETECTION)
-    result = localize.localize_query(path, localization_map, IdentityMatcher(),
+    matcher = IdentityMatcher(None if accept is None else accept(pixels))
+    result = localize.localize_query(path, localization_map, matcher,
                                      get_recipe("default", topk=1, **recipe_fields),
                                      focal=TRUE_FOCAL if source == "--focal" else None,
-                                     estimate_focal=source != "prior")
+                                     estimate_focal=source != "prior",
+                                     focal_estimation=focal_estimation)
     out = tmp_path / "poses.txt"
     localize.write_results(out, [result])
     with open(localize.status_path(out), newline="") as stream:
@@ -258,6 +284,34 @@ def test_status_row_names_the_source_of_the_intrinsics(tmp_path, monkeypatch, so
         assert 0 < float(row["focal_std"]) < 0.005
     rotation_error = np.degrees(np.arccos(np.clip((np.trace(R @ result.R.T) - 1) / 2, -1, 1)))
     assert rotation_error < 0.5 and centre_error < 0.02 * np.linalg.norm(t)
+
+
+@pytest.mark.parametrize("seed", [3, 5])
+def test_the_focal_of_a_few_central_matches_is_pinned_by_the_poses_support(
+        tmp_path, monkeypatch, seed):
+    """The network's matches only near the image centre (10-11 right ones, and 20 wrong):
+    their focal is loose (0.3-0.4 % off here); estimated again on the pairs the pose
+    explains over the whole image (`FocalEstimation.support_radius_factors`), it is
+    within 0.2 % of the focal that made the keypoints, under half the error."""
+    R, t = rotation(3), np.array([0.2, 0.1, 4.0])
+    centre, half = np.array([WIDTH / 2, HEIGHT / 2]), 0.12 * np.array([WIDTH, HEIGHT])
+
+    def accept(pixels):
+        accepted = np.zeros(len(pixels))
+        accepted[:150] = np.all(np.abs(pixels[:150] - centre) < half, axis=1)
+        accepted[150:170] = 1.0          # 20 of the wrong pairs (after the right ones)
+        return accepted
+
+    errors = {}
+    for factors in [(), (4.0, 2.0, 1.0)]:
+        result, row, _ = localize_synthetic(
+            tmp_path / str(len(factors)), monkeypatch, "estimated", R, t, seed=seed,
+            accept=accept,
+            focal_estimation=focal_lib.FocalEstimation(support_radius_factors=factors))
+        assert result.success and row["intrinsics"].startswith("estimated (f="), row["reason"]
+        errors[factors] = abs(result.K[0, 0] / TRUE_FOCAL - 1)
+    assert errors[(4.0, 2.0, 1.0)] < 0.002
+    assert errors[(4.0, 2.0, 1.0)] < 0.5 * errors[()]
 
 
 @pytest.mark.parametrize("source", ["--focal", "estimated"])

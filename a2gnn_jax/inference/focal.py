@@ -86,6 +86,15 @@ class FocalEstimation:
         wrong ones (docs/localize-your-photos.md, "Photos of an unknown camera").
       min_factor, max_factor: the range of plausible focal lengths, times max(w, h)
         (0.2: a 136-degree field of view across the long side; 5: 11 degrees).
+      support_radius_factors: once a pose is solved under the matches' estimate, the
+        focal is estimated again on the pairs that pose explains (the guided matches of
+        every keypoint and every database point, `refinement.guided_matches`), within
+        each of these multiples of the RANSAC threshold in turn, the query solved again
+        under each estimate (`localize.localization.localize_query`); the rounds of the
+        pose's guided refinement, 4, 2, 1. () estimates from the matches only. On 103
+        leave-one-out photos of nine real scenes: AUC@5px 50.4 -> 54.7 (paired 95 %
+        interval +0.9..+7.5), 59 -> 61 right poses, 18 -> 16 wrong
+        (docs/localize-your-photos.md, "Photos of an unknown camera").
     """
 
     max_error: float = 0.004
@@ -94,6 +103,7 @@ class FocalEstimation:
     min_inliers: int = 8
     min_factor: float = 0.2
     max_factor: float = 5.0
+    support_radius_factors: tuple[float, ...] = (4.0, 2.0, 1.0)
 
     def __post_init__(self):
         if not (np.isfinite(self.max_error) and self.max_error > 0):
@@ -104,6 +114,12 @@ class FocalEstimation:
         if not 0 < self.confidence < 1:
             raise ValueError(f"FocalEstimation: confidence={self.confidence!r}: expected "
                              "in (0, 1)")
+        factors = tuple(self.support_radius_factors)
+        if not all(np.isfinite(factor) and factor > 0 for factor in factors):
+            raise ValueError(f"FocalEstimation: support_radius_factors="
+                             f"{self.support_radius_factors!r}: expected positive numbers")
+        object.__setattr__(self, "support_radius_factors",
+                           tuple(float(factor) for factor in factors))
         if not 0 < self.min_factor < self.max_factor:
             raise ValueError(f"FocalEstimation: min_factor={self.min_factor!r}, max_factor="
                              f"{self.max_factor!r}: expected 0 < min_factor < max_factor")

@@ -33,8 +33,10 @@ Per query:
       (`inference.focal.map_camera_of_size`; off with `--no-map-camera-by-size`);
    e. "estimated (f=...)": the focal length estimated from the matches: the query is
       matched and solved with COLMAP's prior 1.2 * max(width, height), the focal and
-      pose estimated from those matches (P4Pf LO-RANSAC, `inference.focal`), and the
-      query matched and solved again with that focal. When the estimate fails (or with
+      pose estimated from those matches (P4Pf LO-RANSAC, `inference.focal`), the
+      query matched and solved again with that focal, and the focal estimated again
+      from the pairs each new pose explains (guided matches within 4, 2 and 1 RANSAC
+      thresholds, the query solved under each). When the estimate fails (or with
       `--no-estimate-focal`) the prior stays ("prior 1.2*max(w,h)", with the reason).
    Pinhole cameras (b, c, e) have their principal point at the image centre and no lens
    distortion;

@@ -16,6 +16,7 @@ from a2gnn_jax.inference import coarse
 from a2gnn_jax.inference import merging
 from a2gnn_jax.map.database import DatabaseImage, LocalizationMap
 from a2gnn_jax.inference import focal as focal_lib
+from a2gnn_jax.inference import refinement as refinement_lib
 from a2gnn_jax.inference import solve
 from a2gnn_jax.inference import uncertainty as uncertainty_lib
 from a2gnn_jax.inference.second_round import RADIUS_FACTOR, PointIndex
@@ -147,6 +148,20 @@ def focal_of_matches(query: QueryImage, solution: solve.Solution, xyz: np.ndarra
                                     seed)
 
 
+def focal_of_support(query: QueryImage, solution: solve.Solution, xyz: np.ndarray,
+                     radius: float, settings: focal_lib.FocalEstimation, seed: int
+                     ) -> focal_lib.FocalEstimate:
+    """The focal length the pairs the solution's pose explains give: the guided matches
+    of all of the query's keypoints and the (P, 3) merged points `xyz` within `radius`
+    (normalised units; `inference.refinement.guided_matches`), `estimate_focal` on them.
+    More pairs than the network accepted, over more of the image: the focal the
+    matches leave loose is pinned down by the pose's support."""
+    point_rows, keypoints = refinement_lib.guided_matches(query.pts2d, xyz, solution.R,
+                                                          solution.t, radius)
+    return focal_lib.estimate_focal(query.pixels(keypoints), xyz[point_rows],
+                                    *query.image_size, settings, seed)
+
+
 def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                    matcher: Matcher, recipe: InferenceRecipe,
                    pairs: Optional[dict[str, list[str]]] = None,
@@ -170,9 +185,12 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
     A query with no known focal (`QueryImage.prior_focal`; unless `estimate_focal` is
     False): its matches under the prior give a first estimate (`focal_of_matches`); the
     query is matched again under it (the network sees the right bearings), and those
-    matches, more of them right, give the estimate the final pose is solved under (the
-    same matches, no third network pass). A failed first estimate keeps the prior's pose
-    (the label says why), a failed second one the first estimate's.
+    matches, more of them right, give the estimate the query is solved under; then, for
+    each of `focal_estimation.support_radius_factors`, the pairs that pose explains
+    give the focal again (`focal_of_support`) and the query is solved under it (the
+    same matches, no third network pass) when that pose is accepted. A failed first
+    estimate keeps the prior's pose (the label says why), a failed later one, or a
+    support round whose pose is refused, the estimate before it.
     """
     path = pathlib.Path(path)
     unwritable = unwritable_name_reason(query_name(path, localization_map.image_root))
@@ -215,6 +233,20 @@ def localize_query(path: str | pathlib.Path, localization_map: LocalizationMap,
                 if second.success:
                     query = query.with_focal(second.focal, f"estimated (f={second.focal:.1f})")
                     solution, xyz = solve_query(query, databases, scores, recipe)
+                for factor in focal_estimation.support_radius_factors:
+                    if not solution.success:
+                        break
+                    refined = focal_of_support(query, solution, xyz,
+                                               factor * recipe.ransac_threshold,
+                                               focal_estimation, seed_of_ransac)
+                    if not refined.success:
+                        break
+                    candidate = query.with_focal(refined.focal,
+                                                 f"estimated (f={refined.focal:.1f})")
+                    solved, solved_xyz = solve_query(candidate, databases, scores, recipe)
+                    if not solved.success:
+                        break        # the pose under the focal before it stands
+                    query, solution, xyz = candidate, solved, solved_xyz
                 focal_estimated = True
     except QueryFailure as failure:
         return Localization(name=query.name, success=False, intrinsics=query.intrinsics,
