@@ -187,8 +187,12 @@ def test_focal_of_a_few_right_matches_among_many_wrong_ones_is_estimated():
 def test_focal_estimation_settings_are_checked(fields, name):
     with pytest.raises(ValueError, match=name):
         focal_lib.FocalEstimation(**fields)
-    assert focal_lib.FocalEstimation(support_radius_factors=[2, 1]).support_radius_factors \
-        == (2.0, 1.0)
+
+
+def test_support_radius_factors_are_kept_as_a_tuple_of_floats():
+    settings = focal_lib.FocalEstimation(support_radius_factors=[2, 1])
+    assert settings.support_radius_factors == (2.0, 1.0)
+    assert all(type(factor) is float for factor in settings.support_radius_factors)
 
 
 def test_focal_of_random_matches_is_not_estimated():
