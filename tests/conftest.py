@@ -49,6 +49,11 @@ HEAVY = (
     "tests/test_ab_compare.py::*",
     # Two CPU devices in a subprocess (~30 s).
     "tests/test_bench_maps.py::test_sharded_database_on_two_devices_gives_the_one_device_shortlist_and_poses",
+    # The evaluation's records of rolls and pruning (~30 s each: a compile of their own;
+    # the passes themselves are checked in the default tier, test_matcher_rolls.py and
+    # test_pruning.py).
+    "tests/test_evaluation.py::test_query_rolls_are_recorded_and_add_matches",
+    "tests/test_evaluation.py::test_query_pruning_is_recorded_and_adds_matches",
 )
 
 
