@@ -27,6 +27,8 @@ from typing import Mapping, Optional
 import numpy as np
 import pycolmap
 
+from a2gnn_jax.inference.refinement import GuidedRefinement
+
 # Map cameras of one size whose focal lengths (fx and fy) differ by at most this fraction
 # are one camera.
 SAME_FOCAL_TOLERANCE = 0.01
@@ -90,8 +92,9 @@ class FocalEstimation:
         focal is estimated again on the pairs that pose explains (the guided matches of
         every keypoint and every database point, `refinement.guided_matches`), within
         each of these multiples of the RANSAC threshold in turn, the query solved again
-        under each estimate (`localize.localization.localize_query`); the rounds of the
-        pose's guided refinement, 4, 2, 1. () estimates from the matches only. On 103
+        under each estimate (`localize.localization.localize_query`); by default the
+        radii of the pose's guided refinement (`GuidedRefinement.radius_factors`: 4, 2,
+        1). () estimates from the matches only. On 103
         leave-one-out photos of nine real scenes: AUC@5px 50.4 -> 54.7 (paired 95 %
         interval +0.9..+7.5), 59 -> 61 right poses, 18 -> 16 wrong
         (docs/localize-your-photos.md, "Photos of an unknown camera").
@@ -103,7 +106,7 @@ class FocalEstimation:
     min_inliers: int = 8
     min_factor: float = 0.2
     max_factor: float = 5.0
-    support_radius_factors: tuple[float, ...] = (4.0, 2.0, 1.0)
+    support_radius_factors: tuple[float, ...] = GuidedRefinement.radius_factors
 
     def __post_init__(self):
         if not (np.isfinite(self.max_error) and self.max_error > 0):
